@@ -209,8 +209,7 @@ def from_llff(
 def apply_similarity(
     R: np.ndarray, t: np.ndarray, scale: float, rotation: np.ndarray, translation: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """World-to-camera (R, t) in world A -> the same cameras in world B = s * rotation @ A + translation.
-    """
+    """World-to-camera (R, t) in world A -> the same cameras in world B = s * rotation @ A + translation."""
     R, t = _batch(R, 2), _batch(t, 1)
     R_new = R @ np.asarray(rotation, dtype=np.float64).T
     c_new = scale * camera_centers(R, t) @ np.asarray(rotation, dtype=np.float64).T + translation

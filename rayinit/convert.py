@@ -1,0 +1,71 @@
+"""``rayinit convert SRC DST``: cameras between nerfstudio, instant-ngp, COLMAP, LLFF and cameras.json."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from rayinit.io import detect_kind, read_scene, write_scene
+from rayinit.io.colmap import default_image_root
+from rayinit.scene import Scene
+
+DESCRIPTION = """\
+Convert cameras between formats, losslessly for poses and intrinsics.
+
+SRC (detected by its content):
+  *.json / folder with transforms.json  nerfstudio or instant-ngp / NeRF-synthetic transforms.json
+                                        (camera-to-world, OpenGL axes: +x right, +y up, +z back)
+  cameras.json / folder with it         rayinit / train_real cameras.json (world-to-camera, OpenCV axes;
+                                        K with the top-left pixel centre at (0, 0))
+  folder with poses_bounds.npy          LLFF (rows follow the sorted names of images/)
+  COLMAP model folder or workspace      cameras/images/points3D .bin or .txt, or <workspace>/sparse/0
+DST:
+  a path ending in .json                nerfstudio transforms.json (+ sparse_pc.ply when there are points)
+  any other path                        a COLMAP model folder (binary; --text for .txt files)
+
+Internally cameras are world-to-camera, OpenCV axes (+x right, +y down, +z forward), K in pixels with
+the top-left pixel centre at (0.5, 0.5) (as COLMAP and nerfstudio). COLMAP image names are relative to
+--image-root (default when writing: the folder holding all images; when reading: <workspace>/images if
+it exists, else the model folder's parent). Existing outputs are kept unless --overwrite.
+"""
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``convert`` sub-command."""
+    parser = subparsers.add_parser(
+        "convert", help="convert cameras between transforms.json, COLMAP, LLFF and cameras.json",
+        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("src", metavar="SRC", help="camera file or folder to read")
+    parser.add_argument("dst", metavar="DST",
+                        help="output: a .json path (transforms.json) or a COLMAP model folder")
+    parser.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
+    parser.add_argument("--text", action="store_true", help="write a COLMAP text model instead of binary")
+    parser.add_argument("--image-root", metavar="DIR", default=None,
+                        help="folder COLMAP image names are relative to (reading and writing)")
+    parser.set_defaults(func=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    main(args.src, args.dst, overwrite=args.overwrite, text=args.text, image_root=args.image_root)
+    return 0
+
+
+def main(
+    src: str | os.PathLike, dst: str | os.PathLike, overwrite: bool = False, text: bool = False,
+    image_root: str | os.PathLike | None = None,
+) -> Scene:
+    """Read SRC (any kind ``read_scene`` reads), write DST (.json: transforms.json, else a COLMAP model);
+    print a one-line summary and return the Scene."""
+    src, dst = Path(src), Path(dst)
+    kind, _ = detect_kind(src)
+    scene = read_scene(src, image_root=image_root if kind == "colmap" else None)
+    to_json = dst.suffix.lower() == ".json"
+    root = None if to_json else Path(image_root) if image_root is not None else default_image_root(scene)
+    written = write_scene(scene, dst, overwrite=overwrite, text=text, image_root=root)
+    out_kind = "transforms.json" if to_json else f"COLMAP {'text' if text else 'binary'} model"
+    where = f"{written}" + ("" if root is None else f" (image names relative to {root})")
+    points = "" if scene.points is None else f", {len(scene.points)} points"
+    print(f"converted {len(scene)} cameras{points}: {kind} {src} -> {out_kind} {where}")
+    return scene

@@ -1,0 +1,188 @@
+"""COLMAP models via pycolmap: world-to-camera, OpenCV axes, pixel centre (0.5, 0.5), as rayinit's convention.
+
+Image names are paths relative to an image root folder, posix. Points are written without tracks.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from rayinit.conventions import intrinsics_matrix
+from rayinit.io.atomic import atomic_output, check_writable
+from rayinit.io.nerfstudio import check_skew
+from rayinit.scene import Cameras, Scene
+
+READABLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+
+
+def _model_and_params(model: str, K: np.ndarray, dist: np.ndarray) -> tuple[str, list[float]]:
+    """COLMAP model and params for (K, dist): ``model`` unless it cannot hold them exactly (then PINHOLE
+    or OPENCV)."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if np.any(dist != 0):
+        model = "OPENCV"
+    elif model == "SIMPLE_PINHOLE" and fx != fy:
+        model = "PINHOLE"
+    if model == "SIMPLE_PINHOLE":
+        return model, [fx, cx, cy]
+    if model == "PINHOLE":
+        return model, [fx, fy, cx, cy]
+    return "OPENCV", [fx, fy, cx, cy, *dist]
+
+
+def image_names(scene: Scene, image_root: str | os.PathLike) -> list[str]:
+    """Image paths relative to ``image_root`` (posix); ValueError for images outside it or duplicates."""
+    root = Path(image_root).absolute()
+    names = []
+    for image in scene.images:
+        rel = Path(os.path.relpath(Path(image).absolute(), root))
+        if rel.parts and rel.parts[0] == "..":
+            raise ValueError(f"image {image} is not inside the image root {root}; pass --image-root")
+        names.append(rel.as_posix())
+    if len(set(names)) != len(names):
+        raise ValueError(f"duplicate image names relative to {root}")
+    return names
+
+
+def default_image_root(scene: Scene) -> Path:
+    """The deepest folder holding all of the scene's images."""
+    return Path(os.path.commonpath([str(Path(p).absolute().parent) for p in scene.images]))
+
+
+def scene_to_reconstruction(scene: Scene, image_root: str | os.PathLike) -> pycolmap.Reconstruction:
+    """Scene (internal world-to-camera OpenCV) -> pycolmap.Reconstruction in the same convention.
+
+    One camera per distinct (model, size, params); image ids 1..N in scene order; points3D with colours
+    (black without) and empty tracks.
+    """
+    cams = scene.cameras
+    check_skew(cams.K, cams.sizes, "a COLMAP model")
+    names = image_names(scene, image_root)
+    rec = pycolmap.Reconstruction()
+    camera_ids: dict[tuple, int] = {}
+    for i, name in enumerate(names):
+        model, params = _model_and_params(cams.models[i], cams.K[i], cams.dist[i])
+        w, h = (int(v) for v in cams.sizes[i])
+        key = (model, w, h, tuple(params))
+        if key not in camera_ids:
+            camera_ids[key] = len(camera_ids) + 1
+            rec.add_camera_with_trivial_rig(pycolmap.Camera(
+                model=model, width=w, height=h, params=params, camera_id=camera_ids[key]))
+        image = pycolmap.Image(name=name, keypoints=np.zeros((0, 2)), camera_id=camera_ids[key],
+                               image_id=i + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(cams.R[i]), cams.t[i]))
+    if scene.points is not None:
+        colors = np.zeros((len(scene.points), 3), np.uint8) if scene.colors is None else scene.colors
+        for xyz, rgb in zip(np.asarray(scene.points, np.float64), np.asarray(colors, np.uint8), strict=True):
+            rec.add_point3D(xyz, pycolmap.Track(), rgb)
+    return rec
+
+
+def _intrinsics(camera: pycolmap.Camera, what: str) -> tuple[list[float], list[float], str]:
+    """(fx, fy, cx, cy), (k1, k2, p1, p2) and the rayinit model name of a pycolmap camera."""
+    model, p = camera.model.name, [float(v) for v in camera.params]
+    if model == "SIMPLE_PINHOLE":
+        return [p[0], p[0], p[1], p[2]], [0.0] * 4, model
+    if model == "PINHOLE":
+        return p[:4], [0.0] * 4, model
+    if model == "SIMPLE_RADIAL":
+        return [p[0], p[0], p[1], p[2]], [p[3], 0.0, 0.0, 0.0], "OPENCV"
+    if model == "RADIAL":
+        return [p[0], p[0], p[1], p[2]], [p[3], p[4], 0.0, 0.0], "OPENCV"
+    if model == "OPENCV":
+        return p[:4], p[4:8], model
+    raise ValueError(f"{what}: camera {camera.camera_id} has model {model}; "
+                     f"supported: {', '.join(READABLE_MODELS)}")
+
+
+def reconstruction_to_scene(
+    rec: pycolmap.Reconstruction, image_root: str | os.PathLike, what: str = "COLMAP model"
+) -> Scene:
+    """pycolmap.Reconstruction (world-to-camera OpenCV) -> Scene, images sorted by name, posed ones only,
+    points in id order.
+
+    Names of images without a pose go to ``scene.extra["unregistered"]``.
+    """
+    root = Path(image_root)
+    images = sorted(rec.images.values(), key=lambda im: im.name)
+    posed = [im for im in images if im.has_pose]
+    if not posed:
+        raise ValueError(f"{what}: no registered images")
+    R, t, params, sizes, dists, models = [], [], [], [], [], []
+    for im in posed:
+        pose = im.cam_from_world().matrix()
+        R.append(pose[:, :3])
+        t.append(pose[:, 3])
+        camera = rec.cameras[im.camera_id]
+        p, d, m = _intrinsics(camera, what)
+        params.append(p)
+        dists.append(d)
+        models.append(m)
+        sizes.append([camera.width, camera.height])
+    K = intrinsics_matrix(*np.asarray(params).T)
+    cameras = Cameras(np.asarray(R), np.asarray(t), K, np.asarray(sizes), np.asarray(dists), models)
+    points = colors = None
+    if rec.num_points3D():
+        pts = [rec.points3D[i] for i in sorted(rec.point3D_ids())]  # id order: the order written
+        points = np.array([p.xyz for p in pts], dtype=np.float64)
+        colors = np.array([p.color for p in pts], dtype=np.uint8)
+    unregistered = [im.name for im in images if not im.has_pose]
+    extra = {"unregistered": unregistered} if unregistered else {}
+    return Scene(cameras, [root / im.name for im in posed], None, points, colors, extra)
+
+
+def _has_model(folder: Path) -> bool:
+    return any((folder / f"cameras.{ext}").is_file() for ext in ("bin", "txt"))
+
+
+def find_model(path: str | os.PathLike) -> tuple[Path, Path]:
+    """(model folder, workspace folder) for a COLMAP model folder or a workspace holding sparse/0."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    for model in (path, path / "sparse" / "0", path / "sparse"):
+        if _has_model(model):
+            break
+    else:
+        raise ValueError(f"{path}: no COLMAP model (looked for cameras.bin|txt in ., sparse/0, sparse)")
+    if model != path:
+        return model, path
+    if model.parent.name == "sparse":
+        return model, model.parent.parent
+    return model, (model.parent if model.name == "sparse" else model.parent)
+
+
+def read_colmap(model_dir: str | os.PathLike, image_root: str | os.PathLike | None = None) -> Scene:
+    """Read a COLMAP model (binary or text; model folder or a workspace with sparse/0) -> Scene.
+
+    World-to-camera OpenCV in both. ``image_root`` defaults to ``<workspace>/images`` if it exists,
+    else the model folder's parent.
+    """
+    model, workspace = find_model(model_dir)
+    if image_root is None:
+        image_root = workspace / "images" if (workspace / "images").is_dir() else model.parent
+    try:
+        rec = pycolmap.Reconstruction(str(model))
+    except Exception as err:  # pycolmap raises ValueError / RuntimeError with its own message
+        raise ValueError(f"{model}: pycolmap could not read the model ({err})") from None
+    return reconstruction_to_scene(rec, image_root, what=str(model))
+
+
+def write_colmap(
+    scene: Scene, model_dir: str | os.PathLike, image_root: str | os.PathLike | None = None,
+    text: bool = False, overwrite: bool = False,
+) -> Path:
+    """Write a Scene (internal world-to-camera OpenCV) as a COLMAP model folder (binary, or text), atomically.
+
+    ``image_root`` (default ``default_image_root(scene)``) is the folder image names are relative to.
+    """
+    model_dir = check_writable(model_dir, overwrite)
+    rec = scene_to_reconstruction(scene, default_image_root(scene) if image_root is None else image_root)
+    with atomic_output(model_dir, overwrite=overwrite) as tmp:
+        tmp.mkdir()
+        (rec.write_text if text else rec.write)(str(tmp))
+    return model_dir
