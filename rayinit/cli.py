@@ -9,6 +9,8 @@ import sys
 # sub-command name -> module exposing ``register(subparsers)``; the parser it adds sets ``func``
 COMMANDS = {
     "convert": "rayinit.convert",
+    "synth": "rayinit.synth",
+    "train": "rayinit.train",
 }
 
 

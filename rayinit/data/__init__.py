@@ -1,0 +1,1 @@
+"""Training data: procedural multi-view renders with exact cameras (``rayinit.data.synthetic``)."""
