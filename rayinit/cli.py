@@ -9,8 +9,8 @@ import sys
 # sub-command name -> module exposing ``register(subparsers)``; the parser it adds sets ``func``
 COMMANDS = {
     "convert": "rayinit.convert",
+    "demo": "rayinit.demo",
     "synth": "rayinit.synth",
-    "train": "rayinit.train",
 }
 
 
