@@ -1,0 +1,40 @@
+"""Ray diffusion models: backbones, the ray DiT, the diffusion sampler and the inference API.
+
+    from rayinit.models import load_model, predict_cameras
+    preds = predict_cameras(["a.jpg", "b.jpg", "c.jpg"], boxes=None, model="default")
+    R, t, K = preds[0]["R"], preds[0]["t"], preds[0]["K"]   # best sample first
+"""
+
+from rayinit.models.backbones import DinoV2, SmallCNN, load_dinov2_state_dict
+from rayinit.models.diffusion import NoiseScheduler, ddim_sample, ddpm_sample
+from rayinit.models.dit import RayDiT
+from rayinit.models.raymodel import (
+    RayModel,
+    build_model,
+    count_parameters,
+    load_model,
+    predict_cameras,
+    prepare_inputs,
+    rays_to_prediction,
+    resolve_config,
+    save_model,
+)
+
+__all__ = [
+    "DinoV2",
+    "NoiseScheduler",
+    "RayDiT",
+    "RayModel",
+    "SmallCNN",
+    "build_model",
+    "count_parameters",
+    "ddim_sample",
+    "ddpm_sample",
+    "load_dinov2_state_dict",
+    "load_model",
+    "predict_cameras",
+    "prepare_inputs",
+    "rays_to_prediction",
+    "resolve_config",
+    "save_model",
+]
