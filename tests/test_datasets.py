@@ -258,8 +258,6 @@ def test_scene_folder_dataset_synthetic(tmp_path):
 def test_synth_cli_folders_read_back(tmp_path):
     from rayinit import cli
 
-    if "synth" not in cli.COMMANDS:
-        pytest.skip("rayinit synth is not available yet")
     args = ["synth", "-o", str(tmp_path / "out"), "--scenes", "2", "--views", "4", "--seed", "0"]
     assert cli.main(args) == 0
     ds = SceneFolderDataset(tmp_path / "out", n_views=3, crop=SMALL, grid=GRID)
