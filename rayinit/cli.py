@@ -10,6 +10,7 @@ import sys
 COMMANDS = {
     "convert": "rayinit.convert",
     "demo": "rayinit.demo",
+    "run": "rayinit.run",
     "synth": "rayinit.synth",
 }
 

@@ -1,0 +1,71 @@
+"""An existing COLMAP workspace (database.db + images/, optionally sparse/N models) -> a complete model:
+the images COLMAP did not register are placed from the learned prediction, aligned to the model, then
+refined by bundle adjustment on the workspace's matches. The workspace is only read.
+
+    .venv/bin/python pipelines/colmap_with_ray_fallback.py WORKSPACE OUT_DIR [--model PATH]
+
+Without a model under WORKSPACE/sparse, incremental mapping is run on the database first. Image names
+in the database must be plain file names in WORKSPACE/images (COLMAP's default layout); keypoints are
+used as COLMAP stored them, so the images are read as they are (no EXIF rotation, no downscaling).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+from pathlib import Path
+
+import pycolmap
+
+from rayinit import align, export, images, refine, run, sfm
+
+
+def largest_model(workspace: Path) -> pycolmap.Reconstruction | None:
+    """The model with the most registered images under WORKSPACE/sparse (sparse/N or sparse itself)."""
+    folders = [p for p in sorted((workspace / "sparse").glob("*")) if (p / "images.bin").is_file()
+               or (p / "images.txt").is_file()]
+    if (workspace / "sparse" / "images.bin").is_file():
+        folders.append(workspace / "sparse")
+    models = [pycolmap.Reconstruction(str(p)) for p in folders]
+    return max(models, key=lambda r: r.num_reg_images(), default=None)
+
+
+def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = False) -> align.Solution:
+    workspace = Path(workspace)
+    if not (workspace / "database.db").is_file() or not (workspace / "images").is_dir():
+        raise FileNotFoundError(f"{workspace}: expected database.db and images/ (a COLMAP workspace)")
+    with tempfile.TemporaryDirectory(prefix="rayinit-") as tmp:
+        work = Path(tmp)
+        database = work / "database.db"
+        shutil.copyfile(workspace / "database.db", database)  # never touch the user's database
+        image_set = images.main(images.confs["colmap"], workspace / "images", work / "images")
+        rec = largest_model(workspace)
+        if rec is None:
+            rec, _ = sfm.reconstruct(sfm.confs["default"], image_set, database, work / "sfm")
+        partial = align.solution_from_reconstruction(rec, image_set) if rec is not None else None
+        solution = partial
+        if partial is None or not partial.posed.all():
+            predictions = run.predict(image_set, model=model)
+            chosen, _ = refine.select_sample(predictions, refine.verified_matches(database, image_set))
+            solution = align.merge(align.confs["default"], predictions[chosen], image_set, partial)
+            refine.prepare_database(refine.confs["default"], database, work / "refine.db", solution,
+                                    image_set)
+            solution = refine.main(refine.confs["default"], solution, image_set, work / "refine.db",
+                                   work / "refine")
+        export.main(export.confs["default"], solution, image_set, out, overwrite=overwrite)
+    return solution
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("workspace", type=Path, help="COLMAP workspace: database.db, images/, sparse/")
+    parser.add_argument("out", type=Path, help="output folder (the layout of rayinit run)")
+    parser.add_argument("--model", default="default", help="learned model name or file (default: default)")
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args()
+    run.setup_logging()
+    sol = main(args.workspace, args.out, args.model, args.overwrite)
+    print(", ".join(f"{sol.sources.count(s)} {s}" for s in ("sfm", "rays+ba", "rays") if sol.sources.count(s))
+          + f" -> {args.out}/sparse/0")

@@ -1,0 +1,53 @@
+"""Photos -> a folder nerfstudio / gsplat train on: SfM first, the learned prediction for what SfM misses,
+bundle adjustment where the photos match.
+
+    .venv/bin/python pipelines/nerfstudio_from_photos.py PHOTOS_DIR OUT_DIR [--model PATH] [--bboxes FILE]
+    ns-train splatfacto --data OUT_DIR          # or: ns-train nerfacto --data OUT_DIR
+
+The same as ``rayinit run PHOTOS_DIR -o OUT_DIR``, written out stage by stage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+from rayinit import align, export, images, refine, run, sfm
+
+
+def main(photos: Path, out: Path, model: str = "default", bboxes: Path | None = None,
+         overwrite: bool = False) -> align.Solution:
+    with tempfile.TemporaryDirectory(prefix="rayinit-") as tmp:
+        work = Path(tmp)
+        image_set = images.main(images.confs["default"], photos, work / "images", bboxes=bboxes)
+        result = sfm.main(sfm.confs["default"], image_set, work / "sfm")  # features, matches, mapping
+        solution = result.solution
+        if not result.complete:  # place the rest from the learned prediction, then refine them
+            predictions = run.predict(image_set, model=model)
+            chosen, _ = refine.select_sample(predictions, refine.verified_matches(result.database, image_set))
+            partial = solution if result.n_registered >= 2 else None
+            solution = align.merge(align.confs["default"], predictions[chosen], image_set, partial)
+            refine.prepare_database(refine.confs["default"], result.database, work / "refine.db", solution,
+                                    image_set)
+            solution = refine.main(refine.confs["default"], solution, image_set, work / "refine.db",
+                                   work / "refine")
+        export.main(export.confs["default"], solution, image_set, out, overwrite=overwrite)
+    return solution
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("photos", type=Path)
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--model", default="default", help="learned model name or file (default: default)")
+    parser.add_argument("--bboxes", type=Path, default=None, help="object boxes (see rayinit run --help)")
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args()
+    run.setup_logging()
+    sol = main(args.photos, args.out, args.model, args.bboxes, args.overwrite)
+    counts = {s: sol.sources.count(s) for s in ("sfm", "rays+ba", "rays")}
+    sources = ", ".join(f"{c} {s}" for s, c in counts.items() if c)
+    print(f"{len(sol)} images ({sources}), {len(sol.points)} points -> {args.out}")
+    print(f"next: ns-train splatfacto --data {args.out}")

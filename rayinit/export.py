@@ -1,0 +1,406 @@
+"""Stage 5: write the outputs, atomically: a temporary folder beside OUT_DIR, moved into place at the end.
+
+OUT_DIR holds
+
+- ``images/``: copies of the posed input images, upright (files without EXIF rotation byte for byte,
+  rotated ones re-encoded without the tag: JPEG quality 95, 4:4:4), at their original resolution.
+  transforms.json and the COLMAP model refer to these, so OUT_DIR is a self-contained nerfstudio /
+  COLMAP workspace that can be moved or shared, tools that ignore EXIF see the pixels the poses
+  describe, and nothing done to OUT_DIR can touch the photos (copies, not links: sparse sets are small).
+- ``transforms.json``: nerfstudio (camera-to-world, OpenGL axes), ``file_path`` "images/<name>",
+  intrinsics per frame where they differ, ``ply_file_path`` "points3D.ply" where there are points.
+- ``sparse/0/``: COLMAP binary model (``--text``: also the .txt files), one camera per image, all
+  keypoints of the processing copies scaled to the original pixels, tracks of the final points.
+- ``points3D.ply``: the sparse points with colours (only written when there are points).
+- ``report.json``: per image name, source, pose, intrinsics, reprojection error (original pixels),
+  observations; stage timings; versions; what was skipped and why.
+- ``cameras.png`` (matplotlib) and ``cameras.html`` (plotly, JavaScript embedded, works offline):
+  camera frustums coloured by source, the points, and the input thumbnails.
+
+Poses everywhere are in one world: the SfM model's where SfM registered images, else the prediction's
+normalised world (camera 0 at the origin looking down +z, |t_0| = 1). Intrinsics are in pixels of the
+upright original images: K_original = diag(sx, sy, 1) K_processing (``InputImage.scale``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+from PIL import Image, ImageOps
+
+from rayinit.align import Solution, colmap_camera
+from rayinit.images import ImageSet
+from rayinit.io import atomic_output, check_writable, write_transforms
+from rayinit.scene import Cameras, Scene
+
+log = logging.getLogger("rayinit")
+
+SOURCE_COLORS = {"sfm": "#2ca02c", "rays+ba": "#1f77b4", "rays": "#ff7f0e", "none": "#7f7f7f"}
+SOURCE_LABELS = {"sfm": "SfM", "rays+ba": "rays + BA", "rays": "rays", "none": "no pose"}
+
+confs = {
+    "default": {"pictures": True, "png_points": 6000, "html_points": 30000, "thumbnail": 256,
+                "jpeg_quality": 95},
+    "minimal": {"pictures": False, "png_points": 0, "html_points": 0, "thumbnail": 0, "jpeg_quality": 95},
+}
+
+
+# ----------------------------------------------------------------------------------------------------
+# cameras in original pixels
+
+
+def original_cameras(solution: Solution, image_set: ImageSet, index: np.ndarray) -> Cameras:
+    """The cameras ``index`` of the solution (world-to-camera OpenCV) with K in pixels of the upright
+    original images."""
+    K = solution.K[index].copy()
+    scale = np.stack([image_set[i].scale for i in index])
+    K[:, 0, :] *= scale[:, :1]
+    K[:, 1, :] *= scale[:, 1:]
+    sizes = np.array([image_set[i].size for i in index])
+    return Cameras(solution.R[index], solution.t[index], K, sizes, solution.dist[index])
+
+
+def _save_upright(src: Path, dst: Path, quality: int) -> None:
+    with Image.open(src) as img:
+        out = ImageOps.exif_transpose(img)
+        fmt = img.format or "PNG"
+        kwargs: dict[str, Any] = {"quality": quality, "subsampling": 0} if fmt == "JPEG" else {}
+        exif = out.getexif()
+        exif.pop(0x0112, None)
+        out.save(dst, format=fmt, exif=exif.tobytes(), **kwargs)
+
+
+def copy_images(image_set: ImageSet, index: np.ndarray, dest: Path, quality: int = 95) -> list[Path]:
+    """Upright copies of the images ``index`` in ``dest`` (byte-for-byte where nothing changes)."""
+    dest.mkdir(parents=True, exist_ok=True)
+    out = []
+    for i in index:
+        image = image_set[i]
+        target = dest / image.name
+        if image.rotated:
+            _save_upright(image.source, target, quality)
+        else:
+            shutil.copyfile(image.source, target)
+        out.append(target)
+    return out
+
+
+def colmap_model(solution: Solution, image_set: ImageSet, index: np.ndarray) -> pycolmap.Reconstruction:
+    """A pycolmap model in original pixels: one camera and image per posed image (ids 1..), the keypoints
+    of the solution's model scaled to the original pixels, its points and tracks (those still seen by
+    >= 2 exported images)."""
+    cams = original_cameras(solution, image_set, index)
+    rec = pycolmap.Reconstruction()
+    src = solution.reconstruction
+    src_images = {im.name: im for im in src.images.values()} if src is not None else {}
+    new_ids: dict[int, int] = {}
+    for k, i in enumerate(index):
+        image = image_set[i]
+        camera_id = image_id = k + 1
+        rec.add_camera_with_trivial_rig(colmap_camera(cams.K[k], cams.dist[k], image.size, camera_id))
+        keypoints = np.zeros((0, 2))
+        old = src_images.get(image.work_name)
+        if old is not None:
+            keypoints = np.array([p.xy for p in old.points2D], dtype=np.float64).reshape(-1, 2) * image.scale
+            new_ids[old.image_id] = image_id
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=image.name, keypoints=keypoints, camera_id=camera_id, image_id=image_id),
+            pycolmap.Rigid3d(pycolmap.Rotation3d(cams.R[k]), cams.t[k]))
+    if src is not None:
+        for pid in sorted(src.point3D_ids()):
+            point = src.points3D[pid]
+            elements = [pycolmap.TrackElement(new_ids[el.image_id], el.point2D_idx)
+                        for el in point.track.elements if el.image_id in new_ids]
+            if len(elements) >= 2:
+                rec.add_point3D(point.xyz, pycolmap.Track(elements), point.color)
+    return rec
+
+
+# ----------------------------------------------------------------------------------------------------
+# report
+
+
+def image_records(solution: Solution, image_set: ImageSet) -> list[dict]:
+    """One report entry per image (posed or not): pose world-to-camera OpenCV, K in original pixels."""
+    refine = solution.info.get("refine", {}).get("images", {})
+    intrinsics = solution.info.get("merge", {}).get("intrinsics", {})
+    records = []
+    for i, image in enumerate(image_set):
+        rec: dict[str, Any] = {"name": image.name, "source": solution.sources[i], "width": image.size[0],
+                               "height": image.size[1]}
+        if solution.posed[i]:
+            cam = original_cameras(solution, image_set, np.array([i]))
+            scale = float(np.mean(image.scale))
+            err = solution.errors[i]
+            rec.update({
+                "R": cam.R[0].tolist(), "t": cam.t[0].tolist(), "center": cam.centers[0].tolist(),
+                "K": cam.K[0].tolist(), "distortion": cam.dist[0].tolist(),
+                "camera_model": colmap_camera(cam.K[0], cam.dist[0], image.size, 1).model.name,
+                "reprojection_error_px": None if not np.isfinite(err) else float(err * scale),
+                "observations": int(solution.observations[i]),
+            })
+            if image.name in intrinsics:
+                rec["intrinsics_from"] = intrinsics[image.name]
+            if image.name in refine:
+                rec["refinement"] = refine[image.name]
+        if image.rotated:
+            rec["exif_orientation"] = image.orientation
+        if tuple(image.work_size) != tuple(image.size):
+            rec["processed_at"] = list(image.work_size)
+        records.append(rec)
+    return records
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+# ----------------------------------------------------------------------------------------------------
+# pictures
+
+
+def _display_frame(R: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """A rotation (3, 3) taking world to display axes: the cameras' mean up direction (-y of OpenCV
+    cameras) becomes +z, so rigs look upright in the plots."""
+    up = -R[:, 1, :].mean(axis=0)
+    if np.linalg.norm(up) < 1e-6:
+        return np.eye(3)
+    z = up / np.linalg.norm(up)
+    fwd = R[:, 2, :].mean(axis=0)
+    x = np.cross(fwd, z) if np.linalg.norm(np.cross(fwd, z)) > 1e-6 else np.cross([1.0, 0, 0], z)
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross([0, 1.0, 0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z])
+
+
+def frustum_lines(cams: Cameras, depth: float) -> list[np.ndarray]:
+    """Per camera a polyline (M, 3) in world coordinates: centre -> corners, the image rectangle at
+    ``depth``, and a small triangle on the top edge (shows which way is up)."""
+    out = []
+    for k in range(len(cams)):
+        W, H = cams.sizes[k]
+        Kinv = np.linalg.inv(cams.K[k])
+        uv = np.array([[0, 0], [W, 0], [W, H], [0, H], [W / 2, -0.15 * H]], dtype=np.float64)
+        rays = np.concatenate([uv, np.ones((5, 1))], axis=1) @ Kinv.T
+        pts_cam = rays / rays[:, 2:] * depth
+        pts = (pts_cam - cams.t[k]) @ cams.R[k]  # R^T (p - t), rows
+        c = cams.centers[k]
+        a, b, cc, d, tip = pts
+        out.append(np.stack([c, a, b, c, cc, d, c, a, d, cc, b, tip, a]))
+    return out
+
+
+def frustum_depth(centers: np.ndarray, points: np.ndarray | None, half: float) -> float:
+    """Frustum size for the plots: a third of the median camera-to-points distance, at most an eighth of
+    the plotted box, and at least a fortieth of it (so tiny rigs stay visible)."""
+    if points is not None and len(points):
+        target = np.median(points, axis=0)
+        d = float(np.median(np.linalg.norm(centers - target, axis=1))) / 3
+    else:
+        spread = np.linalg.norm(centers - centers.mean(axis=0), axis=1)
+        d = float(np.max(spread)) / 3 if len(centers) > 1 else half / 4
+    return float(np.clip(d, half / 20, half / 4))
+
+
+def _viewer_azimuth(R: np.ndarray, D: np.ndarray) -> float:
+    """matplotlib azimuth (deg) that looks over the cameras' shoulders, 30 degrees to the side."""
+    fwd = D @ R[:, 2, :].mean(axis=0)
+    if np.hypot(fwd[0], fwd[1]) < 1e-6:
+        return -60.0
+    return float(np.degrees(np.arctan2(-fwd[1], -fwd[0]))) + 30.0
+
+
+def _robust_points(points: np.ndarray, colors: np.ndarray, centers: np.ndarray, limit: int,
+                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    if len(points) == 0 or limit <= 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    lo, hi = np.percentile(points, 5, axis=0), np.percentile(points, 95, axis=0)
+    pad = 0.15 * (hi - lo)
+    keep = np.all((points >= lo - pad) & (points <= hi + pad), axis=1)
+    points, colors = points[keep], colors[keep]
+    if len(points) > limit:
+        pick = np.random.default_rng(seed).choice(len(points), limit, replace=False)
+        points, colors = points[pick], colors[pick]
+    return points, colors
+
+
+def _thumbnail(path: Path, size: int) -> np.ndarray:
+    with Image.open(path) as img:
+        img = ImageOps.exif_transpose(img).convert("RGB")
+        img.thumbnail((size, size))
+        return np.asarray(img)
+
+
+def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict) -> None:
+    """cameras.png: 3-D frustums coloured by source with the points (left), thumbnails (right)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
+    index = np.flatnonzero(solution.posed)
+    cams = original_cameras(solution, image_set, index)
+    D = _display_frame(cams.R, cams.centers)
+    centers = cams.centers @ D.T
+    points, colors = _robust_points(solution.points, solution.colors, solution.centers, conf["png_points"])
+    n = len(image_set)
+    cols = int(np.ceil(np.sqrt(n * 0.75))) if n > 3 else n
+    rows = int(np.ceil(n / cols))
+    fig = Figure(figsize=(17, 9), dpi=100)
+    FigureCanvasAgg(fig)
+    grid = fig.add_gridspec(1, 2, width_ratios=[1.25, 1.0], left=0.01, right=0.99, top=0.92, bottom=0.03,
+                            wspace=0.05)
+    ax = fig.add_subplot(grid[0], projection="3d")
+    if len(points):
+        p = points @ D.T
+        ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=colors / 255.0, s=4, alpha=0.85, linewidths=0,
+                   depthshade=False)
+    everything = np.concatenate([centers, (points @ D.T) if len(points) else centers])
+    lo, hi = everything.min(axis=0), everything.max(axis=0)
+    mid, half = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, 1e-9) * 1.05
+    depth = frustum_depth(centers, points @ D.T if len(points) else None, half)
+    for k, line in enumerate(frustum_lines(cams, depth)):
+        src = solution.sources[index[k]]
+        q = line @ D.T
+        ax.plot(q[:, 0], q[:, 1], q[:, 2], color=SOURCE_COLORS[src], linewidth=1.8)
+        ax.text(*centers[k], f" {index[k]}", color=SOURCE_COLORS[src], fontsize=10, fontweight="bold")
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.view_init(elev=22, azim=_viewer_azimuth(cams.R, D))
+    ax.set_xticklabels([])
+    ax.set_yticklabels([])
+    ax.set_zticklabels([])
+    counts = {s: solution.sources.count(s) for s in ("sfm", "rays+ba", "rays", "none")}
+    handles = [Line2D([0], [0], color=SOURCE_COLORS[s], lw=3, label=f"{SOURCE_LABELS[s]}: {c}")
+               for s, c in counts.items() if c]
+    ax.legend(handles=handles, loc="upper left", fontsize=11, frameon=True)
+    n_sk = len(image_set.skipped)
+    fig.suptitle(f"{n} images ({', '.join(f'{c} {SOURCE_LABELS[s]}' for s, c in counts.items() if c)}), "
+                 f"{len(solution.points)} points" + (f"; {n_sk} skipped" if n_sk else ""), fontsize=14)
+    sub = grid[1].subgridspec(rows, cols, wspace=0.06, hspace=0.28)
+    for i, image in enumerate(image_set):
+        tax = fig.add_subplot(sub[i // cols, i % cols])
+        tax.imshow(_thumbnail(image.work, conf["thumbnail"]))
+        src = solution.sources[i]
+        for spine in tax.spines.values():
+            spine.set_color(SOURCE_COLORS[src])
+            spine.set_linewidth(4)
+        tax.set_xticks([])
+        tax.set_yticks([])
+        err = solution.errors[i] * float(np.mean(image.scale))
+        detail = f"{err:.2f} px" if np.isfinite(err) else "no points"
+        name = image.name if len(image.name) <= 22 else image.name[:9] + "..." + image.name[-10:]
+        tax.set_title(f"{i}: {name}\n{SOURCE_LABELS[src]}, {detail}", fontsize=8,
+                      color=SOURCE_COLORS[src] if src != "rays" else "#c05000")
+    fig.savefig(path, format="png")
+
+
+def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict) -> None:
+    """cameras.html: the same scene, interactive (plotly, JavaScript embedded: opens offline)."""
+    import plotly.graph_objects as go
+
+    index = np.flatnonzero(solution.posed)
+    cams = original_cameras(solution, image_set, index)
+    D = _display_frame(cams.R, cams.centers)
+    fig = go.Figure()
+    points, colors = _robust_points(solution.points, solution.colors, solution.centers, conf["html_points"])
+    everything = np.concatenate([cams.centers, points]) @ D.T
+    half = max(float(np.max(everything.max(axis=0) - everything.min(axis=0))) / 2, 1e-9)
+    depth = frustum_depth(cams.centers @ D.T, points @ D.T if len(points) else None, half)
+    if len(points):
+        p = points @ D.T
+        fig.add_trace(go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="markers", name="points",
+                                   marker={"size": 1.5, "color": [f"rgb({r},{g},{b})" for r, g, b in colors]},
+                                   hoverinfo="skip"))
+    lines = frustum_lines(cams, depth)
+    for src in ("sfm", "rays+ba", "rays"):
+        ks = [k for k in range(len(index)) if solution.sources[index[k]] == src]
+        if not ks:
+            continue
+        xyz = []
+        for k in ks:
+            xyz.append(lines[k] @ D.T)
+            xyz.append(np.full((1, 3), np.nan))
+        q = np.concatenate(xyz)
+        fig.add_trace(go.Scatter3d(x=q[:, 0], y=q[:, 1], z=q[:, 2], mode="lines", name=SOURCE_LABELS[src],
+                                   line={"color": SOURCE_COLORS[src], "width": 4}, hoverinfo="skip"))
+        c = cams.centers[ks] @ D.T
+        text = []
+        for k in ks:
+            i = index[k]
+            err = solution.errors[i] * float(np.mean(image_set[i].scale))
+            text.append(f"{i}: {image_set[i].name}<br>{SOURCE_LABELS[src]}<br>"
+                        + (f"{err:.2f} px, {solution.observations[i]} observations" if np.isfinite(err)
+                           else "no points"))
+        fig.add_trace(go.Scatter3d(x=c[:, 0], y=c[:, 1], z=c[:, 2], mode="markers+text",
+                                   text=[str(index[k]) for k in ks], hovertext=text, hoverinfo="text",
+                                   marker={"size": 4, "color": SOURCE_COLORS[src]}, showlegend=False))
+    fig.update_layout(title=f"rayinit: {len(index)} of {len(image_set)} images posed, "
+                            f"{len(solution.points)} points",
+                      scene={"aspectmode": "data", "xaxis": {"visible": False}, "yaxis": {"visible": False},
+                             "zaxis": {"visible": False}},
+                      margin={"l": 0, "r": 0, "t": 40, "b": 0}, legend={"itemsizing": "constant"})
+    fig.write_html(str(path), include_plotlyjs=True, full_html=True)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the stage
+
+
+def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.PathLike,
+         report: dict | None = None, overwrite: bool = False, text: bool = False) -> Path:
+    """Write every output of the module docstring into ``out_dir`` (atomically; never over an existing
+    folder without ``overwrite``). ``report`` (run-level facts: mode, timings, ...) goes into report.json."""
+    conf = {**confs["default"], **conf}
+    t_start = time.perf_counter()
+    out_dir = check_writable(out_dir, overwrite)
+    index = np.flatnonzero(solution.posed)
+    if len(index) == 0:
+        raise ValueError("no image has a pose: nothing to write")
+    with atomic_output(out_dir, overwrite=overwrite) as tmp:
+        tmp.mkdir()
+        paths = copy_images(image_set, index, tmp / "images", conf["jpeg_quality"])
+        cams = original_cameras(solution, image_set, index)
+        points = solution.points if len(solution.points) else None
+        scene = Scene(cams, paths, points=points, colors=solution.colors if points is not None else None)
+        write_transforms(scene, tmp / "transforms.json", ply_path=tmp / "points3D.ply")
+        model_dir = tmp / "sparse" / "0"
+        model_dir.mkdir(parents=True)
+        rec = colmap_model(solution, image_set, index)
+        rec.update_point_3d_errors()
+        rec.write(str(model_dir))
+        if text:
+            rec.write_text(str(model_dir))
+        check = pycolmap.Reconstruction(str(model_dir))
+        if check.num_reg_images() != len(index):
+            raise RuntimeError(f"the COLMAP model read back has {check.num_reg_images()} images, "
+                               f"not {len(index)}")
+        if conf["pictures"]:
+            plot_png(tmp / "cameras.png", solution, image_set, conf)
+            plot_html(tmp / "cameras.html", solution, image_set, conf)
+        full = {**(report or {}), "images": image_records(solution, image_set),
+                "skipped": image_set.skipped, "warnings": image_set.warnings,
+                "points": int(len(solution.points)),
+                "convention": "R, t world-to-camera (x_cam = R x_world + t), OpenCV camera axes (x right, "
+                              "y down, z forward); K in pixels of the upright original image, top-left "
+                              "pixel centre (0.5, 0.5); reprojection errors in original pixels"}
+        full.setdefault("timings", {})["export"] = time.perf_counter() - t_start
+        (tmp / "report.json").write_text(json.dumps(full, indent=1, default=_json_default) + "\n")
+    return out_dir

@@ -1,0 +1,430 @@
+"""Stage 4: refine predicted poses by bundle adjustment where the images have matches (FACTS section 7).
+
+The recipe, in order:
+
+1. ``prepare_database``: a copy of the matching database whose cameras hold the current intrinsics
+   (PINHOLE for predicted ones, the SfM camera for registered ones, focal marked as a prior), matches
+   re-verified under them, then weak two-view geometries deleted (< ``min_inliers`` inliers, or a
+   configuration in ``drop_configs``, e.g. UNCALIBRATED: the intrinsics do not explain the matches),
+   and contradicting ones: pairs whose two-view relative rotation differs from the current poses'
+   by more than ``max_pair_disagreement_deg`` (60). A strong pair's own relative rotation is accurate
+   (fox: < 0.3 deg), so such a pair either starts far outside the basin of BA (FACTS: starts > 30 deg
+   off end within 5 deg in a third of cases) or its matches lie on something that does not move with
+   the object (the static background of a turntable capture, a symmetric part): BA would pull the
+   image onto the wrong answer. Like the other rules this removes evidence, it never judges results.
+2. ``main``: the posed images go into a pycolmap model at their current poses; three rounds of
+   triangulation (``ignore_two_view_tracks=False``) + bundle adjustment with loosening-to-tightening
+   thresholds (max angle error 10 -> 4 -> 2 deg, max reprojection error 100 -> 16 -> 4 px, Cauchy loss
+   scale 10 -> 2 -> 1 px). Intrinsics are fixed; the SfM-registered images (or, without any, one
+   reference image: the one with the most strong-pair inliers) are held fixed; every image has a
+   position prior at its initial centre (sigma ``prior_sigma`` x the scene scale). After each round the
+   model is re-anchored on the fixed images (the prior adjuster may move the whole model).
+3. Structure, not scores, decides (``accept``): images are linked when they share >= ``min_shared_points``
+   3-D points; a group of refined images not linked to the fixed images is fitted back onto its
+   initial poses by a similarity (its internal geometry from BA, its placement from the prediction);
+   an image is accepted (source "rays+ba") when it is in the anchored component or in such a group
+   and has >= ``min_observations`` observations; otherwise it keeps its initial pose (source "rays").
+   Accepting by "reprojection error went down" is not used: BA lowers it also when it fails.
+4. A last triangulation at the final poses (thresholds of the last round, no BA) gives the points,
+   the observations and the reprojection errors reported per image.
+
+``select_sample`` picks among several predicted samples the one most consistent with the verified
+matches: the median over image pairs of the median Sampson distance (px) of the pair's inlier matches
+under the sample's cameras.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from rayinit.align import Solution, colmap_camera, fit_similarity, set_points
+from rayinit.epipolar import fundamental_matrix
+from rayinit.images import ImageSet
+from rayinit.metrics import rotation_angle_deg
+
+log = logging.getLogger("rayinit")
+
+confs = {
+    "default": {
+        "min_inliers": 30,
+        "drop_configs": ("UNCALIBRATED", "DEGENERATE", "UNDEFINED", "WATERMARK"),
+        # (max angle error deg, max reprojection error px, Cauchy loss scale px) per round
+        "rounds": ((10.0, 100.0, 10.0), (4.0, 16.0, 2.0), (2.0, 4.0, 1.0)),
+        "prior_sigma": 0.1,
+        "min_shared_points": 5,
+        "min_observations": 10,
+        "max_iterations": 50,
+        "max_pair_disagreement_deg": 60.0,
+        "num_threads": 2,
+        "seed": 0,
+    },
+}
+
+_KEEP = ("CALIBRATED", "PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC", "UNCALIBRATED", "CALIBRATED_RIG",
+         "MULTIPLE")
+
+
+def _config_name(geometry) -> str:
+    return pycolmap.TwoViewGeometryConfiguration(geometry.config).name
+
+
+# ----------------------------------------------------------------------------------------------------
+# matches
+
+
+def verified_matches(database: str | os.PathLike, image_set: ImageSet, min_inliers: int = 30,
+                     drop_configs: tuple[str, ...] = ("DEGENERATE", "UNDEFINED", "WATERMARK"),
+                     ) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+    """Inlier matches of the verified pairs: (i, j, points of i (M, 2), points of j (M, 2)), indices into
+    ``image_set``, pixels of the processing copies (top-left pixel centre (0.5, 0.5))."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        index = {im.image_id: image_set.index(im.name) for im in db.read_all_images()
+                 if im.name in image_set.work_names}
+        keypoints = {iid: db.read_keypoints(iid)[:, :2].astype(np.float64) for iid in index}
+        ids, geometries = db.read_two_view_geometries()
+    finally:
+        db.close()
+    out = []
+    for pair_id, geometry in zip(ids, geometries, strict=True):
+        a, b = pycolmap.pair_id_to_image_pair(pair_id)
+        m = np.asarray(geometry.inlier_matches)
+        if a not in index or b not in index or len(m) < min_inliers or _config_name(geometry) in drop_configs:
+            continue
+        out.append((index[a], index[b], keypoints[a][m[:, 0]], keypoints[b][m[:, 1]]))
+    return out
+
+
+def sampson_distances(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
+    """Sampson distances (M,) in pixels of matches x_a <-> x_b (M, 2) under F (x_b^T F x_a = 0)."""
+    xa = np.concatenate([x_a, np.ones((len(x_a), 1))], axis=1)
+    xb = np.concatenate([x_b, np.ones((len(x_b), 1))], axis=1)
+    Fa, Fb = xa @ F.T, xb @ F
+    num = np.sum(xb * Fa, axis=1) ** 2
+    den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Fb[:, 0] ** 2 + Fb[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-300))
+
+
+def match_consistency(matches: list, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> float:
+    """World-to-camera OpenCV (R, t), K (work pixels) of all images -> the median over pairs of the median
+    Sampson distance (px) of their verified matches (``verified_matches``); inf without matches."""
+    per_pair = []
+    for i, j, x_i, x_j in matches:
+        F = fundamental_matrix(K[i], R[i], t[i], K[j], R[j], t[j])
+        if np.isfinite(F).all():
+            per_pair.append(float(np.median(sampson_distances(F, x_i, x_j))))
+    return float(np.median(per_pair)) if per_pair else float("inf")
+
+
+def select_sample(predictions: list[dict], matches: list) -> tuple[int, list[float]]:
+    """Predictions (dicts: world-to-camera OpenCV R, t; K in work pixels) -> the index of the one most
+    consistent with the matches (lowest ``match_consistency``) and every sample's value. Without
+    matches: 0 (the model's best)."""
+    scores = [match_consistency(matches, p["R"], p["t"], p["K"]) for p in predictions]
+    if not matches or not np.isfinite(scores).any():
+        return 0, scores
+    return int(np.argmin(scores)), scores
+
+
+# ----------------------------------------------------------------------------------------------------
+# database
+
+
+def prepare_database(conf: dict, source: str | os.PathLike, database: str | os.PathLike,
+                     solution: Solution, image_set: ImageSet) -> dict:
+    """Copy ``source`` to ``database`` with the solution's intrinsics in its cameras (prior focal), re-run
+    geometric verification under them and delete the weak two-view geometries. Returns counts."""
+    conf = {**confs["default"], **conf}
+    database = Path(database)
+    database.unlink(missing_ok=True)
+    shutil.copyfile(source, database)
+    db = pycolmap.Database.open(str(database))
+    try:
+        images = [im for im in db.read_all_images() if im.name in image_set.work_names]
+        first: dict[int, int] = {}
+        for im in sorted(images, key=lambda im: (solution.sources[image_set.index(im.name)] != "sfm",
+                                                 im.name)):
+            first.setdefault(im.camera_id, image_set.index(im.name))
+        for camera_id, i in first.items():
+            camera = colmap_camera(solution.K[i], solution.dist[i], image_set[i].work_size, camera_id)
+            camera.has_prior_focal_length = True
+            db.update_camera(camera)
+        db.clear_two_view_geometries()
+    finally:
+        db.close()
+    verifier = pycolmap.GeometricVerifierOptions()
+    verifier.num_threads = conf["num_threads"]
+    geometry = pycolmap.TwoViewGeometryOptions()
+    geometry.ransac.random_seed = conf.get("seed", 0)
+    geometry.compute_relative_pose = True
+    pycolmap.geometric_verification(str(database), verifier_options=verifier,
+                                    two_view_geometry_options=geometry)
+    db = pycolmap.Database.open(str(database))
+    kept, dropped, contradicting = 0, 0, 0
+    try:
+        index = {im.image_id: image_set.index(im.name) for im in db.read_all_images()
+                 if im.name in image_set.work_names}
+        ids, geometries = db.read_two_view_geometries()
+        for pair_id, geometry in zip(ids, geometries, strict=True):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            weak = len(geometry.inlier_matches) < conf["min_inliers"]
+            if weak or _config_name(geometry) in conf["drop_configs"]:
+                db.delete_two_view_geometry(a, b)
+                dropped += 1
+            elif (_disagreement(geometry, solution, index.get(a), index.get(b))
+                  > conf["max_pair_disagreement_deg"]):
+                db.delete_two_view_geometry(a, b)
+                contradicting += 1
+            else:
+                kept += 1
+    finally:
+        db.close()
+    return {"strong_pairs": kept, "dropped_pairs": dropped, "contradicting_pairs": contradicting}
+
+
+def _disagreement(geometry, solution: Solution, i: int | None, j: int | None) -> float:
+    """Angle (deg) between a two-view geometry's relative rotation (camera i -> j) and the solution's
+    R_j R_i^T; 0 where either is unknown."""
+    pose = geometry.cam2_from_cam1
+    if pose is None or i is None or j is None or not (solution.posed[i] and solution.posed[j]):
+        return 0.0
+    rel = solution.R[j] @ solution.R[i].T
+    return float(rotation_angle_deg(rel.T @ pose.rotation.matrix()))
+
+
+# ----------------------------------------------------------------------------------------------------
+# the model
+
+
+def _set_pose(rec: pycolmap.Reconstruction, image_id: int, R: np.ndarray, t: np.ndarray) -> None:
+    image = rec.images[image_id]
+    rec.frames[image.frame_id].rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+
+
+def _poses(rec: pycolmap.Reconstruction, ids: dict[int, int], n: int) -> tuple[np.ndarray, np.ndarray]:
+    R, t = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3))
+    for iid, i in ids.items():
+        pose = rec.images[iid].cam_from_world().matrix()
+        R[i], t[i] = pose[:, :3], pose[:, 3]
+    return R, t
+
+
+def build_reconstruction(database: str | os.PathLike, solution: Solution, image_set: ImageSet
+                         ) -> tuple[pycolmap.Reconstruction, dict[int, int]]:
+    """A pycolmap model of the posed images at their solution poses, ids, cameras and keypoints from the
+    database. Returns it and {image_id: index into image_set}."""
+    rec = pycolmap.Reconstruction()
+    ids: dict[int, int] = {}
+    db = pycolmap.Database.open(str(database))
+    try:
+        for im in sorted(db.read_all_images(), key=lambda im: im.image_id):
+            if im.name not in image_set.work_names:
+                continue
+            i = image_set.index(im.name)
+            if not solution.posed[i]:
+                continue
+            if not rec.exists_camera(im.camera_id):
+                rec.add_camera_with_trivial_rig(db.read_camera(im.camera_id))
+            keypoints = db.read_keypoints(im.image_id)[:, :2].astype(np.float64)
+            image = pycolmap.Image(name=im.name, keypoints=keypoints, camera_id=im.camera_id,
+                                   image_id=im.image_id)
+            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(solution.R[i]),
+                                                                     solution.t[i]))
+            ids[im.image_id] = i
+    finally:
+        db.close()
+    return rec, ids
+
+
+def _triangulation_options(conf: dict, angle: float, reproj: float) -> pycolmap.IncrementalPipelineOptions:
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = conf["num_threads"]
+    tri = options.triangulation
+    tri.ignore_two_view_tracks = False
+    tri.create_max_angle_error = tri.continue_max_angle_error = angle
+    tri.merge_max_reproj_error = tri.complete_max_reproj_error = reproj
+    options.mapper.filter_max_reproj_error = reproj
+    return options
+
+
+def triangulate(conf: dict, rec: pycolmap.Reconstruction, database: str | os.PathLike, image_dir: Path,
+                work_dir: Path, angle: float, reproj: float) -> pycolmap.Reconstruction:
+    """Points from the database's verified matches at the model's (held) poses; replaces all points."""
+    out = work_dir / "triangulated"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    return pycolmap.triangulate_points(rec, str(database), str(image_dir), str(out), clear_points=True,
+                                       options=_triangulation_options(conf, angle, reproj))
+
+
+def bundle_adjust(conf: dict, rec: pycolmap.Reconstruction, fixed_ids: set[int],
+                  prior_centers: dict[int, np.ndarray], sigma: float, loss_scale: float) -> None:
+    """BA (in place) with intrinsics fixed, the ``fixed_ids`` images' poses fixed and a position prior
+    (isotropic ``sigma``) at ``prior_centers[image_id]``; Cauchy loss of scale ``loss_scale`` px."""
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
+    options.print_summary = False
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.loss_function_scale = loss_scale
+    options.ceres.solver_options.max_num_iterations = conf["max_iterations"]
+    options.ceres.solver_options.num_threads = conf["num_threads"]
+    config = pycolmap.BundleAdjustmentConfig()
+    priors = []
+    for iid, image in rec.images.items():
+        if image.num_points3D == 0:
+            continue
+        config.add_image(iid)
+        config.set_constant_cam_intrinsics(image.camera_id)
+        if iid in fixed_ids:
+            config.set_constant_rig_from_world_pose(image.frame_id)
+        priors.append(pycolmap.PosePrior(
+            position=prior_centers[iid], position_covariance=np.eye(3) * sigma**2,
+            coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN, corr_data_id=image.data_id))
+    if len(config.images) < 2:
+        return
+    adjuster = pycolmap.create_pose_prior_bundle_adjuster(
+        options, pycolmap.PosePriorBundleAdjustmentOptions(), config, priors, rec)
+    adjuster.solve()
+
+
+def _reanchor(rec: pycolmap.Reconstruction, fixed_ids: list[int], R0: dict, t0: dict) -> None:
+    """Move the whole model so the fixed images are back at their initial poses (a similarity fitted on
+    them; rigid from the one camera where there is one), then reset them exactly."""
+    R = np.stack([rec.images[i].cam_from_world().rotation.matrix() for i in fixed_ids])
+    t = np.stack([rec.images[i].cam_from_world().translation for i in fixed_ids])
+    Ri, ti = np.stack([R0[i] for i in fixed_ids]), np.stack([t0[i] for i in fixed_ids])
+    if len(fixed_ids) >= 2:
+        sim = fit_similarity(R, t, Ri, ti)
+        s, Q, T = sim.scale, sim.rotation, sim.translation
+    else:  # X_new = Q X + T with R0 Q = R and t = R0 T + t0
+        s, Q = 1.0, Ri[0].T @ R[0]
+        T = Ri[0].T @ (t[0] - ti[0])
+    rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(Q), T))
+    for i in fixed_ids:
+        _set_pose(rec, i, R0[i], t0[i])
+
+
+def linked_components(rec: pycolmap.Reconstruction, min_shared: int) -> list[set[int]]:
+    """Groups of image ids connected by pairs sharing >= ``min_shared`` 3-D points (all posed images)."""
+    shared: dict[tuple[int, int], int] = {}
+    for point in rec.points3D.values():
+        ids = sorted({el.image_id for el in point.track.elements})
+        for a in range(len(ids)):
+            for b in range(a + 1, len(ids)):
+                key = (ids[a], ids[b])
+                shared[key] = shared.get(key, 0) + 1
+    parent = {iid: iid for iid in rec.images}
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for (a, b), count in shared.items():
+        if count >= min_shared:
+            parent[find(a)] = find(b)
+    groups: dict[int, set[int]] = {}
+    for iid in rec.images:
+        groups.setdefault(find(iid), set()).add(iid)
+    return list(groups.values())
+
+
+def _strong_inliers(database: str | os.PathLike) -> dict[int, int]:
+    db = pycolmap.Database.open(str(database))
+    try:
+        ids, counts = db.read_two_view_geometry_num_inliers()
+    finally:
+        db.close()
+    total: dict[int, int] = {}
+    for pair_id, count in zip(ids, counts, strict=True):
+        for iid in pycolmap.pair_id_to_image_pair(pair_id):
+            total[iid] = total.get(iid, 0) + int(count)
+    return total
+
+
+def main(conf: dict, solution: Solution, image_set: ImageSet, database: str | os.PathLike,
+         work_dir: str | os.PathLike) -> Solution:
+    """Refine the images whose source is "rays" against the prepared ``database`` (``prepare_database``);
+    see the module docstring. World-to-camera OpenCV poses, K in work pixels, as ``Solution``."""
+    conf = {**confs["default"], **conf}
+    work_dir = Path(work_dir)
+    t_start = time.perf_counter()
+    sol = solution.copy()
+    rec, ids = build_reconstruction(database, sol, image_set)
+    refine_ids = [iid for iid, i in ids.items() if sol.sources[i] == "rays"]
+    fixed_ids = [iid for iid, i in ids.items() if sol.sources[i] != "rays"]
+    info: dict = {"refined": 0, "images": {}}
+    if not refine_ids:
+        sol.info["refine"] = info
+        return sol
+    if not fixed_ids:
+        inliers = _strong_inliers(database)
+        fixed_ids = [max(refine_ids, key=lambda iid: (inliers.get(iid, 0), -iid))]
+        refine_ids = [iid for iid in refine_ids if iid not in fixed_ids]
+        info["reference"] = image_set[ids[fixed_ids[0]]].name
+        info["images"][info["reference"]] = {"accepted": False, "reason": "reference (held fixed)",
+                                             "observations_ba": 0}
+    R0 = {iid: sol.R[i].copy() for iid, i in ids.items()}
+    t0 = {iid: sol.t[i].copy() for iid, i in ids.items()}
+    centers = {iid: sol.centers[i] for iid, i in ids.items()}
+    sigma = conf["prior_sigma"] * sol.scene_scale()
+    rounds = []
+    for angle, reproj, loss in conf["rounds"]:
+        rec = triangulate(conf, rec, database, image_set.work_dir, work_dir, angle, reproj)
+        n_points = rec.num_points3D()
+        if n_points:
+            bundle_adjust(conf, rec, set(fixed_ids), centers, sigma, loss)
+            _reanchor(rec, fixed_ids, R0, t0)
+        rounds.append({"max_angle_error": angle, "max_reproj_error": reproj, "points": n_points})
+    info["rounds"] = rounds
+    # structural acceptance
+    R_ba, t_ba = _poses(rec, ids, len(image_set))
+    obs = {iid: rec.images[iid].num_points3D for iid in ids}
+    anchored: set[int] = set()
+    fitted: set[int] = set()
+    for group in linked_components(rec, conf["min_shared_points"]):
+        if group & set(fixed_ids):
+            anchored |= group
+        elif len(group) >= 2:
+            members = sorted(group)
+            idx = [ids[iid] for iid in members]
+            R_init = np.stack([R0[iid] for iid in members])
+            t_init = np.stack([t0[iid] for iid in members])
+            sim = fit_similarity(R_ba[idx], t_ba[idx], R_init, t_init)
+            R_ba[idx], t_ba[idx] = sim.apply(R_ba[idx], t_ba[idx])
+            fitted |= group
+    for iid in refine_ids:
+        i = ids[iid]
+        linked = iid in anchored or iid in fitted
+        accepted = linked and obs[iid] >= conf["min_observations"]
+        reason = ("anchored" if iid in anchored else "fitted back") if accepted else (
+            "no observations" if obs[iid] == 0 else
+            f"{obs[iid]} observations < {conf['min_observations']}" if linked else "not linked")
+        if accepted:
+            sol.R[i], sol.t[i], sol.sources[i] = R_ba[i], t_ba[i], "rays+ba"
+        info["images"][image_set[i].name] = {"accepted": bool(accepted), "reason": reason,
+                                             "observations_ba": int(obs[iid])}
+        _set_pose(rec, iid, sol.R[i], sol.t[i])
+    if "reference" in info:
+        info["images"][info["reference"]]["observations_ba"] = int(obs[fixed_ids[0]])
+    for iid in fixed_ids:
+        _set_pose(rec, iid, R0[iid], t0[iid])
+    info["refined"] = int(sum(v["accepted"] for v in info["images"].values()))
+    # final points at the decided poses
+    angle, reproj, _ = conf["rounds"][-1]
+    rec = triangulate(conf, rec, database, image_set.work_dir, work_dir, angle, reproj)
+    set_points(sol, rec, image_set)
+    info["points"] = int(rec.num_points3D())
+    info["seconds"] = time.perf_counter() - t_start
+    sol.info = {**sol.info, "refine": info}
+    log.info("refinement: %d of %d predicted images refined by BA, %d points", info["refined"],
+             len(refine_ids), info["points"])
+    return sol

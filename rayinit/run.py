@@ -1,0 +1,314 @@
+"""``rayinit run IMAGES_DIR -o OUT_DIR``: camera poses for a folder of photos, ready for nerfstudio,
+gsplat and COLMAP.
+
+Modes:
+  auto  (default) SfM first (pycolmap: SIFT, exhaustive matching, incremental mapping). If it
+        registers every image, its model is the answer. If it registers some, those poses are kept and
+        the others are placed from the learned prediction, aligned to the SfM model by a similarity
+        fitted on the images both have. If it registers none, the learned prediction alone.
+  rays  the learned prediction only (no SfM), refined by bundle adjustment where matches exist.
+  sfm   SfM only; fails when SfM builds no model; images it cannot register are left out.
+
+Refinement (--refine, default on) runs where a prediction placed images: bundle adjustment of those
+poses on the verified SIFT matches, with the intrinsics fixed, the SfM poses (or one reference image)
+fixed and a position prior; an image is refined ("rays+ba") only if the matches link it to the fixed
+images (or to a group that is fitted back onto the prediction), else it keeps the prediction ("rays").
+
+Object boxes for the learned model: --bboxes FILE (a JSON list of [x0, y0, x1, y1], one per image in
+sorted file-name order, pixels of the stored files) or --masks DIR (one mask per image, same stem).
+Without them the model sees the centre square of each photo. Boxes and masks are for the learned model
+only: SfM and refinement use every feature (background matches help hand-held captures).
+
+Outputs (OUT_DIR, written to a temporary folder and moved into place at the end; an existing OUT_DIR
+is never replaced without --overwrite): images/ (upright copies of the posed photos),
+transforms.json (nerfstudio), sparse/0 (COLMAP binary; --text adds .txt), points3D.ply, report.json
+(per image: source, pose, intrinsics, reprojection error, observations; timings; versions),
+cameras.png and cameras.html (plots). Poses: world-to-camera OpenCV in the files of COLMAP and
+report.json, camera-to-world OpenGL in transforms.json; K in pixels of the upright originals.
+
+Input rules: unreadable and duplicate files are skipped with a warning while >= 2 good images
+remain; EXIF orientation is applied; any mix of sizes, grayscale and RGBA is fine; images larger
+than 1600 px are processed downscaled (poses still in original pixels).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from rayinit import __version__, align, export, images, refine, sfm
+from rayinit.io import check_writable
+
+log = logging.getLogger("rayinit")
+
+MODES = ("auto", "rays", "sfm")
+METHODS = ("diffusion", "regression")
+
+confs = {
+    "default": {"images": images.confs["default"], "sfm": sfm.confs["default"],
+                "align": align.confs["default"], "refine": refine.confs["default"],
+                "export": export.confs["default"]},
+    # smaller processing copies and fewer features: about 3x faster, for tests and quick looks
+    "fast": {"images": images.confs["fast"], "sfm": sfm.confs["fast"], "align": align.confs["default"],
+             "refine": refine.confs["default"], "export": export.confs["default"]},
+}
+
+
+class RunError(ValueError):
+    """A run that cannot produce an answer (e.g. ``--mode sfm`` and SfM built no model)."""
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is at the time (it may be replaced after set-up)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
+def setup_logging(quiet: bool = False) -> None:
+    """Stage lines of the "rayinit" logger on stderr (idempotent)."""
+    if not any(isinstance(h, _StderrHandler) for h in log.handlers):
+        handler = _StderrHandler()
+        handler.setFormatter(logging.Formatter("rayinit: %(message)s"))
+        log.addHandler(handler)
+    log.setLevel(logging.WARNING if quiet else logging.INFO)
+    log.propagate = False
+
+
+def versions() -> dict:
+    out = {"rayinit": __version__}
+    for name in ("pycolmap", "torch", "numpy"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def predict(image_set: images.ImageSet, model: str = "default", method: str = "diffusion", samples: int = 1,
+            device: str = "cpu", seed: int = 0) -> list[dict]:
+    """Learned predictions (best model score first) for the processing copies: dicts with R, t
+    world-to-camera OpenCV in the model's normalised world, K in processing pixels, rays, crop boxes."""
+    from PIL import Image
+
+    from rayinit import models
+
+    arrays = []
+    for image in image_set:
+        with Image.open(image.work) as img:
+            arrays.append(np.asarray(img.convert("RGB")))
+    return models.predict_cameras(arrays, boxes=image_set.boxes, model=model, method=method, samples=samples,
+                                  device=device, seed=seed)
+
+
+def _merge_conf(conf: str | dict) -> dict:
+    base = confs["default"]
+    given = confs[conf] if isinstance(conf, str) else conf
+    return {key: {**base[key], **given.get(key, {})} for key in base}
+
+
+def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", refine_poses: bool = True,
+         bboxes: str | Path | None = None, masks: str | Path | None = None, model: str = "default",
+         method: str = "diffusion", samples: int = 1, device: str = "cpu", seed: int = 0, text: bool = False,
+         overwrite: bool = False, conf: str | dict = "default") -> dict:
+    """The whole pipeline (module docstring) from IMAGES_DIR to OUT_DIR. Returns the report (as written to
+    report.json). Raises ValueError / FileNotFoundError / FileExistsError with a one-line message."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if not isinstance(samples, int) or samples < 1:
+        raise ValueError(f"samples must be a positive integer, got {samples!r}")
+    conf = _merge_conf(conf)
+    conf["sfm"]["seed"] = seed
+    src, dst = Path(images_dir).resolve(), Path(out_dir).resolve()
+    if src == dst or dst in src.parents:
+        raise ValueError(f"OUT_DIR {out_dir} is the image folder or holds it: choose another output folder")
+    check_writable(out_dir, overwrite)
+    timings: dict[str, float] = {}
+    t_run = time.perf_counter()
+    report: dict = {"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),
+                    "options": {"refine": refine_poses, "bboxes": str(bboxes) if bboxes else None,
+                                "masks": str(masks) if masks else None, "model": str(model),
+                                "method": method, "samples": samples, "device": device, "seed": seed}}
+    with tempfile.TemporaryDirectory(prefix="rayinit-") as tmp:
+        work = Path(tmp)
+        t0 = time.perf_counter()
+        image_set = images.main(conf["images"], images_dir, work / "images", bboxes=bboxes, masks=masks)
+        timings["images"] = time.perf_counter() - t0
+        n = len(image_set)
+        resized = sum(tuple(im.work_size) != tuple(im.size) for im in image_set)
+        rotated = sum(im.rotated for im in image_set)
+        skipped = len(image_set.skipped)
+        log.info("[images] %d images%s%s%s", n, f", {skipped} skipped" if skipped else "",
+                 f", {resized} downscaled for processing" if resized else "",
+                 f", {rotated} EXIF-rotated" if rotated else "")
+        result = None
+        if mode in ("auto", "sfm"):
+            log.info("[sfm] SIFT features, exhaustive matching, incremental mapping ...")
+            t0 = time.perf_counter()
+            result = sfm.main(conf["sfm"], image_set, work / "sfm")
+            timings["sfm"] = time.perf_counter() - t0
+            report["sfm"] = {"registered": result.n_registered, "models": result.n_models,
+                             "timings": result.timings}
+            log.info("[sfm] registered %d of %d images (%d model%s) in %.1f s", result.n_registered, n,
+                     result.n_models, "" if result.n_models == 1 else "s", timings["sfm"])
+        if mode == "sfm":
+            if result.reconstruction is None:
+                raise RunError(f"SfM built no usable model from the {n} images of {images_dir} (fewer than 2 "
+                               "images registered with enough matched points); use --mode auto or --mode "
+                               "rays for the learned prediction")
+            solution = result.solution
+            missing = [image_set[i].name for i in np.flatnonzero(~solution.posed)]
+            if missing:
+                log.warning("SfM did not register %d image(s), left out: %s (use --mode auto to place "
+                            "them from the learned prediction)", len(missing), ", ".join(missing))
+        elif mode == "auto" and result.complete:
+            solution = result.solution
+        else:
+            solution = _rays(conf, image_set, result, work, timings, report, refine_poses, model, method,
+                             samples, device, seed)
+        timings["total_before_export"] = time.perf_counter() - t_run
+        report["timings"] = timings
+        log.info("[export] writing %s ...", out_dir)
+        export.main(conf["export"], solution, image_set, out_dir, report=report, overwrite=overwrite,
+                    text=text)
+    timings["total"] = time.perf_counter() - t_run
+    report.update({"images": export.image_records(solution, image_set), "skipped": image_set.skipped,
+                   "points": int(len(solution.points))})
+    return report
+
+
+def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, work: Path, timings: dict,
+          report: dict, refine_poses: bool, model: str, method: str, samples: int, device: str,
+          seed: int) -> align.Solution:
+    """The learned prediction, sample choice, alignment to partial SfM and refinement."""
+    n = len(image_set)
+    database = result.database if result is not None else None
+    if database is None and (refine_poses or samples > 1):
+        log.info("[features] SIFT features and exhaustive matching (for refinement / sample choice) ...")
+        t0 = time.perf_counter()
+        database = sfm.main(conf["sfm"], image_set, work / "sfm", mapping=False).database
+        timings["features"] = time.perf_counter() - t0
+    registered = result.n_registered if result is not None else 0
+    log.info("[rays] predicting %d camera%s with model %s (%s, %d sample%s) ...", n, "s" if n > 1 else "",
+             model, method, samples, "s" if samples > 1 else "")
+    t0 = time.perf_counter()
+    try:
+        predictions = predict(image_set, model, method, samples, device, seed)
+    except FileNotFoundError as err:
+        if registered:
+            raise FileNotFoundError(f"SfM registered {registered} of {n} images; placing the others needs "
+                                    f"the learned model: {err}. Use --mode sfm to keep only the registered "
+                                    "images") from None
+        raise
+    except RuntimeError as err:
+        raise RunError(f"the learned prediction failed: {err}") from None
+    timings["predict"] = time.perf_counter() - t0
+    matches = refine.verified_matches(database, image_set, conf["refine"]["min_inliers"]) if database else []
+    chosen, consistency = refine.select_sample(predictions, matches)
+    report["prediction"] = {"samples": len(predictions), "chosen": chosen,
+                            "match_consistency_px": consistency,
+                            "model_scores": [float(p["score"]) for p in predictions],
+                            "verified_pairs": len(matches)}
+    if len(predictions) > 1 and matches:
+        log.info("[rays] sample %d of %d is the most consistent with the matches (median Sampson %.2f px)",
+                 chosen, len(predictions), consistency[chosen])
+    sfm_solution = result.solution if result is not None and registered >= 2 else None
+    if result is not None and registered < 2:
+        log.info("[rays] SfM registered no model: the learned prediction alone")
+    solution = align.merge(conf["align"], predictions[chosen], image_set, sfm_solution)
+    report["alignment"] = solution.info["merge"]["alignment"]
+    if refine_poses and database is not None:
+        log.info("[refine] bundle adjustment of the predicted poses on the verified matches ...")
+        t0 = time.perf_counter()
+        stats = refine.prepare_database(conf["refine"], database, work / "refine.db", solution, image_set)
+        solution = refine.main(conf["refine"], solution, image_set, work / "refine.db", work / "refine")
+        timings["refine"] = time.perf_counter() - t0
+        summary = {k: v for k, v in solution.info["refine"].items() if k != "images"}
+        report["refinement"] = {**stats, **summary}
+        predicted = solution.sources.count("rays") + solution.sources.count("rays+ba")
+        log.info("[refine] %d strong pairs; %d of %d predicted images refined in %.1f s",
+                 stats["strong_pairs"], solution.sources.count("rays+ba"), predicted, timings["refine"])
+    elif not matches:
+        log.info("[rays] no verified matches between the images: the prediction is the answer")
+    return solution
+
+
+def summary_table(report: dict) -> str:
+    """Per image: index, name, source, reprojection error (px, original pixels), observations."""
+    rows = report["images"]
+    width = max([len("image")] + [len(r["name"]) for r in rows])
+    lines = [f"{'#':>3}  {'image':<{width}}  {'source':<8}  {'reproj px':>9}  {'obs':>6}"]
+    for i, r in enumerate(rows):
+        err = r.get("reprojection_error_px")
+        lines.append(f"{i:>3}  {r['name']:<{width}}  {r['source']:<8}  "
+                     f"{'-' if err is None else f'{err:.2f}':>9}  {r.get('observations', 0):>6}")
+    for s in report.get("skipped", []):
+        lines.append(f"{'-':>3}  {s['name']:<{width}}  skipped: {s['reason']}")
+    return "\n".join(lines)
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``run`` sub-command."""
+    parser = subparsers.add_parser(
+        "run", help="camera poses for a folder of photos (SfM, learned fallback, refinement)",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("images", metavar="IMAGES_DIR", help="folder of photos (2 or more)")
+    parser.add_argument("-o", "--output", metavar="OUT_DIR", required=True, help="output folder (created)")
+    parser.add_argument("--mode", choices=MODES, default="auto", help="auto (default): SfM, learned "
+                        "fallback for what SfM misses; rays: learned prediction only; sfm: SfM only")
+    parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
+                        help="bundle-adjust predicted poses on the matches (default: on)")
+    boxes = parser.add_mutually_exclusive_group()
+    boxes.add_argument("--bboxes", metavar="FILE", help="JSON list of object boxes [x0, y0, x1, y1], one per "
+                       "image in sorted file-name order (stored-file pixels)")
+    boxes.add_argument("--masks", metavar="DIR", help="folder of object masks, one per image (same stem)")
+    parser.add_argument("--model", default="default", metavar="NAME_OR_PATH",
+                        help="learned model: a name under rayinit/weights, a .safetensors file or a "
+                        "reference checkpoint folder (default: default)")
+    parser.add_argument("--method", choices=METHODS, default="diffusion", help="sampling (default diffusion)")
+    parser.add_argument("--samples", type=int, default=1, metavar="K",
+                        help="diffusion samples; the one most consistent with the matches is used "
+                        "(default 1)")
+    parser.add_argument("--device", default="cpu", help="torch device for the model (default cpu)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--text", action="store_true", help="also write the COLMAP model as text")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR")
+    parser.add_argument("--fast", action="store_true", help="smaller processing copies (800 px) and fewer "
+                        "features: faster, less accurate")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines, only warnings")
+    parser.set_defaults(func=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(args.quiet)
+    try:
+        report = main(args.images, args.output, mode=args.mode, refine_poses=args.refine, bboxes=args.bboxes,
+                      masks=args.masks, model=args.model, method=args.method, samples=args.samples,
+                      device=args.device, seed=args.seed, text=args.text, overwrite=args.overwrite,
+                      conf="fast" if args.fast else "default")
+    except (RuntimeError, OSError) as err:
+        if isinstance(err, (FileNotFoundError, FileExistsError)):
+            raise
+        print(f"rayinit run: error: {str(err).splitlines()[0] if str(err) else type(err).__name__}",
+              file=sys.stderr)
+        return 1
+    print(summary_table(report))
+    counts = {s: sum(r["source"] == s for r in report["images"]) for s in ("sfm", "rays+ba", "rays", "none")}
+    print(f"{len(report['images'])} images: " + ", ".join(f"{c} {s}" for s, c in counts.items() if c)
+          + f"; {report['points']} points; {report['timings']['total']:.1f} s; outputs in {args.output}")
+    return 0

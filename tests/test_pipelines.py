@@ -1,0 +1,105 @@
+"""The recipes in pipelines/ run end to end (small inputs; tiny random model where a prediction is needed)."""
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+from PIL import Image
+
+from rayinit.io import read_transforms
+from rayinit.models import RayModel, save_model
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+FOX5 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg", "0022.jpg"]
+
+
+def load(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "pipelines" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory) -> Path:
+    torch.manual_seed(1)
+    config = {"name": "tiny_test", "mode": "diffusion", "image_size": 64, "grid": 4,
+              "backbone": {"name": "cnn", "feature_dim": 32, "channels": [8, 16, 16]},
+              "transformer": {"hidden": 32, "depth": 2, "heads": 2, "mlp_ratio": 2.0, "max_images": 8}}
+    model = RayModel(config).eval()
+    for p in model.ray_predictor.parameters():
+        p.data.add_(0.3 * torch.randn_like(p))
+    weights, _ = save_model(model, tmp_path_factory.mktemp("model") / "tiny")
+    return weights
+
+
+def fox_folder(tmp_path: Path, names: list[str], extra_noise: bool = False) -> Path:
+    if not (SHARED / "fox").is_dir():
+        pytest.skip(f"shared data not found at {SHARED}")
+    d = tmp_path / "images"
+    d.mkdir(parents=True)
+    for name in names:
+        (d / name).symlink_to(SHARED / "fox" / "images" / name)
+    if extra_noise:
+        noise = np.random.default_rng(0).integers(0, 255, (960, 540, 3), dtype=np.uint8)
+        Image.fromarray(noise).save(d / "zz_noise.jpg", quality=90)
+    return d
+
+
+def test_scripts_have_help():
+    for name in ("nerfstudio_from_photos", "colmap_with_ray_fallback", "evaluate_scene"):
+        out = subprocess.run([sys.executable, str(ROOT / "pipelines" / f"{name}.py"), "--help"],
+                             capture_output=True, text=True)
+        assert out.returncode == 0 and "usage" in out.stdout
+
+
+def test_evaluate_scene_on_fox(capsys):
+    if not (SHARED / "fox").is_dir():
+        pytest.skip(f"shared data not found at {SHARED}")
+    result = load("evaluate_scene").main(SHARED / "fox" / "transforms.json", views=6, stride=2, start=8,
+                                         mode="auto", conf="fast")
+    assert result["metrics"]["rot@15"] == 1.0 and result["metrics"]["n_valid"] == 6
+    printed = capsys.readouterr().out
+    assert "rot@15 1.00" in printed and printed.count("sfm") == 6
+
+
+def test_colmap_workspace_completed_with_ray_fallback(tmp_path, tiny_model):
+    """A COLMAP workspace where one image is not registered: the model keeps COLMAP's poses and the
+    missing image gets a (tiny-model) prediction placed by the similarity; the database is untouched."""
+    ws = tmp_path / "ws"
+    images_dir = fox_folder(ws, FOX5, extra_noise=True)
+    db = ws / "database.db"
+    pycolmap.extract_features(db, images_dir, device=pycolmap.Device.cpu)
+    pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    (ws / "sparse").mkdir()
+    recs = pycolmap.incremental_mapping(db, images_dir, ws / "sparse")
+    assert max(r.num_reg_images() for r in recs.values()) == 5
+    before = db.read_bytes()
+    sol = load("colmap_with_ray_fallback").main(ws, tmp_path / "out", model=str(tiny_model))
+    assert sol.sources == ["sfm"] * 5 + ["rays"]
+    assert db.read_bytes() == before
+    rec = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0"))
+    assert rec.num_reg_images() == 6 and rec.num_points3D() > 500
+    original = max(recs.values(), key=lambda r: r.num_reg_images())
+    by_name = {im.name: im for im in rec.images.values()}
+    for im in original.images.values():  # COLMAP's poses kept as they were
+        kept = by_name[im.name].cam_from_world().matrix()
+        assert np.allclose(kept, im.cam_from_world().matrix(), atol=1e-9)
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert [r["source"] for r in report["images"]] == ["sfm"] * 5 + ["rays"]
+
+
+def test_nerfstudio_from_photos(tmp_path, tiny_model):
+    images_dir = fox_folder(tmp_path, FOX5, extra_noise=True)
+    sol = load("nerfstudio_from_photos").main(images_dir, tmp_path / "out", model=str(tiny_model))
+    assert sol.sources[:5] == ["sfm"] * 5 and sol.sources[5] in ("rays", "rays+ba")
+    scene = read_transforms(tmp_path / "out" / "transforms.json")
+    assert scene.names == [*FOX5, "zz_noise.jpg"] and all(p.is_file() for p in scene.images)
+    assert scene.points is not None and len(scene.points) > 500

@@ -1,0 +1,421 @@
+"""``rayinit run`` end to end: outputs, bad input, atomicity, the ray path (tiny test model) and the SfM
+fallback (an oracle prediction built from known poses, so the test checks the pipeline, not a model)."""
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+from PIL import Image, ImageOps
+from scipy.spatial.transform import Rotation
+
+from rayinit import cli, export, run
+from rayinit.conventions import apply_similarity, camera_centers, world_to_camera_from_centers
+from rayinit.data.synthetic import synthesize
+from rayinit.io import read_ply, read_scene, read_transforms
+from rayinit.metrics import evaluate_cameras, rotation_angle_deg
+from rayinit.models import RayModel, save_model
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+FOX6 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg", "0022.jpg", "0025.jpg"]
+HEAD3 = ["DSC_0010.jpg", "DSC_0030.jpg", "DSC_0050.jpg"]
+SOURCES = {"sfm", "rays", "rays+ba"}
+
+
+def need_shared(scene: str) -> Path:
+    if not (SHARED / scene).is_dir():
+        pytest.skip(f"shared data not found at {SHARED}")
+    return SHARED / scene
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory) -> Path:
+    """A tiny random-weights ray model (perturbed so its rays depend on the input), saved as a file."""
+    torch.manual_seed(0)
+    config = {"name": "tiny_test", "mode": "diffusion", "image_size": 64, "grid": 4,
+              "backbone": {"name": "cnn", "feature_dim": 32, "channels": [8, 16, 16]},
+              "transformer": {"hidden": 32, "depth": 2, "heads": 2, "mlp_ratio": 2.0, "max_images": 8}}
+    model = RayModel(config).eval()
+    for p in model.ray_predictor.parameters():
+        p.data.add_(0.3 * torch.randn_like(p))
+    weights, _ = save_model(model, tmp_path_factory.mktemp("model") / "tiny")
+    return weights
+
+
+def textured(w, h, seed):
+    return np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8)
+
+
+def noise_folder(tmp_path: Path, n: int = 3) -> Path:
+    d = tmp_path / "noise"
+    d.mkdir()
+    for i in range(n):
+        Image.fromarray(textured(160, 120, i)).save(d / f"n{i}.png")
+    return d
+
+
+def synthetic_folder(tmp_path: Path, n: int = 5, seed: int = 4, size: int = 256):
+    views = synthesize(seed, n, size)
+    d = tmp_path / "synth"
+    d.mkdir()
+    for i, im in enumerate(views.images):
+        Image.fromarray(im).save(d / f"view_{i:02d}.png")
+    return d, views
+
+
+def validate_outputs(out: Path, names: list[str]) -> dict:
+    """Every output exists, is readable by its reader and agrees with the others."""
+    for f in ("transforms.json", "report.json", "cameras.png", "cameras.html", "sparse/0/cameras.bin",
+              "sparse/0/images.bin", "sparse/0/points3D.bin"):
+        assert (out / f).is_file(), f
+    report = json.loads((out / "report.json").read_text())
+    posed = [r for r in report["images"] if r["source"] != "none"]
+    assert [r["name"] for r in posed] == names
+    assert all(r["source"] in SOURCES for r in posed)
+    for r in posed:
+        assert np.asarray(r["R"]).shape == (3, 3) and np.asarray(r["K"]).shape == (3, 3)
+        assert r["observations"] >= 0 and (r["reprojection_error_px"] is None) == (r["observations"] == 0)
+    assert set(report["versions"]) >= {"rayinit", "pycolmap", "torch"}
+    assert "total_before_export" in report["timings"]
+    meta = json.loads((out / "transforms.json").read_text())
+    assert [f["file_path"] for f in meta["frames"]] == [f"images/{n}" for n in names]
+    scene = read_transforms(out / "transforms.json")
+    assert all(p.is_file() for p in scene.images)
+    for p, (w, h) in zip(scene.images, scene.cameras.sizes, strict=True):
+        with Image.open(p) as img:
+            assert ImageOps.exif_transpose(img).size == img.size == (w, h)  # upright, no EXIF rotation left
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert rec.num_reg_images() == len(names) == rec.num_cameras()
+    by_name = {im.name: im for im in rec.images.values()}
+    for i, name in enumerate(names):
+        pose = by_name[name].cam_from_world().matrix()
+        assert np.allclose(pose[:, :3], scene.cameras.R[i], atol=1e-6)
+        assert np.allclose(pose[:, 3], scene.cameras.t[i], atol=1e-6)
+        assert np.allclose(np.asarray(posed[i]["K"]), scene.cameras.K[i], atol=1e-6)
+    assert rec.num_points3D() == report["points"]
+    if report["points"]:
+        pts, cols = read_ply(out / "points3D.ply")
+        assert len(pts) == report["points"] and meta["ply_file_path"] == "points3D.ply"
+    else:
+        assert not (out / "points3D.ply").exists() and "ply_file_path" not in meta
+    html = (out / "cameras.html").read_text()
+    assert "plotly" in html.lower() and len(html) > 1_000_000  # the JavaScript is embedded
+    assert not re.search(r"<script[^>]*\ssrc=", html)  # nothing loaded from the network
+    with Image.open(out / "cameras.png") as png:
+        assert png.size == (1700, 900)
+    return report
+
+
+def oracle(gt, deg: float = 5.0, seed: int = 0):
+    """A stand-in for the learned prediction: the known cameras in another world, rotations perturbed."""
+    s, Q, T = 0.7, Rotation.random(random_state=seed).as_matrix(), np.array([1.0, -2.0, 0.5])
+
+    def predict(image_set, model="default", method="diffusion", samples=1, device="cpu", seed=0):
+        idx = [gt.names.index(n) for n in image_set.names]
+        cams = gt.cameras.subset(idx)
+        rng = np.random.default_rng(seed)
+        rotvec = rng.normal(size=(len(idx), 3)) * np.radians(deg) / np.sqrt(3)
+        noise = Rotation.from_rotvec(rotvec).as_matrix()
+        R, t = apply_similarity(noise @ cams.R, world_to_camera_from_centers(noise @ cams.R, cams.centers),
+                                s, Q, T)
+        K = cams.K.copy()
+        for i, im in enumerate(image_set):
+            K[i, 0] /= im.scale[0]
+            K[i, 1] /= im.scale[1]
+        return [{"R": R, "t": t, "K": K, "score": 0.0, "rays": None}]
+
+    return predict
+
+
+# ----------------------------------------------------------------------------------------------------
+# the command line
+
+
+def test_help_explains_the_options():
+    out = subprocess.run([sys.executable, "-m", "rayinit.cli", "run", "--help"], capture_output=True,
+                         text=True)
+    assert out.returncode == 0
+    for word in ("--mode", "auto", "rays", "sfm", "--refine", "--no-refine", "--bboxes", "--masks", "--model",
+                 "--method", "--samples", "--device", "--seed", "--text", "--overwrite", "transforms.json"):
+        assert word in out.stdout
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "does not exist"), ("empty", "holds no images"), ("one", "holds one image"),
+    ("bboxes", "has 2 boxes but the folder has 3 images"), ("exists", "already exists"),
+    ("inside", "is the image folder or holds it"),
+])
+def test_bad_input_fails_with_one_line_and_touches_nothing(tmp_path, capsys, case, message):
+    d = tmp_path / "in"
+    out = tmp_path / "out"
+    argv = ["run", str(d), "-o", str(out), "--mode", "rays", "--no-refine"]
+    if case != "missing":
+        d.mkdir()
+    if case == "one":
+        Image.fromarray(textured(64, 48, 0)).save(d / "a.png")
+    if case == "inside":
+        d = out / "photos"
+        d.mkdir(parents=True)
+        argv = ["run", str(d), "-o", str(out), "--overwrite"]
+    if case in ("bboxes", "exists", "inside"):
+        for i in range(3):
+            Image.fromarray(textured(64, 48, i)).save(d / f"a{i}.png")
+    if case == "bboxes":
+        (tmp_path / "b.json").write_text(json.dumps([[0, 0, 5, 5]] * 2))
+        argv += ["--bboxes", str(tmp_path / "b.json")]
+    if case == "exists":
+        out.mkdir()
+        (out / "keep.txt").write_text("mine")
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("rayinit run: error:") and message in err[0]
+    if case == "exists":
+        assert [p.name for p in out.iterdir()] == ["keep.txt"]
+    elif case == "inside":
+        assert sorted(p.name for p in d.iterdir()) == ["a0.png", "a1.png", "a2.png"]
+    else:
+        assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
+
+
+def test_a_failure_leaves_nothing_half_written(tmp_path, tiny_model, monkeypatch, capsys):
+    d, _ = synthetic_folder(tmp_path, n=3, size=128)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.txt").write_text("previous run")
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(export, "plot_html", boom)
+    argv = ["run", str(d), "-o", str(out), "--mode", "rays", "--no-refine", "--model", str(tiny_model),
+            "--overwrite"]
+    assert cli.main(argv) == 1
+    assert "disk on fire" in capsys.readouterr().err
+    assert [p.name for p in out.iterdir()] == ["old.txt"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
+
+
+# ----------------------------------------------------------------------------------------------------
+# the ray path
+
+
+def test_rays_mode_on_a_synthetic_scene(tmp_path, tiny_model, capsys):
+    """Rays mode with a tiny model, 2 samples, refinement on, --text: valid outputs and the metrics run
+    against the rendered cameras (structure, not accuracy: the model is untrained)."""
+    d, views = synthetic_folder(tmp_path)
+    out = tmp_path / "out"
+    argv = ["run", str(d), "-o", str(out), "--mode", "rays", "--model", str(tiny_model), "--samples", "2",
+            "--text", "--seed", "3"]
+    assert cli.main(argv) == 0
+    stdout = capsys.readouterr().out
+    assert "source" in stdout and "view_00.png" in stdout and "outputs in" in stdout
+    names = [f"view_{i:02d}.png" for i in range(5)]
+    report = validate_outputs(out, names)
+    assert report["mode"] == "rays" and "sfm" not in report["timings"]
+    assert report["prediction"]["samples"] == 2 and report["prediction"]["chosen"] in (0, 1)
+    assert (out / "sparse" / "0" / "images.txt").is_file()
+    scene = read_transforms(out / "transforms.json")
+    m = evaluate_cameras(scene.cameras.R, scene.cameras.t, views.cameras.R, views.cameras.t)
+    assert 0.0 <= m["rot@15"] <= 1.0 and m["n_valid"] == 5
+    # --overwrite replaces the folder; without it the run refuses
+    assert cli.main(argv) == 2
+    assert cli.main(argv + ["--overwrite", "--no-refine", "--samples", "1"]) == 0
+    assert json.loads((out / "report.json").read_text())["options"]["refine"] is False
+
+
+def test_no_matches_at_all(tmp_path, tiny_model):
+    """Unrelated noise images: --mode sfm fails clearly; auto falls back to the prediction, no points."""
+    d = noise_folder(tmp_path)
+    with pytest.raises(run.RunError, match="SfM built no usable model"):
+        run.main(d, tmp_path / "sfm_out", mode="sfm", conf="fast")
+    report = run.main(d, tmp_path / "out", mode="auto", model=str(tiny_model), conf="fast")
+    assert [r["source"] for r in report["images"]] == ["rays"] * 3 and report["points"] == 0
+    validate_outputs(tmp_path / "out", ["n0.png", "n1.png", "n2.png"])
+
+
+def exif_jpeg(path, array, orientation):
+    img = Image.fromarray(array)
+    exif = img.getexif()
+    exif[0x0112] = orientation
+    img.save(path, exif=exif.tobytes(), quality=95)
+
+
+def test_messy_folder(tmp_path, tiny_model):
+    """EXIF-rotated, grayscale, RGBA, a large image, a corrupt file and a duplicate in one folder."""
+    d = tmp_path / "in"
+    d.mkdir()
+    exif_jpeg(d / "a_rotated.jpg", textured(300, 200, 0), 6)
+    Image.fromarray(textured(240, 180, 1)[..., 0]).save(d / "b_gray.png")
+    rgba = np.concatenate([textured(240, 180, 2), np.full((180, 240, 1), 128, np.uint8)], axis=2)
+    Image.fromarray(rgba).save(d / "c_rgba.png")
+    Image.fromarray(textured(2400, 1800, 3)).save(d / "d_large.jpg", quality=70)
+    (d / "e_corrupt.jpg").write_bytes(b"\xff\xd8\xff not really")
+    (d / "f_duplicate.png").write_bytes((d / "b_gray.png").read_bytes())
+    report = run.main(d, tmp_path / "out", mode="rays", refine_poses=False, model=str(tiny_model))
+    names = ["a_rotated.jpg", "b_gray.png", "c_rgba.png", "d_large.jpg"]
+    validate_outputs(tmp_path / "out", names)
+    assert {s["name"]: s["reason"].split(" ")[0] for s in report["skipped"]} == {
+        "e_corrupt.jpg": "unreadable", "f_duplicate.png": "identical"}
+    recs = {r["name"]: r for r in report["images"]}
+    assert (recs["a_rotated.jpg"]["width"], recs["a_rotated.jpg"]["height"]) == (200, 300)
+    assert recs["a_rotated.jpg"]["exif_orientation"] == 6
+    assert recs["d_large.jpg"]["processed_at"] == [1600, 1200]
+    with Image.open(tmp_path / "out" / "images" / "a_rotated.jpg") as img:
+        assert img.size == (200, 300) and img.getexif().get(0x0112) in (None, 1)
+        with Image.open(d / "a_rotated.jpg") as src:
+            up = np.asarray(ImageOps.exif_transpose(src), np.float64)
+        diff = np.abs(np.asarray(img, np.float64) - up).mean()
+        assert diff < 5  # re-encoded (quality 95) pixel noise; a wrong rotation would give ~85
+    scene = read_transforms(tmp_path / "out" / "transforms.json")
+    assert scene.cameras.sizes.tolist() == [[200, 300], [240, 180], [240, 180], [2400, 1800]]
+    # K in original pixels: the large image's intrinsics are the processing ones scaled by 1.5
+    K_large = np.asarray(recs["d_large.jpg"]["K"])
+    assert np.isclose(K_large[0, 2] / 1.5, K_large[0, 2] / 2400 * 1600)
+
+
+def test_inthewild_rays_mode_with_bboxes(tmp_path, tiny_model):
+    base = need_shared("inthewild") / "robot"
+    report = run.main(base / "images", tmp_path / "out", mode="rays", bboxes=base / "bboxes.json",
+                      model=str(tiny_model))
+    names = sorted(p.name for p in (base / "images").iterdir())
+    validate_outputs(tmp_path / "out", names)
+    assert report["options"]["bboxes"].endswith("bboxes.json")
+
+
+def test_inthewild_auto_mode_with_masks_and_exif(tmp_path, tiny_model):
+    """espresso: 7 phone photos, one EXIF-rotated, masks stored like the files: auto mode output is valid
+    whatever SfM registers (partly, here)."""
+    base = need_shared("inthewild") / "espresso"
+    report = run.main(base / "images", tmp_path / "out", mode="auto", masks=base / "masks",
+                      model=str(tiny_model))
+    names = sorted(p.name for p in (base / "images").iterdir())
+    validate_outputs(tmp_path / "out", names)
+    rotated = [r for r in report["images"] if r.get("exif_orientation")]
+    assert len(rotated) == 1 and (rotated[0]["width"], rotated[0]["height"]) == (800, 600)
+
+
+@pytest.mark.slow
+def test_inthewild_all_scenes_both_modes(tmp_path, tiny_model):
+    base = need_shared("inthewild")
+    for scene in ("espresso", "human-toy", "robot"):
+        names = sorted(p.name for p in (base / scene / "images").iterdir())
+        for mode in ("rays", "auto"):
+            out = tmp_path / f"{scene}_{mode}"
+            run.main(base / scene / "images", out, mode=mode, bboxes=base / scene / "bboxes.json",
+                     model=str(tiny_model))
+            validate_outputs(out, names)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the SfM fallback, with an oracle prediction
+
+
+def test_fallback_when_sfm_fails(tmp_path, monkeypatch):
+    """3 wide-baseline turntable views: SfM gives nothing trusted, so every pose is the prediction's (here
+    the known cameras + 5 deg noise); the output is in the prediction's world and as accurate as it."""
+    base = need_shared("ethiopian_head")
+    d = tmp_path / "in"
+    d.mkdir()
+    for name in HEAD3:
+        (d / name).symlink_to(base / "images" / name)
+    gt = read_scene(base)
+    monkeypatch.setattr(run, "predict", oracle(gt, deg=5.0))
+    report = run.main(d, tmp_path / "out", mode="auto")
+    assert report["sfm"]["registered"] == 0
+    assert {r["source"] for r in report["images"]} <= {"rays", "rays+ba"}
+    out = read_transforms(tmp_path / "out" / "transforms.json")
+    g = gt.subset([gt.names.index(n) for n in out.names]).cameras
+    m = evaluate_cameras(out.cameras.R, out.cameras.t, g.R, g.t)
+    assert m["rot@15"] == 1.0
+
+
+def test_partial_registration_places_the_rest_by_similarity(tmp_path, monkeypatch):
+    """6 fox views + 1 unrelated image: SfM registers the fox views (kept as they are), the unrelated image
+    is placed from the (oracle) prediction through the similarity fitted on the 6 common views. Without
+    a model the run says how to proceed."""
+    base = need_shared("fox")
+    d = tmp_path / "in"
+    d.mkdir()
+    for name in FOX6:
+        (d / name).symlink_to(base / "images" / name)
+    Image.fromarray(textured(540, 960, 9)).save(d / "zz_other.png")
+    gt = read_scene(base / "transforms.json")
+    # the unrelated image's "true" pose: camera 0014 turned 30 deg about its y axis, moved sideways
+    i0 = gt.names.index("0014.jpg")
+    R_x = Rotation.from_rotvec([0, np.radians(30), 0]).as_matrix() @ gt.cameras.R[i0]
+    c_x = gt.cameras.centers[i0] + np.array([0.3, 0.0, 0.1])
+    gt.images.append(d / "zz_other.png")
+    gt.cameras.R = np.concatenate([gt.cameras.R, R_x[None]])
+    gt.cameras.t = np.concatenate([gt.cameras.t, world_to_camera_from_centers(R_x, c_x)])
+    gt.cameras.K = np.concatenate([gt.cameras.K, gt.cameras.K[i0:i0 + 1]])
+    gt.cameras.sizes = np.concatenate([gt.cameras.sizes, gt.cameras.sizes[i0:i0 + 1]])
+    gt.cameras.dist = np.concatenate([gt.cameras.dist, gt.cameras.dist[i0:i0 + 1]])
+    gt.cameras.models = [*gt.cameras.models, gt.cameras.models[i0]]
+    with pytest.raises(FileNotFoundError, match="SfM registered 6 of 7 images.*--mode sfm"):
+        run.main(d, tmp_path / "nomodel", mode="auto", model=str(tmp_path / "missing.safetensors"),
+                 conf="fast")
+    sfm_only = run.main(d, tmp_path / "sfm_only", mode="sfm", conf="fast")  # leaves the image out
+    assert [r["source"] for r in sfm_only["images"]] == ["sfm"] * 6 + ["none"]
+    validate_outputs(tmp_path / "sfm_only", FOX6)
+    monkeypatch.setattr(run, "predict", oracle(gt, deg=0.0))
+    report = run.main(d, tmp_path / "out", mode="auto", conf="fast")
+    assert [r["source"] for r in report["images"]] == ["sfm"] * 6 + ["rays"]
+    assert report["alignment"]["method"] == "rotations"  # a short arc: centres nearly on a line
+    assert report["alignment"]["common_images"] == 6
+    validate_outputs(tmp_path / "out", [*FOX6, "zz_other.png"])
+    out = read_transforms(tmp_path / "out" / "transforms.json")
+    g = gt.subset([gt.names.index(n) for n in out.names]).cameras
+    # the placed camera's rotation relative to every SfM camera is the true one (SfM error ~0.3 deg)
+    R_out, R_gt = out.cameras.R, g.R
+    for j in range(6):
+        rel = (R_out[6] @ R_out[j].T).T @ (R_gt[6] @ R_gt[j].T)
+        assert rotation_angle_deg(rel) < 0.75
+    m = evaluate_cameras(out.cameras.R, out.cameras.t, g.R, g.t)
+    assert m["cc@0.05"] == 1.0
+    assert np.linalg.norm(camera_centers(out.cameras.R, out.cameras.t)[6]) > 0  # placed, not at the origin
+
+
+# ----------------------------------------------------------------------------------------------------
+# with the shipped model (skipped until rayinit/weights/default.safetensors exists)
+
+
+def default_model() -> Path:
+    from rayinit.models.raymodel import WEIGHTS_DIR
+
+    path = WEIGHTS_DIR / "default.safetensors"
+    if not path.is_file():
+        pytest.skip(f"the shipped model {path} is not there yet")
+    return path
+
+
+@pytest.mark.slow
+def test_default_model_rays_mode_on_synthetic_scenes(tmp_path):
+    """Rays mode with the shipped model on rendered scenes: valid outputs; the accuracy is printed (the
+    model's own tests judge it)."""
+    default_model()
+    for seed in (11, 12):
+        d, views = synthetic_folder(tmp_path / str(seed), n=6, seed=seed, size=224)
+        out = tmp_path / str(seed) / "out"
+        run.main(d, out, mode="rays", bboxes=None)
+        validate_outputs(out, [f"view_{i:02d}.png" for i in range(6)])
+        scene = read_transforms(out / "transforms.json")
+        m = evaluate_cameras(scene.cameras.R, scene.cameras.t, views.cameras.R, views.cameras.t)
+        print(f"synthetic seed {seed}: rot@15 {m['rot@15']:.2f}, cc@0.1 {m['cc@0.1']:.2f}")
+
+
+@pytest.mark.slow
+def test_default_model_on_inthewild(tmp_path):
+    default_model()
+    base = need_shared("inthewild")
+    for scene in ("espresso", "robot"):
+        names = sorted(p.name for p in (base / scene / "images").iterdir())
+        for mode in ("rays", "auto"):
+            out = tmp_path / f"{scene}_{mode}"
+            run.main(base / scene / "images", out, mode=mode, bboxes=base / scene / "bboxes.json", samples=2)
+            validate_outputs(out, names)
