@@ -62,7 +62,7 @@ def noise_folder(tmp_path: Path, n: int = 3) -> Path:
 def synthetic_folder(tmp_path: Path, n: int = 5, seed: int = 4, size: int = 256):
     views = synthesize(seed, n, size)
     d = tmp_path / "synth"
-    d.mkdir()
+    d.mkdir(parents=True)
     for i, im in enumerate(views.images):
         Image.fromarray(im).save(d / f"view_{i:02d}.png")
     return d, views
