@@ -12,6 +12,7 @@ COMMANDS = {
     "demo": "rayinit.demo",
     "run": "rayinit.run",
     "synth": "rayinit.synth",
+    "train": "rayinit.train",
 }
 
 

@@ -1,0 +1,574 @@
+"""``rayinit train --config configs/train/X.json``: train a ray model (diffusion, regression or R+T).
+
+One process on CPU or one GPU, or several GPUs / nodes with ``torchrun`` (DistributedDataParallel; gloo
+on CPU, nccl on GPU; rank 0 alone writes). The mode (diffusion / regression / rt) is the model config's
+``mode`` (``configs/model/*.json``); a train config may override it with a top-level ``"mode"``.
+
+Data are a pure function of (seed, step, rank): step s of rank r uses the samples at global positions
+(s * world + r) * B + j, so resuming needs only the step number and batches never repeat across ranks.
+On-the-fly synthetic scenes draw one N per step (the same on every rank: equal work, no padding);
+finite datasets (scene folders, CO3D) walk a seeded permutation per epoch (a stateless
+DistributedSampler) and pad mixed N. The diffusion noise generator is re-seeded per (seed, step, rank),
+so ``--resume`` continues exactly: model, optimizer, scheduler, scaler, step and RNG states are saved.
+
+Outputs in ``--out`` (default ``runs/<config name>``): ``checkpoint.pt`` (atomic, every
+``checkpoint_every`` steps and at the end), ``latest.safetensors`` + ``latest.json`` (``save_model``),
+``metrics.csv`` (step, loss, lr, sec_per_step, val_*), ``config.json`` (the resolved train config).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import json
+import math
+import os
+import random
+import sys
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rayinit import evaluate as val_lib
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG_DIR = REPO / "configs" / "train"
+
+DEFAULT_CONF: dict = {
+    "name": None,  # default: the config file's stem
+    "model": "cpu",  # a configs/model name, a JSON path (relative to the repo or the config) or a dict
+    "mode": None,  # optional override of the model config's mode
+    "data": {
+        "source": "synthetic",  # "synthetic" (rendered on the fly) | "folder" | "co3d"
+        "root": None,  # folder(s) of scenes ("folder") or the CO3D root ("co3d")
+        "n_views": [2, 8],
+        "seed": 0,
+        "augment": True,
+        "render_size": 224,  # synthetic
+        "rig": None,  # synthetic
+        "photo_dir": None,  # synthetic
+        "categories": "seen",  # co3d
+        "split": "train",  # co3d
+        "subset": "fewview_dev",  # co3d
+        "repeats": 1,  # folder, co3d
+    },
+    "batch_size": 4,  # scenes per step per process
+    "steps": 1000,  # length of the lr schedule (and default stopping step)
+    "optim": {"lr": 3e-4, "weight_decay": 0.05, "betas": [0.9, 0.999], "warmup_steps": 100,
+              "min_lr_ratio": 0.1, "clip_grad": 1.0},
+    "amp": "bf16",  # on CUDA only: "bf16" | "fp16" (with GradScaler) | "none"
+    "seed": 0,
+    "threads": None,  # torch CPU threads (None: leave as is)
+    "num_workers": 1,  # DataLoader workers rendering / loading batches ahead
+    "log_every": 10,
+    "checkpoint_every": 200,
+    "val_every": 1000,  # 0: never (except with --val-at-end)
+    "val": copy.deepcopy(val_lib.DEFAULT_CONF),
+    "dinov2_weights": None,  # for DINOv2 backbones (else $RAYINIT_DINOV2_WEIGHTS)
+    "find_unused_parameters": False,
+    "_comment": "",  # free text, ignored
+}
+_SOURCES = ("synthetic", "folder", "co3d")
+
+
+# ----------------------------------------------------------------------------------------------
+# config
+
+
+def _merge(base: dict, new: dict, where: str) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in new.items():
+        if key not in out:
+            raise ValueError(f"unknown train config entry {where}{key!r} (known: {sorted(out)})")
+        if isinstance(out[key], dict) and key != "model":
+            if not isinstance(value, dict):
+                raise ValueError(f"train config {where}{key!r} must be an object")
+            out[key] = _merge(out[key], value, f"{where}{key}.")
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def load_config(config: str | os.PathLike | dict) -> dict:
+    """A train config (JSON path, name under configs/train, or dict) -> complete, validated config with
+    ``model`` resolved to a full model config (``rayinit.models.resolve_config``)."""
+    from rayinit.models import resolve_config
+
+    base_dir = REPO
+    if not isinstance(config, dict):
+        path = Path(config)
+        if not path.suffix and not path.exists():
+            path = CONFIG_DIR / f"{config}.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"train config not found: {config}")
+        try:
+            raw = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path}: not valid JSON: {err}") from err
+        raw.setdefault("name", path.stem)
+        base_dir = path.resolve().parent
+    else:
+        raw = config
+    conf = _merge(DEFAULT_CONF, raw, "")
+    conf["name"] = conf["name"] or "train"
+    model = conf["model"]
+    if isinstance(model, str) and model.endswith(".json"):
+        cand = [Path(model), base_dir / model, REPO / model]
+        model = next((p for p in cand if p.is_file()), cand[0])
+    model_conf = resolve_config(model)
+    if conf["mode"] is not None:
+        model_conf = resolve_config({**model_conf, "mode": conf["mode"]})
+    conf["model"] = model_conf
+    conf["mode"] = model_conf["mode"]
+    data = conf["data"]
+    if data["source"] not in _SOURCES:
+        raise ValueError(f"data.source must be one of {_SOURCES}, got {data['source']!r}")
+    if data["source"] in ("folder", "co3d") and not data["root"]:
+        raise ValueError(f"data.source {data['source']!r} needs data.root")
+    nv = data["n_views"]
+    lo, hi = (nv, nv) if isinstance(nv, int) else nv
+    if not 1 <= lo <= hi <= model_conf["transformer"]["max_images"]:
+        top = model_conf["transformer"]["max_images"]
+        raise ValueError(f"data.n_views {nv} must lie in 1..max_images={top}")
+    for key in ("batch_size", "steps", "log_every", "checkpoint_every"):
+        if not isinstance(conf[key], int) or conf[key] < 1:
+            raise ValueError(f"train config {key} must be a positive int, got {conf[key]!r}")
+    if conf["amp"] not in ("bf16", "fp16", "none"):
+        raise ValueError(f"amp must be 'bf16', 'fp16' or 'none', got {conf['amp']!r}")
+    conf["val"] = val_lib.resolve_conf(conf["val"])
+    return conf
+
+
+# ----------------------------------------------------------------------------------------------
+# data
+
+
+class StepBatches(torch.utils.data.Dataset):
+    """Item ``step`` = this rank's collated batch of that step (see the module docstring)."""
+
+    def __init__(self, conf: dict, rank: int = 0, world: int = 1) -> None:
+        from rayinit.data.crops import CropConfig
+
+        self.conf, self.data, self.rank, self.world = conf, conf["data"], rank, world
+        self.batch_size = conf["batch_size"]
+        self.crop = CropConfig(size=conf["model"]["image_size"])
+        self.grid = conf["model"]["grid"]
+        nv = self.data["n_views"]
+        self.n_views = (nv, nv) if isinstance(nv, int) else tuple(nv)
+        self.finite = None if self.data["source"] == "synthetic" else self._finite_dataset()
+        self._synthetic: dict[int, torch.utils.data.Dataset] = {}
+
+    def _finite_dataset(self) -> torch.utils.data.Dataset:
+        d = self.data
+        roots = d["root"] if isinstance(d["root"], list) else [d["root"]]
+        for root in roots:
+            if not Path(root).exists():
+                raise FileNotFoundError(f"data root not found: {root} (data.root of the train config)")
+        common = dict(n_views=self.n_views, repeats=d["repeats"], seed=d["seed"], augment=d["augment"],
+                      crop=self.crop, grid=self.grid)
+        if d["source"] == "co3d":
+            from rayinit.data.co3d import CO3DDataset
+
+            return CO3DDataset(roots[0], d["categories"], d["split"], d["subset"], **common)
+        from rayinit.data.scene_dataset import SceneFolderDataset
+
+        return SceneFolderDataset(roots, **common)
+
+    def __len__(self) -> int:
+        return 2**62
+
+    def _synthetic_for(self, n: int) -> torch.utils.data.Dataset:
+        from rayinit.data.synthetic_dataset import SyntheticDataset
+
+        if n not in self._synthetic:
+            d = self.data
+            self._synthetic[n] = SyntheticDataset(2**62, n, d["seed"], d["augment"], self.crop, self.grid,
+                                                  d["render_size"], d["rig"], d["photo_dir"])
+        return self._synthetic[n]
+
+    def indices(self, step: int) -> list[int]:
+        base = (step * self.world + self.rank) * self.batch_size
+        return list(range(base, base + self.batch_size))
+
+    def __getitem__(self, step: int) -> dict:
+        from rayinit.data.collate import pad_collate
+
+        if self.finite is None:
+            n = int(np.random.default_rng([self.data["seed"], step, 7]).integers(self.n_views[0],
+                                                                               self.n_views[1] + 1))
+            ds = self._synthetic_for(n)
+            return pad_collate([ds[i] for i in self.indices(step)])
+        L = len(self.finite)
+        samples = []
+        for p in self.indices(step):
+            perm = np.random.default_rng([self.data["seed"], p // L, 11]).permutation(L)
+            samples.append(self.finite[int(perm[p % L])])
+        return pad_collate(samples)
+
+
+# ----------------------------------------------------------------------------------------------
+# distributed
+
+
+def dist_setup(device: str) -> tuple[int, int, int]:
+    """Init the process group from torchrun's env vars (if WORLD_SIZE > 1): (rank, world, local_rank)."""
+    import torch.distributed as dist
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, 0
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device.startswith("cuda"):
+        torch.cuda.set_device(local)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return dist.get_rank(), dist.get_world_size(), local
+
+
+def _all_mean(x: float, world: int, device: torch.device) -> float:
+    if world == 1:
+        return x
+    import torch.distributed as dist
+
+    t = torch.tensor([x], dtype=torch.float64, device=device)
+    dist.all_reduce(t)
+    return float(t) / world
+
+
+def _any(flag: bool, world: int, device: torch.device) -> bool:
+    if world == 1:
+        return flag
+    import torch.distributed as dist
+
+    t = torch.tensor([float(flag)], device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item() > 0)
+
+
+# ----------------------------------------------------------------------------------------------
+# optimisation, checkpoints, logs
+
+
+def lr_factor(step: int, conf: dict) -> float:
+    """Linear warmup to 1, then cosine to ``min_lr_ratio`` at ``steps``."""
+    o = conf["optim"]
+    warm, total, floor = o["warmup_steps"], conf["steps"], o["min_lr_ratio"]
+    if step < warm:
+        return (step + 1) / warm
+    p = min(1.0, (step - warm) / max(1, total - warm))
+    return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * p))
+
+
+def step_generator(seed: int, step: int, rank: int) -> torch.Generator:
+    """The diffusion noise / timestep generator of one (step, rank)."""
+    s = np.random.SeedSequence([seed, step, rank, 3]).generate_state(2, np.uint32)
+    return torch.Generator().manual_seed(int(s[0]) << 32 | int(s[1]))
+
+
+def rng_states() -> dict:
+    states = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),  # noqa: NPY002
+              "python": random.getstate()}
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def set_rng_states(states: dict) -> None:
+    torch.set_rng_state(states["torch"])
+    np.random.set_state(states["numpy"])  # noqa: NPY002
+    random.setstate(states["python"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """torch.save to a temporary sibling, fsync, then rename over ``path`` (atomic)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def export_model(model: torch.nn.Module, stem: str | os.PathLike, training: dict,
+                 dtype: torch.dtype = torch.float32) -> tuple[Path, Path]:
+    """``save_model`` to ``stem`` atomically (both files written beside, then renamed); ``dtype`` float16
+    halves the file (the schedule buffers stay float32; loading casts back to float32)."""
+    from rayinit.models import save_model
+
+    stem = Path(stem)
+    if dtype != torch.float32:
+        model = copy.deepcopy(model).to(dtype)
+        model.noise_scheduler.float()
+        training = {**training, "export_dtype": str(dtype).removeprefix("torch.")}
+    tmp = stem.with_name(f".{stem.name}.tmp")
+    weights, meta = save_model(model, tmp, training)
+    final = stem.with_name(stem.name + ".safetensors"), stem.with_name(stem.name + ".json")
+    os.replace(weights, final[0])
+    os.replace(meta, final[1])
+    os.chmod(final[0], 0o644)  # safetensors creates its file owner-only
+    return final
+
+
+class MetricsLog:
+    """``metrics.csv``: one row per log step; validation columns filled where validation ran."""
+
+    def __init__(self, path: Path, val_keys: list[str], resume_step: int | None) -> None:
+        self.path = path
+        self.fields = ["step", "loss", "lr", "sec_per_step"] + [f"val_{k}" for k in val_keys]
+        rows = []
+        if resume_step is not None and path.is_file():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, self.fields)
+            w.writeheader()
+            w.writerows({k: r.get(k, "") for k in self.fields} for r in rows)
+
+    def write(self, row: dict) -> None:
+        with open(self.path, "a", newline="") as f:
+            csv.DictWriter(f, self.fields).writerow({k: _fmt(row.get(k, "")) for k in self.fields})
+
+
+def _fmt(v) -> str:
+    return f"{v:.6g}" if isinstance(v, float) else str(v)
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    nb = device.type == "cuda"
+    return {k: v.to(device, non_blocking=nb) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# main
+
+
+def main(conf: dict | str | os.PathLike, out: str | os.PathLike | None = None, resume: bool = False,
+         max_steps: int | None = None, device: str | None = None, max_minutes: float | None = None,
+         export: str | os.PathLike | None = None, export_dtype: str = "float32",
+         val_at_end: bool = False, progress: bool = True, steps: int | None = None) -> dict:
+    """Train; returns {"step", "loss", "out", "val" (last validation or None), "wall_s", "cpu_s", "model"}.
+
+    Stops at ``max_steps`` (default: the schedule length) or once ``max_minutes`` of this session
+    have passed (then checkpoints). ``steps`` overrides the config's schedule length (e.g. to re-plan
+    the cosine on resume). ``export``: also write the final weights there (``export_dtype``).
+    """
+    conf = load_config(conf)
+    if steps is not None:
+        if steps < 1:
+            raise ValueError(f"steps must be >= 1, got {steps}")
+        conf["steps"] = steps
+    from tqdm import tqdm
+
+    from rayinit.models import build_model, count_parameters
+
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("--device cuda requested but CUDA is not available")
+    import torch.distributed as dist
+
+    owns_group = not (dist.is_available() and dist.is_initialized())
+    rank, world, local = dist_setup(device)
+    dev = torch.device(f"cuda:{local}" if device == "cuda" else device)
+    if conf["threads"]:
+        torch.set_num_threads(int(conf["threads"]))
+    out = Path(out or REPO / "runs" / conf["name"])
+    ckpt_path = out / "checkpoint.pt"
+    if resume and not ckpt_path.is_file():
+        raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+    if not resume and ckpt_path.is_file():
+        raise FileExistsError(f"{ckpt_path} exists: pass --resume to continue it, or choose another --out")
+    end = conf["steps"] if max_steps is None else max_steps
+    batches = StepBatches(conf, rank, world)  # checks data roots early
+
+    torch.manual_seed(conf["seed"])
+    np.random.seed(conf["seed"])  # noqa: NPY002 - the legacy global generator, for third-party code
+    random.seed(conf["seed"])
+    model = build_model(conf["model"], conf["dinov2_weights"]).to(dev)
+    params = [p for p in model.parameters() if p.requires_grad]
+    o = conf["optim"]
+    opt = torch.optim.AdamW(params, lr=o["lr"], betas=tuple(o["betas"]), weight_decay=o["weight_decay"])
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, conf))
+    use_amp = dev.type == "cuda" and conf["amp"] != "none"
+    amp_dtype = torch.float16 if conf["amp"] == "fp16" else torch.bfloat16
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and conf["amp"] == "fp16")
+    step, totals = 0, {"wall_s": 0.0, "cpu_s": 0.0}
+    if resume:
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        scaler.load_state_dict(state["scaler"])
+        step, totals = state["step"], state["totals"]
+        set_rng_states(state["rng"])
+        if state.get("world_size", 1) != world and rank == 0:
+            print(f"note: checkpoint written with {state['world_size']} processes, resuming with {world}: "
+                  "data continue from the same step but the per-rank split differs", file=sys.stderr)
+    net = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        net = DDP(model, device_ids=[local] if dev.type == "cuda" else None,
+                  find_unused_parameters=conf["find_unused_parameters"])
+
+    val_keys = val_lib.metric_keys(conf["val"])
+    log = None
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(conf, indent=2) + "\n")
+        log = MetricsLog(out / "metrics.csv", val_keys, step if resume else None)
+        n_par = count_parameters(model)["total"]
+        print(f"rayinit train {conf['name']}: mode {conf['mode']}, {n_par / 1e6:.2f} M parameters, "
+              f"{world} process(es) on {dev}, batch {conf['batch_size']} x {world}, steps {step} -> {end}, "
+              f"out {out}", file=sys.stderr)
+    val_scenes = None
+
+    def checkpoint() -> None:
+        if rank != 0:
+            return
+        state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                 "scaler": scaler.state_dict(), "step": step, "totals": totals, "rng": rng_states(),
+                 "config": conf, "world_size": world}
+        save_checkpoint(ckpt_path, state)
+        export_model(model, out / "latest", _training_info(conf, step, totals, world))
+
+    def validate() -> dict:
+        nonlocal val_scenes
+        if val_scenes is None:
+            val_scenes = val_lib.load_scenes(conf["val"])
+        model.eval()
+        res = val_lib.evaluate(model, conf["val"], scenes=val_scenes, device=dev)
+        model.train()
+        return res
+
+    loader = torch.utils.data.DataLoader(
+        batches, batch_size=None, sampler=range(step, end), num_workers=conf["num_workers"],
+        pin_memory=dev.type == "cuda", prefetch_factor=2 if conf["num_workers"] else None,
+        worker_init_fn=_worker_init if conf["num_workers"] else None)
+    t_session = time.perf_counter()
+    bar = tqdm(total=end, initial=step, desc=f"train {conf['name']}", unit="step",
+               disable=rank != 0 or not progress, file=sys.stderr,
+               mininterval=1.0 if sys.stderr.isatty() else 30.0, dynamic_ncols=True)
+    losses, times, last_val, loss_avg = [], [], None, float("nan")
+    model.train()
+    t_prev, c_prev = time.perf_counter(), time.process_time()
+    stopped_early = False
+    for data in loader:
+        batch = _to_device(data, dev)
+        ctx = torch.autocast("cuda", dtype=amp_dtype) if use_amp else nullcontext()
+        with ctx:
+            loss = net(batch, generator=step_generator(conf["seed"], step, rank))["loss"]
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        if o["clip_grad"]:
+            scaler.unscale_(opt)
+            torch.nn.utils.clip_grad_norm_(params, o["clip_grad"])
+        scaler.step(opt)
+        scaler.update()
+        lr = opt.param_groups[0]["lr"]
+        sched.step()
+        step += 1
+        now, cnow = time.perf_counter(), time.process_time()
+        times.append(now - t_prev)
+        totals["wall_s"] += now - t_prev
+        totals["cpu_s"] += cnow - c_prev
+        t_prev, c_prev = now, cnow
+        losses.append(float(loss.detach()))
+        if not math.isfinite(losses[-1]):
+            raise FloatingPointError(f"loss is {losses[-1]} at step {step}")
+        bar.update(1)
+        timeout = max_minutes is not None and (now - t_session) / 60 >= max_minutes
+        stop = _any(timeout, world, dev) and step < end
+        row = None
+        if step % conf["log_every"] == 0 or step == end or stop:
+            loss_avg = _all_mean(float(np.mean(losses)), world, dev)
+            row = {"step": step, "loss": loss_avg, "lr": lr, "sec_per_step": float(np.mean(times))}
+            bar.set_postfix(loss=f"{loss_avg:.4f}", lr=f"{lr:.2e}", s_step=f"{np.mean(times):.2f}")
+            losses, times = [], []
+        periodic = bool(conf["val_every"]) and step % conf["val_every"] == 0
+        do_val = periodic or (val_at_end and (step == end or stop))
+        if do_val and rank == 0:
+            t_val = time.perf_counter()
+            last_val = validate()
+            row = row or {"step": step}
+            row.update({f"val_{k}": last_val[k] for k in val_keys})
+            summary = ", ".join(f"{k} {last_val[k]:.3f}" for k in val_keys if k.endswith("mean"))
+            bar.write(f"step {step}: validation {summary} ({time.perf_counter() - t_val:.0f} s)")
+            t_prev += time.perf_counter() - t_val  # validation time is not step time
+        if row is not None and rank == 0:
+            log.write(row)
+        if step % conf["checkpoint_every"] == 0 or step == end or stop:
+            checkpoint()
+        if stop:
+            stopped_early = True
+            bar.write(f"stopping at step {step}: --max-minutes {max_minutes} reached")
+            break
+    bar.close()
+    if step > 0 and not ckpt_path.is_file() and rank == 0:
+        checkpoint()
+    if export is not None and rank == 0:
+        dtype = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}[export_dtype]
+        paths = export_model(model, export, _training_info(conf, step, totals, world), dtype)
+        print(f"exported {paths[0]} ({paths[0].stat().st_size / 1e6:.1f} MB)", file=sys.stderr)
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+        if owns_group:
+            dist.destroy_process_group()
+    return {"step": step, "loss": loss_avg, "out": out, "val": last_val, "stopped_early": stopped_early,
+            **totals, "model": model, "rank": rank, "world_size": world}
+
+
+def _training_info(conf: dict, step: int, totals: dict, world: int) -> dict:
+    return {"train_config": conf["name"], "step": step, "batch_size": conf["batch_size"], "world_size": world,
+            "data": conf["data"], "wall_s": round(totals["wall_s"], 1), "cpu_s": round(totals["cpu_s"], 1)}
+
+
+def _worker_init(worker_id: int) -> None:
+    from rayinit.data.collate import worker_init
+
+    worker_init(worker_id)
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``train`` sub-command."""
+    parser = subparsers.add_parser(
+        "train", help="train a ray model (diffusion / regression / R+T) on synthetic scenes, folders or CO3D",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", required=True, help="train config JSON (or a name in configs/train)")
+    parser.add_argument("--out", default=None, help="run folder (default runs/<config name>)")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    parser.add_argument("--max-steps", type=int, default=None, metavar="N",
+                        help="stop at global step N (default: the config's steps; the lr schedule "
+                        "always spans the config's steps)")
+    parser.add_argument("--steps", type=int, default=None, metavar="S",
+                        help="override the config's schedule length (warmup + cosine over S steps)")
+    parser.add_argument("--max-minutes", type=float, default=None, metavar="M",
+                        help="stop cleanly (checkpoint) after M minutes of this session")
+    parser.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
+    parser.add_argument("--export", default=None, metavar="STEM",
+                        help="also write the final weights to STEM.safetensors + STEM.json")
+    parser.add_argument("--export-dtype", default="float32", choices=("float32", "float16", "bfloat16"))
+    parser.add_argument("--val-at-end", action="store_true", help="validate once more at the last step")
+    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    parser.set_defaults(func=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    res = main(args.config, args.out, args.resume, args.max_steps, args.device, args.max_minutes, args.export,
+               args.export_dtype, args.val_at_end, not args.no_progress, args.steps)
+    if int(os.environ.get("RANK", "0")) == 0:
+        ckpt = res["out"] / "checkpoint.pt"
+        print(f"trained to step {res['step']} (loss {res['loss']:.4f}); checkpoint {ckpt}")
+    return 0
