@@ -19,13 +19,14 @@ from rayinit.models import (
     load_model,
     predict_cameras,
     prepare_inputs,
+    raymodel,
     resolve_config,
     save_model,
 )
 from rayinit.models.backbones import _DinoViT
 from rayinit.models.diffusion import NoiseScheduler, ddim_timesteps, project_rays
 from rayinit.models.dit import TimestepEmbedder, sinusoid_table
-from rayinit.models.raymodel import WEIGHTS_DIR, rays_to_prediction, rotation_6d_to_matrix
+from rayinit.models.raymodel import rays_to_prediction, rotation_6d_to_matrix
 
 torch.set_num_threads(2)
 
@@ -349,10 +350,11 @@ def test_checkpoint_errors(tmp_path):
         resolve_config(dict(meta["config"], mode="gan"))
 
 
-def test_default_model_missing_is_clear():
-    if (WEIGHTS_DIR / "default.safetensors").exists():
-        pytest.skip("the default model is shipped")
-    with pytest.raises(FileNotFoundError, match=r"default\.safetensors.*(train|save_model)"):
+def test_missing_model_name_is_clear(monkeypatch, tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"no_such_model\.safetensors.*shipped models: default"):
+        load_model("no_such_model")
+    monkeypatch.setattr(raymodel, "WEIGHTS_DIR", tmp_path)
+    with pytest.raises(FileNotFoundError, match=r"default\.safetensors.*shipped models: none.*train"):
         load_model("default")
 
 

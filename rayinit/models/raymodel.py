@@ -455,11 +455,11 @@ def load_model(name_or_path: str | Path | RayModel = "default",
         return _load_safetensors_model(weights, device)
     weights = WEIGHTS_DIR / f"{path.name}.safetensors"
     if not weights.is_file():
+        shipped = ", ".join(sorted(p.stem for p in WEIGHTS_DIR.glob("*.safetensors"))) or "none"
         raise FileNotFoundError(
-            f"no model named {path.name!r}: {weights} (+ .json) does not exist. The shipped default model "
-            "has not been trained yet: train it with scripts/train_default.sh (CPU config "
-            "configs/model/cpu.json; it exports with rayinit.models.save_model), or pass the path of a "
-            "model file or of a reference RayDiffusion checkpoint folder (models/co3d_diffusion)"
+            f"no model named {path.name!r}: {weights} (+ .json) does not exist (shipped models: {shipped}). "
+            "Pass the path of a model file (.safetensors + .json) or of a reference RayDiffusion checkpoint "
+            "folder (models/co3d_diffusion), or train one (scripts/train_default.sh, rayinit train)"
         )
     return _load_safetensors_model(weights, device)
 
