@@ -39,6 +39,7 @@ from PIL import Image, ImageOps
 from rayinit.align import Solution, colmap_camera
 from rayinit.images import ImageSet
 from rayinit.io import atomic_output, check_writable, write_transforms
+from rayinit.io.nerfstudio import json_default
 from rayinit.scene import Cameras, Scene
 
 log = logging.getLogger("rayinit")
@@ -157,16 +158,6 @@ def image_records(solution: Solution, image_set: ImageSet) -> list[dict]:
             rec["processed_at"] = list(image.work_size)
         records.append(rec)
     return records
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"cannot write {type(value).__name__} to JSON")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -402,5 +393,5 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
                               "y down, z forward); K in pixels of the upright original image, top-left "
                               "pixel centre (0.5, 0.5); reprojection errors in original pixels"}
         full.setdefault("timings", {})["export"] = time.perf_counter() - t_start
-        (tmp / "report.json").write_text(json.dumps(full, indent=1, default=_json_default) + "\n")
+        (tmp / "report.json").write_text(json.dumps(full, indent=1, default=json_default) + "\n")
     return out_dir

@@ -7,6 +7,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 import pytest  # noqa: E402
+import torch  # noqa: E402
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -17,3 +18,19 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"shared data not found at {SHARED_DATA}")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory) -> Path:
+    """A tiny random-weights ray model (perturbed so its rays depend on the input), saved as a file."""
+    from rayinit.models import RayModel, save_model
+
+    torch.manual_seed(0)
+    config = {"name": "tiny_test", "mode": "diffusion", "image_size": 64, "grid": 4,
+              "backbone": {"name": "cnn", "feature_dim": 32, "channels": [8, 16, 16]},
+              "transformer": {"hidden": 32, "depth": 2, "heads": 2, "mlp_ratio": 2.0, "max_images": 8}}
+    model = RayModel(config).eval()
+    for p in model.ray_predictor.parameters():
+        p.data.add_(0.3 * torch.randn_like(p))
+    weights, _ = save_model(model, tmp_path_factory.mktemp("model") / "tiny")
+    return weights

@@ -9,11 +9,9 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
-import torch
 from PIL import Image
 
 from rayinit.io import read_transforms
-from rayinit.models import RayModel, save_model
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -26,18 +24,6 @@ def load(name: str):
     spec.loader.exec_module(module)
     return module
 
-
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory) -> Path:
-    torch.manual_seed(1)
-    config = {"name": "tiny_test", "mode": "diffusion", "image_size": 64, "grid": 4,
-              "backbone": {"name": "cnn", "feature_dim": 32, "channels": [8, 16, 16]},
-              "transformer": {"hidden": 32, "depth": 2, "heads": 2, "mlp_ratio": 2.0, "max_images": 8}}
-    model = RayModel(config).eval()
-    for p in model.ray_predictor.parameters():
-        p.data.add_(0.3 * torch.randn_like(p))
-    weights, _ = save_model(model, tmp_path_factory.mktemp("model") / "tiny")
-    return weights
 
 
 def fox_folder(tmp_path: Path, names: list[str], extra_noise: bool = False) -> Path:

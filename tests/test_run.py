@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
-import torch
 from PIL import Image, ImageOps
 from scipy.spatial.transform import Rotation
 
@@ -19,7 +18,6 @@ from rayinit.conventions import apply_similarity, camera_centers, world_to_camer
 from rayinit.data.synthetic import synthesize
 from rayinit.io import read_ply, read_scene, read_transforms
 from rayinit.metrics import evaluate_cameras, rotation_angle_deg
-from rayinit.models import RayModel, save_model
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FOX6 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg", "0022.jpg", "0025.jpg"]
@@ -32,19 +30,6 @@ def need_shared(scene: str) -> Path:
         pytest.skip(f"shared data not found at {SHARED}")
     return SHARED / scene
 
-
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory) -> Path:
-    """A tiny random-weights ray model (perturbed so its rays depend on the input), saved as a file."""
-    torch.manual_seed(0)
-    config = {"name": "tiny_test", "mode": "diffusion", "image_size": 64, "grid": 4,
-              "backbone": {"name": "cnn", "feature_dim": 32, "channels": [8, 16, 16]},
-              "transformer": {"hidden": 32, "depth": 2, "heads": 2, "mlp_ratio": 2.0, "max_images": 8}}
-    model = RayModel(config).eval()
-    for p in model.ray_predictor.parameters():
-        p.data.add_(0.3 * torch.randn_like(p))
-    weights, _ = save_model(model, tmp_path_factory.mktemp("model") / "tiny")
-    return weights
 
 
 def textured(w, h, seed):

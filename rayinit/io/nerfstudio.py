@@ -186,7 +186,8 @@ def relative_path(path: str | os.PathLike, base: Path) -> str:
     return Path(os.path.relpath(path, base)).as_posix()
 
 
-def _json_default(value: Any) -> Any:
+def json_default(value: Any) -> Any:
+    """``json.dumps`` fallback for numpy arrays and scalars and paths (posix)."""
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
@@ -256,9 +257,9 @@ def write_transforms(
         from rayinit.io import write_ply
 
         meta["ply_file_path"] = relative_path(ply_path, base)
-        text = json.dumps(meta, indent=2, default=_json_default)  # fail before writing anything
+        text = json.dumps(meta, indent=2, default=json_default)  # fail before writing anything
         write_ply(ply_path, scene.points, scene.colors, overwrite=overwrite)
     else:
-        text = json.dumps(meta, indent=2, default=_json_default)
+        text = json.dumps(meta, indent=2, default=json_default)
     atomic_write_text(path, text + "\n", overwrite=overwrite)
     return path
