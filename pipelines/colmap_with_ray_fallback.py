@@ -47,12 +47,8 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
         solution = partial
         if partial is None or not partial.posed.all():
             predictions = run.predict(image_set, model=model)
-            chosen, _ = refine.select_sample(predictions, refine.verified_matches(database, image_set))
-            solution = align.merge(align.confs["default"], predictions[chosen], image_set, partial)
-            refine.prepare_database(refine.confs["default"], database, work / "refine.db", solution,
-                                    image_set)
-            solution = refine.main(refine.confs["default"], solution, image_set, work / "refine.db",
-                                   work / "refine")
+            solution = refine.place_and_refine(align.confs["default"], refine.confs["default"], predictions,
+                                               image_set, database, partial, work)
         export.main(export.confs["default"], solution, image_set, out, overwrite=overwrite)
     return solution
 

@@ -25,13 +25,9 @@ def main(photos: Path, out: Path, model: str = "default", bboxes: Path | None = 
         solution = result.solution
         if not result.complete:  # place the rest from the learned prediction, then refine them
             predictions = run.predict(image_set, model=model)
-            chosen, _ = refine.select_sample(predictions, refine.verified_matches(result.database, image_set))
             partial = solution if result.n_registered >= 2 else None
-            solution = align.merge(align.confs["default"], predictions[chosen], image_set, partial)
-            refine.prepare_database(refine.confs["default"], result.database, work / "refine.db", solution,
-                                    image_set)
-            solution = refine.main(refine.confs["default"], solution, image_set, work / "refine.db",
-                                   work / "refine")
+            solution = refine.place_and_refine(align.confs["default"], refine.confs["default"], predictions,
+                                               image_set, result.database, partial, work)
         export.main(export.confs["default"], solution, image_set, out, overwrite=overwrite)
     return solution
 

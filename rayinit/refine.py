@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from rayinit.align import Solution, colmap_camera, fit_similarity, set_points
+from rayinit.align import Solution, colmap_camera, fit_similarity, merge, set_points
 from rayinit.epipolar import fundamental_matrix
 from rayinit.images import ImageSet
 from rayinit.metrics import rotation_angle_deg
@@ -428,3 +428,15 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, database: str | os
     log.info("refinement: %d of %d predicted images refined by BA, %d points", info["refined"],
              len(refine_ids), info["points"])
     return sol
+
+
+def place_and_refine(align_conf: dict, conf: dict, predictions: list[dict], image_set: ImageSet,
+                     database: str | os.PathLike, partial: Solution | None, work: Path) -> Solution:
+    """Learned predictions (world-to-camera OpenCV, best first) -> the sample most consistent with the
+    verified matches of ``database``, merged with the ``partial`` SfM solution (None: prediction alone)
+    and refined by bundle adjustment (``main``); ``work`` holds the refinement database and models."""
+    chosen, _ = select_sample(predictions, verified_matches(database, image_set, conf["min_inliers"]))
+    solution = merge(align_conf, predictions[chosen], image_set, partial)
+    work = Path(work)
+    prepare_database(conf, database, work / "refine.db", solution, image_set)
+    return main(conf, solution, image_set, work / "refine.db", work / "refine")
