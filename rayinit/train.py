@@ -8,8 +8,11 @@ Data are a pure function of (seed, step, rank): step s of rank r uses the sample
 (s * world + r) * B + j, so resuming needs only the step number and batches never repeat across ranks.
 On-the-fly synthetic scenes draw one N per step (the same on every rank: equal work, no padding);
 finite datasets (scene folders, CO3D) walk a seeded permutation per epoch (a stateless
-DistributedSampler) and pad mixed N. The diffusion noise generator is re-seeded per (seed, step, rank),
-so ``--resume`` continues exactly: model, optimizer, scheduler, scaler, step and RNG states are saved.
+DistributedSampler) and pad mixed N. Source "mix" makes each sample real (a train scene of the split
+``data.real_split``, with photometric and wide-baseline view augmentation) with probability
+``data.real_ratio``, else synthetic, all with the step's N. The diffusion noise generator is re-seeded
+per (seed, step, rank), so ``--resume`` continues exactly: model, optimizer, scheduler, scaler, step and
+RNG states are saved. ``init_from`` starts a fresh run from saved weights (fine-tuning; fresh optimizer).
 
 Outputs in ``--out`` (default ``runs/<config name>``): ``checkpoint.pt`` (atomic, every
 ``checkpoint_every`` steps and at the end), ``latest.safetensors`` + ``latest.json`` (``save_model``),
@@ -43,8 +46,8 @@ DEFAULT_CONF: dict = {
     "model": "cpu",  # a configs/model name, a JSON path (relative to the repo or the config) or a dict
     "mode": None,  # optional override of the model config's mode
     "data": {
-        "source": "synthetic",  # "synthetic" (rendered on the fly) | "folder" | "co3d"
-        "root": None,  # folder(s) of scenes ("folder") or the CO3D root ("co3d")
+        "source": "synthetic",  # "synthetic" (rendered on the fly) | "folder" | "co3d" | "mix"
+        "root": None,  # folder(s) of scenes ("folder"), the CO3D root ("co3d"), or the split's root ("mix")
         "n_views": [2, 8],
         "seed": 0,
         "augment": True,
@@ -55,6 +58,9 @@ DEFAULT_CONF: dict = {
         "split": "train",  # co3d
         "subset": "fewview_dev",  # co3d
         "repeats": 1,  # folder, co3d
+        "real_split": "train_real",  # mix: the split (configs/splits) whose train scenes are the real ones
+        "real_ratio": 0.5,  # mix: probability that a sample is real (else synthetic)
+        "wide_prob": 0.5,  # mix: probability that a real sample's views are wide-baseline ones
     },
     "batch_size": 4,  # scenes per step per process
     "steps": 1000,  # length of the lr schedule (and default stopping step)
@@ -69,10 +75,11 @@ DEFAULT_CONF: dict = {
     "val_every": 1000,  # 0: never (except with --val-at-end)
     "val": copy.deepcopy(val_lib.DEFAULT_CONF),
     "dinov2_weights": None,  # for DINOv2 backbones (else $RAYINIT_DINOV2_WEIGHTS)
+    "init_from": None,  # fresh runs: start from these weights (a model path or name load_model accepts)
     "find_unused_parameters": False,
     "_comment": "",  # free text, ignored
 }
-_SOURCES = ("synthetic", "folder", "co3d")
+_SOURCES = ("synthetic", "folder", "co3d", "mix")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -134,6 +141,11 @@ def load_config(config: str | os.PathLike | dict) -> dict:
     if not 1 <= lo <= hi <= model_conf["transformer"]["max_images"]:
         top = model_conf["transformer"]["max_images"]
         raise ValueError(f"data.n_views {nv} must lie in 1..max_images={top}")
+    for key in ("real_ratio", "wide_prob"):
+        if isinstance(data[key], bool) or not isinstance(data[key], int | float) or not 0 <= data[key] <= 1:
+            raise ValueError(f"data.{key} must be a number in [0, 1], got {data[key]!r}")
+    if conf["init_from"] is not None and not isinstance(conf["init_from"], str):
+        raise ValueError(f"init_from must be a model path or name (or null), got {conf['init_from']!r}")
     for key in ("batch_size", "steps", "log_every", "checkpoint_every"):
         if not isinstance(conf[key], int) or conf[key] < 1:
             raise ValueError(f"train config {key} must be a positive int, got {conf[key]!r}")
@@ -148,7 +160,12 @@ def load_config(config: str | os.PathLike | dict) -> dict:
 
 
 class StepBatches(torch.utils.data.Dataset):
-    """Item ``step`` = this rank's collated batch of that step (see the module docstring)."""
+    """Item ``step`` = this rank's collated batch of that step (see the module docstring).
+
+    Source "mix": every sample of a step has the step's N; the sample at global position p is real with
+    probability ``data.real_ratio`` (drawn from (seed, p)), else the synthetic sample p. Real samples
+    walk a seeded permutation of the split's train scenes per epoch, with fresh views every epoch.
+    """
 
     def __init__(self, conf: dict, rank: int = 0, world: int = 1) -> None:
         from rayinit.data.crops import CropConfig
@@ -159,7 +176,9 @@ class StepBatches(torch.utils.data.Dataset):
         self.grid = conf["model"]["grid"]
         nv = self.data["n_views"]
         self.n_views = (nv, nv) if isinstance(nv, int) else tuple(nv)
-        self.finite = None if self.data["source"] == "synthetic" else self._finite_dataset()
+        source = self.data["source"]
+        self.finite = None if source in ("synthetic", "mix") else self._finite_dataset()
+        self.real = self._real_dataset() if source == "mix" else None
         self._synthetic: dict[int, torch.utils.data.Dataset] = {}
 
     def _finite_dataset(self) -> torch.utils.data.Dataset:
@@ -178,6 +197,26 @@ class StepBatches(torch.utils.data.Dataset):
 
         return SceneFolderDataset(roots, **common)
 
+    def _real_dataset(self) -> torch.utils.data.Dataset:
+        """The split's train scenes (validation scenes never), each able to give the largest N; index
+        e * S + k is scene k's draw of epoch e (``repeats`` makes room for 2**40 epochs)."""
+        from rayinit.data.augment import PhotoAugConfig
+        from rayinit.data.scene_dataset import SceneFolderDataset
+        from rayinit.data.splits import load_split
+
+        d = self.data
+        try:
+            split = load_split(d["real_split"], d["root"])
+        except FileNotFoundError as err:
+            raise FileNotFoundError(f"{err} (data.real_split / data.root of the train config)") from err
+        if not split.train:
+            raise ValueError(f"split {split.name}: no training scene under {split.root}")
+        n_max = self.n_views[1]
+        photometric = PhotoAugConfig() if d["augment"] else None
+        return SceneFolderDataset(split.train, n_views=(n_max, n_max), repeats=2**40, seed=d["seed"],
+                                  augment=d["augment"], crop=self.crop, grid=self.grid,
+                                  wide_prob=d["wide_prob"], photometric=photometric)
+
     def __len__(self) -> int:
         return 2**62
 
@@ -194,13 +233,37 @@ class StepBatches(torch.utils.data.Dataset):
         base = (step * self.world + self.rank) * self.batch_size
         return list(range(base, base + self.batch_size))
 
+    def step_views(self, step: int) -> int:
+        """N of every sample of ``step`` (on-the-fly sources: synthetic, mix)."""
+        rng = np.random.default_rng([self.data["seed"], step, 7])
+        return int(rng.integers(self.n_views[0], self.n_views[1] + 1))
+
+    def is_real(self, position: int) -> bool:
+        """Source "mix": whether the sample at global ``position`` is a real one."""
+        draw = np.random.default_rng([self.data["seed"], position, 13]).random()
+        return bool(draw < self.data["real_ratio"])
+
+    def _real_sample(self, position: int, n: int) -> dict:
+        S = len(self.real.scenes)
+        epoch = position // S
+        scene = int(np.random.default_rng([self.data["seed"], epoch, 17]).permutation(S)[position % S])
+        return self.real.sample(epoch * S + scene, n)
+
+    def _mixed_sample(self, position: int, n: int) -> dict:
+        if self.is_real(position):
+            return self._real_sample(position, n)
+        sample = self._synthetic_for(n)[position]
+        sample.pop("scene_seed")  # real samples have none: keep the keys equal for collation
+        return sample
+
     def __getitem__(self, step: int) -> dict:
         from rayinit.data.collate import pad_collate
 
+        if self.real is not None:
+            n = self.step_views(step)
+            return pad_collate([self._mixed_sample(p, n) for p in self.indices(step)])
         if self.finite is None:
-            n = int(np.random.default_rng([self.data["seed"], step, 7]).integers(self.n_views[0],
-                                                                               self.n_views[1] + 1))
-            ds = self._synthetic_for(n)
+            ds = self._synthetic_for(self.step_views(step))
             return pad_collate([ds[i] for i in self.indices(step)])
         L = len(self.finite)
         samples = []
@@ -345,6 +408,52 @@ def _to_device(batch: dict, device: torch.device) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
+# fine-tuning
+
+
+def _model_source(name: str) -> str | Path:
+    """``init_from`` -> what ``load_model`` takes: a bare name as is (a shipped model), a path as given
+    if absolute or found from the working directory, else from the repository root."""
+    p = Path(name)
+    if len(p.parts) == 1 and not p.suffix:
+        return name
+    local = p.exists() or p.with_name(p.name + ".safetensors").exists()
+    return p if p.is_absolute() or local else REPO / p
+
+
+def _flatten(conf: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in conf.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def config_diff(a: dict, b: dict) -> list[str]:
+    """Model config entries (dotted) where ``a`` and ``b`` differ, as 'key: a vs b' (names and training
+    records left out)."""
+    fa, fb = _flatten(a), _flatten(b)
+    keys = sorted(k for k in set(fa) | set(fb) if k.split(".")[0] not in ("name", "training"))
+    return [f"{k}: {fa.get(k)!r} vs {fb.get(k)!r}" for k in keys if fa.get(k) != fb.get(k)]
+
+
+def init_weights(model: torch.nn.Module, source: str) -> None:
+    """Load the weights of model ``source`` (a path or name ``load_model`` accepts) into ``model``, strictly;
+    ValueError with the mismatched keys and the differing config entries if they do not fit."""
+    from rayinit.models import load_model
+    from rayinit.models.raymodel import load_state_dict_strict
+
+    init = load_model(_model_source(source))
+    try:
+        load_state_dict_strict(model, init.state_dict(), f"init_from {source!r}")
+    except ValueError as err:
+        diff = "; ".join(config_diff(init.config, model.config)) or "none"
+        raise ValueError(f"{err}. Model config entries that differ (init_from vs this run): {diff}") from err
+
+
+# ----------------------------------------------------------------------------------------------
 # main
 
 
@@ -389,7 +498,10 @@ def main(conf: dict | str | os.PathLike, out: str | os.PathLike | None = None, r
     torch.manual_seed(conf["seed"])
     np.random.seed(conf["seed"])  # noqa: NPY002 - the legacy global generator, for third-party code
     random.seed(conf["seed"])
-    model = build_model(conf["model"], conf["dinov2_weights"]).to(dev)
+    model = build_model(conf["model"], conf["dinov2_weights"])
+    if conf["init_from"] and not resume:
+        init_weights(model, conf["init_from"])
+    model = model.to(dev)
     params = [p for p in model.parameters() if p.requires_grad]
     o = conf["optim"]
     opt = torch.optim.AdamW(params, lr=o["lr"], betas=tuple(o["betas"]), weight_decay=o["weight_decay"])
@@ -527,7 +639,8 @@ def main(conf: dict | str | os.PathLike, out: str | os.PathLike | None = None, r
 
 def _training_info(conf: dict, step: int, totals: dict, world: int) -> dict:
     return {"train_config": conf["name"], "step": step, "batch_size": conf["batch_size"], "world_size": world,
-            "data": conf["data"], "wall_s": round(totals["wall_s"], 1), "cpu_s": round(totals["cpu_s"], 1)}
+            "data": conf["data"], "init_from": conf["init_from"], "wall_s": round(totals["wall_s"], 1),
+            "cpu_s": round(totals["cpu_s"], 1)}
 
 
 def _worker_init(worker_id: int) -> None:

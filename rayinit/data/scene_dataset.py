@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from rayinit.data.augment import PhotoAugConfig, augment_photo, to_uint8
 from rayinit.data.crops import CropConfig, choose_box, crop_image, normalize_image
 from rayinit.geometry import cameras_to_rays, ndc_coordinates, normalize_scene
 from rayinit.scene import Cameras, Scene
@@ -76,12 +77,14 @@ def make_sample(
     images: Sequence[np.ndarray], cameras: Cameras, scene_id: str, *,
     bboxes: Sequence[np.ndarray | None] | None = None, masks: Sequence[np.ndarray | None] | None = None,
     crop: CropConfig = DEFAULT_CROP, grid: int = 16, rng: np.random.Generator | None = None,
-    view_ids: Sequence[int] | None = None,
+    view_ids: Sequence[int] | None = None, photometric: PhotoAugConfig | None = None,
 ) -> dict:
     """N full images (H, W, 3) uint8 with world-to-camera OpenCV ``cameras`` -> one sample dict.
 
     Crop boxes come from ``bboxes`` (object boxes), else ``masks``, else the centre square; ``rng``
-    jitters them. Cameras are normalised (``geometry.normalize_scene``) before computing the rays.
+    jitters them. With ``rng`` and ``photometric`` the crops are also augmented (``augment.augment_photo``,
+    from a generator drawn after the boxes, so the boxes do not change). Cameras are normalised
+    (``geometry.normalize_scene``) before computing the rays.
     """
     n = len(images)
     if len(cameras) != n:
@@ -89,12 +92,13 @@ def make_sample(
     for i, img in enumerate(images):
         if tuple(img.shape[1::-1]) != tuple(cameras.sizes[i]):
             raise ValueError(f"view {i}: image is {img.shape[1::-1]} (W, H), its camera {cameras.sizes[i]}")
-    boxes, crops = [], []
-    for i, img in enumerate(images):
-        box = choose_box(tuple(cameras.sizes[i]), None if bboxes is None else bboxes[i],
-                         None if masks is None else masks[i], crop, rng)
-        boxes.append(box)
-        crops.append(normalize_image(crop_image(img[..., :3], box, crop.size)))
+    boxes = [choose_box(tuple(cameras.sizes[i]), None if bboxes is None else bboxes[i],
+                        None if masks is None else masks[i], crop, rng) for i in range(n)]
+    crops = [crop_image(img[..., :3], box, crop.size) for img, box in zip(images, boxes, strict=True)]
+    if rng is not None and photometric is not None:
+        photo_rng = np.random.default_rng(rng.integers(2**63))
+        crops = [augment_photo(to_uint8(c), photo_rng, photometric) for c in crops]
+    crops = [normalize_image(c) for c in crops]
     boxes_t = torch.as_tensor(np.stack(boxes), dtype=torch.float64)
     R, t = torch.as_tensor(cameras.R), torch.as_tensor(cameras.t)
     K = torch.as_tensor(cameras.K)
@@ -241,6 +245,29 @@ def _masks_beside(folder: Path, scene: Scene) -> list[Path | None] | None:
     return found if any(m is not None for m in found) else scene.masks
 
 
+def optical_axes(R: np.ndarray) -> np.ndarray:
+    """World-to-camera rotations (N, 3, 3) -> unit optical axes (camera z in world) (N, 3)."""
+    axes = np.asarray(R, np.float64)[:, 2, :]
+    return axes / np.linalg.norm(axes, axis=1, keepdims=True)
+
+
+def wide_views(axes: np.ndarray, n: int, rng: np.random.Generator, top: int = 3) -> list[int]:
+    """``n`` distinct view ids with wide baselines: a random first view, then repeatedly one of the
+    ``top`` views whose optical axis has the largest smallest angle to the chosen ones (uniformly among
+    them); returned in random order."""
+    if not 1 <= n <= len(axes):
+        raise ValueError(f"cannot choose {n} of {len(axes)} views")
+    chosen = [int(rng.integers(len(axes)))]
+    nearest = np.full(len(axes), np.inf)
+    for _ in range(n - 1):
+        nearest = np.minimum(nearest, np.arccos(np.clip(axes @ axes[chosen[-1]], -1.0, 1.0)))
+        score = nearest.copy()
+        score[chosen] = -np.inf
+        best = np.argsort(-score, kind="stable")[: min(top, len(axes) - len(chosen))]
+        chosen.append(int(best[rng.integers(len(best))]))
+    return [chosen[i] for i in rng.permutation(n)]
+
+
 class SceneFolderDataset(MultiViewDataset):
     """Random N-view subsets of scene folders rayinit reads (transforms.json, COLMAP, LLFF, cameras.json).
 
@@ -248,21 +275,28 @@ class SceneFolderDataset(MultiViewDataset):
     of ``rayinit synth``: the fixed held-out synthetic test split). Index i is scene i % S, draw
     i // S (``repeats`` draws per scene). Boxes: ``bboxes.json`` in the scene folder, else masks (the
     reader's, or ``masks/<stem>.png``), else the centre square. Distorted images are undistorted.
+    Views are uniform draws, or with probability ``wide_prob`` wide-baseline ones (``wide_views``).
+    With ``augment``, crops jitter and, given ``photometric``, are photometrically augmented.
     """
 
     def __init__(
         self, roots: str | os.PathLike | Sequence[str | os.PathLike], n_views: int | tuple[int, int] = (2, 8),
         repeats: int = 1, seed: int = 0, augment: bool = False, crop: CropConfig = DEFAULT_CROP,
-        grid: int = 16, use_masks: bool = True,
+        grid: int = 16, use_masks: bool = True, wide_prob: float = 0.0,
+        photometric: PhotoAugConfig | None = None,
     ) -> None:
         from rayinit.io import read_scene
 
         super().__init__(n_views, seed, augment, crop, grid)
+        if not 0.0 <= wide_prob <= 1.0:
+            raise ValueError(f"wide_prob must lie in [0, 1], got {wide_prob}")
         roots = [roots] if isinstance(roots, str | os.PathLike) else list(roots)
         self.repeats, self.use_masks = repeats, use_masks
+        self.wide_prob, self.photometric = wide_prob, photometric
         self.folders: list[Path] = []
         self.scenes: list[Scene] = []
         self.bboxes: list[list[np.ndarray | None] | None] = []
+        self.axes: list[np.ndarray] = []
         for folder in (f for root in roots for f in find_scenes(root)):
             scene = read_scene(folder)
             if len(scene) < self.n_views[0]:
@@ -272,6 +306,7 @@ class SceneFolderDataset(MultiViewDataset):
             self.folders.append(folder)
             self.scenes.append(scene)
             self.bboxes.append(read_bboxes(folder, scene))
+            self.axes.append(optical_axes(scene.cameras.R))
         if not self.scenes:
             raise ValueError(f"no usable scene in {roots}")
 
@@ -281,19 +316,38 @@ class SceneFolderDataset(MultiViewDataset):
     def available(self, index: int) -> int:
         return len(self.scenes[index % len(self.scenes)])
 
+    def choose_views(self, index: int, n: int, rng: np.random.Generator) -> list[int]:
+        """The view ids of sample ``index`` with ``n`` views: wide-baseline with probability ``wide_prob``
+        (its own stream), else uniform from ``rng``."""
+        k = index % len(self.scenes)
+        if self.wide_prob > 0:
+            wide_rng = self.rng(index, 2)
+            if wide_rng.random() < self.wide_prob:
+                return wide_views(self.axes[k], n, wide_rng)
+        return rng.choice(len(self.scenes[k]), n, replace=False).tolist()
+
     def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self):
+            raise IndexError(index)
+        return self.sample(index, self.num_views(index))
+
+    def sample(self, index: int, n: int) -> dict:
+        """Sample ``index`` with exactly ``n`` views (ValueError if its scene has fewer)."""
         if not 0 <= index < len(self):
             raise IndexError(index)
         k = index % len(self.scenes)
         scene, rng = self.scenes[k], self.rng(index)
-        ids = rng.choice(len(scene), self.num_views(index), replace=False).tolist()
+        if not 1 <= n <= len(scene):
+            raise ValueError(f"{self.folders[k].name}: cannot draw {n} of its {len(scene)} views")
+        ids = self.choose_views(index, n, rng)
         images, masks, cams = load_views(scene, ids, self.use_masks)
         boxes = None
         if self.bboxes[k] is not None:
             boxes = [_rescale_box(self.bboxes[k][i], scene.cameras.sizes[i], cams.sizes[j])
                      for j, i in enumerate(ids)]
         return make_sample(images, cams, self.folders[k].name, bboxes=boxes, masks=masks, crop=self.crop,
-                           grid=self.grid, rng=rng if self.augment else None, view_ids=ids)
+                           grid=self.grid, rng=rng if self.augment else None, view_ids=ids,
+                           photometric=self.photometric)
 
 
 def _rescale_box(box: np.ndarray | None, from_size: np.ndarray, to_size: np.ndarray) -> np.ndarray | None:
