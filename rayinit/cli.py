@@ -8,6 +8,7 @@ import sys
 
 # sub-command name -> module exposing ``register(subparsers)``; the parser it adds sets ``func``
 COMMANDS = {
+    "benchmark": "rayinit.benchmark",
     "convert": "rayinit.convert",
     "demo": "rayinit.demo",
     "run": "rayinit.run",

@@ -1,0 +1,455 @@
+"""``rayinit benchmark``: the paper's evaluation protocol for every pose initialiser on the same draws.
+
+Protocol (FACTS section 1, CO3D): for every scene, every N in ``n_views`` and draw d < ``draws``, N
+views are drawn by a generator seeded with (seed, scene index, N, d); each method poses those N images;
+rotation accuracy @5/15/30 deg over all ordered pairs (relative rotations R_j R_i^T), camera-centre
+accuracy @0.05/0.1/0.2 of the scene scale after the optimal similarity, and both AUCs
+(``rayinit.metrics.evaluate_cameras``). An image a method leaves without a pose counts as a failure in
+every pair it is in and as a centre failure (as the paper counts COLMAP). Per draw also: whether every
+image got a pose, and seconds.
+
+Methods (``[LABEL=]KIND[@MODEL]``; MODEL is anything ``rayinit.load_model`` takes):
+  diffusion   the ray diffusion model (deterministic DDPM to the model's stop step); default model "default"
+  regression  ray regression (default model "default_regression")
+  rt          the R+T regression baseline (default model "default_rt")
+  colmap      COLMAP alone: pycolmap SIFT, exhaustive matching, incremental mapping, largest model;
+              images it does not register are failures
+  auto        the whole ``rayinit run`` pipeline (SfM first, learned fallback with MODEL, alignment,
+              bundle-adjustment refinement), read back from the transforms.json it writes
+The learned methods see the object boxes from the scene's masks (``masks/``) where it has them, else
+centre crops, exactly as ``rayinit run --masks`` does.
+
+Scenes: the held-out synthetic split (``rayinit.evaluate``'s seeds, rendered once into ``--cache``),
+scene folders with known cameras (transforms.json, COLMAP, LLFF, cameras.json), and the validation
+scenes of a split file (``configs/splits``). Outputs in ``--output``: ``draws.jsonl`` (one record per
+draw and method, appended as they finish: ``--resume`` continues from it), then ``results.json``,
+``results.md``, ``accuracy_vs_n.png`` and ``auc_curves.png`` (``rayinit.benchmark_report``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+KINDS = ("diffusion", "regression", "rt", "colmap", "auto")
+DEFAULT_MODELS = {"diffusion": "default", "regression": "default_regression", "rt": "default_rt",
+                  "auto": "default"}
+LABELS = {"diffusion": "ray diffusion", "regression": "ray regression", "rt": "R+T regression",
+          "colmap": "COLMAP (SIFT)", "auto": "rayinit run (auto)"}
+
+confs = {
+    # the paper's protocol on the held-out synthetic split and the two real scenes of shared/data
+    "full": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 224},
+             "scenes": ["../shared/data/fox", "../shared/data/ethiopian_head"], "split": None,
+             "n_views": [2, 3, 4, 5, 6, 7, 8], "draws": 5, "seed": 0,
+             "methods": ["diffusion", "regression", "rt", "colmap", "auto"], "run_conf": "default"},
+    # a rerunnable check: 10 synthetic scenes, N in {3, 8}, 2 draws (under 10 minutes on 2 CPU cores)
+    "quick": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 224}, "scenes": [], "split": None,
+              "n_views": [3, 8], "draws": 2, "seed": 0,
+              "methods": ["diffusion", "regression", "rt", "colmap", "auto"], "run_conf": "default"},
+    # the real validation scenes of configs/splits/train_real.json (issue: real photos in training)
+    "real_val": {"synthetic": None, "scenes": [], "split": "train_real", "n_views": [3, 5, 8], "draws": 5,
+                 "seed": 0, "methods": ["diffusion", "colmap", "auto"], "run_conf": "default"},
+}
+
+
+@dataclass
+class Method:
+    """One method of the benchmark: ``label`` (table row), ``kind`` (KINDS), ``model`` (learned kinds and
+    auto), or ``func`` (Python API only: ``func(image_set, work_dir) -> (R, t, valid)``)."""
+
+    label: str
+    kind: str
+    model: str | None = None
+    func: Callable | None = None
+
+
+def parse_method(spec: str | Method) -> Method:
+    """``[LABEL=]KIND[@MODEL]`` -> Method (e.g. ``mixed=diffusion@runs/mixed_cpu/latest``)."""
+    if isinstance(spec, Method):
+        return spec
+    label, _, rest = spec.rpartition("=")
+    kind, _, model = rest.partition("@")
+    if kind not in KINDS:
+        raise ValueError(f"unknown method {kind!r} in {spec!r}: choose from {', '.join(KINDS)}")
+    if model and kind == "colmap":
+        raise ValueError(f"method {spec!r}: colmap takes no model")
+    model = model or DEFAULT_MODELS.get(kind)
+    default_label = LABELS[kind] if model == DEFAULT_MODELS.get(kind) else f"{LABELS[kind]} [{model}]"
+    return Method(label or default_label, kind, model)
+
+
+@dataclass
+class BenchScene:
+    """A scene of the benchmark: folder, group ("synthetic" / "real"), and its cameras (internal)."""
+
+    name: str
+    folder: Path
+    group: str
+    scene: object  # rayinit.scene.Scene
+
+
+def resolve(path: str | os.PathLike) -> Path:
+    from rayinit.data.splits import resolve_path
+
+    return resolve_path(path)
+
+
+def load_scenes(conf: dict, cache: Path) -> list[BenchScene]:
+    """The benchmark's scenes in order: synthetic split (written to ``cache`` if absent), then scene
+    folders, then the split's validation scenes. FileNotFoundError names a missing folder."""
+    from rayinit.data.scene_dataset import _masks_beside
+    from rayinit.io import read_scene
+
+    folders: list[tuple[Path, str]] = []
+    syn = conf.get("synthetic")
+    if syn:
+        root = cache / f"synthetic_views{syn['views']}_size{syn['size']}"
+        folders += [(synthetic_scene(root, syn["seed"] + k, syn["views"], syn["size"]), "synthetic")
+                    for k in range(syn["scenes"])]
+    for s in conf.get("scenes") or []:
+        folders.append((resolve(s), "real"))
+    if conf.get("split"):
+        from rayinit.data.splits import load_split
+
+        folders += [(p, "real") for p in load_split(conf["split"]).validation]
+    scenes = []
+    for folder, group in folders:
+        if not folder.exists():
+            raise FileNotFoundError(f"benchmark scene not found: {folder}")
+        scene = read_scene(folder)
+        if len(scene) < max(conf["n_views"]):
+            raise ValueError(f"{folder}: {len(scene)} views, fewer than N = {max(conf['n_views'])}")
+        scene.masks = _masks_beside(folder, scene)
+        scenes.append(BenchScene(folder.name, folder, group, scene))
+    if not scenes:
+        raise ValueError("the benchmark has no scenes (no synthetic split, scene folder or split)")
+    return scenes
+
+
+def synthetic_scene(root: Path, seed: int, views: int, size: int) -> Path:
+    """The held-out synthetic scene of ``seed`` under ``root``, rendered (atomically) if absent."""
+    from rayinit import synth
+    from rayinit.data.synthetic import synthesize
+    from rayinit.io.atomic import atomic_output
+
+    folder = root / synth.scene_name(seed)
+    if not folder.is_dir():
+        root.mkdir(parents=True, exist_ok=True)
+        with atomic_output(folder) as tmp:
+            synth.write_scene(synthesize(seed, views, size), tmp)
+    return folder
+
+
+def draw_views(n_total: int, n: int, seed: int, scene_index: int, draw: int) -> list[int]:
+    """The view indices of draw ``draw`` of N = ``n`` from scene ``scene_index`` (seeded, no repeats)."""
+    rng = np.random.default_rng([seed, scene_index, n, draw, 17])
+    return sorted(rng.choice(n_total, n, replace=False).tolist())
+
+
+def stage_views(bench: BenchScene, ids: list[int], folder: Path) -> tuple[Path, Path | None]:
+    """Links to the drawn images (and masks, when every drawn view has one) under ``folder``."""
+    scene = bench.scene
+    images = folder / "images"
+    images.mkdir(parents=True)
+    for i in ids:
+        os.symlink(scene.images[i].absolute(), images / scene.images[i].name)
+    if scene.masks is None or any(scene.masks[i] is None or not Path(scene.masks[i]).is_file() for i in ids):
+        return images, None
+    masks = folder / "masks"
+    masks.mkdir()
+    for i in ids:
+        mask = Path(scene.masks[i])
+        os.symlink(mask.absolute(), masks / f"{scene.images[i].stem}{mask.suffix}")
+    return images, masks
+
+
+# ----------------------------------------------------------------------------------------------
+# methods: each returns (R (N, 3, 3), t (N, 3), valid (N,)) world-to-camera OpenCV, in image-set order
+
+
+_MODELS: dict[str, object] = {}
+
+
+def _model(name: str):
+    from rayinit.models import load_model
+
+    if name not in _MODELS:
+        _MODELS[name] = load_model(name)
+    return _MODELS[name]
+
+
+def _learned(method: Method, image_set, work: Path, run_conf: dict, seed: int) -> tuple:
+    from rayinit import run
+
+    kind = "regression" if method.kind in ("regression", "rt") else "diffusion"
+    pred = run.predict(image_set, model=_model(method.model), method=kind, seed=seed)[0]
+    return pred["R"], pred["t"], np.ones(len(image_set), bool), {}
+
+
+def _colmap(method: Method, image_set, work: Path, run_conf: dict, seed: int) -> tuple:
+    from rayinit import sfm
+
+    conf = {**run_conf["sfm"], "min_observations": 0, "seed": seed}
+    result = sfm.main(conf, image_set, work / "colmap")
+    sol = result.solution
+    return sol.R, sol.t, sol.posed, {"registered": int(sol.posed.sum()), "models": result.n_models}
+
+
+def _auto(method: Method, images_dir: Path, masks_dir: Path | None, work: Path, run_conf: dict,
+          seed: int) -> tuple:
+    from rayinit import export, run
+    from rayinit.io import read_transforms
+
+    conf = {**copy.deepcopy(run_conf), "export": export.confs["minimal"]}
+    report = run.main(images_dir, work / "auto", mode="auto", masks=masks_dir, model=method.model, seed=seed,
+                      conf=conf)
+    result = read_transforms(work / "auto" / "transforms.json")
+    names = sorted(p.name for p in images_dir.iterdir())
+    n = len(names)
+    R, t, valid = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.zeros(n, bool)
+    for k, name in enumerate(result.names):
+        j = names.index(Path(name).name)
+        R[j], t[j], valid[j] = result.cameras.R[k], result.cameras.t[k], True
+    sources = [r["source"] for r in report["images"]]
+    return R, t, valid, {"sources": {s: sources.count(s) for s in sorted(set(sources))}}
+
+
+# ----------------------------------------------------------------------------------------------
+# one draw
+
+
+def run_draw(job: dict) -> list[dict]:
+    """Every method on one draw: job = {scene (BenchScene), scene_index, n, draw, ids, methods, conf}.
+    Returns one record per method (metrics, errors, seconds, all_posed, extra)."""
+    from rayinit import images, run
+    from rayinit.metrics import evaluate_cameras
+
+    bench, ids, conf = job["scene"], job["ids"], job["conf"]
+    run_conf = run._merge_conf(conf["run_conf"])
+    gt = bench.scene.cameras.subset(ids)
+    order = np.argsort([bench.scene.images[i].name for i in ids], kind="stable")
+    gt_R, gt_t = gt.R[order], gt.t[order]
+    key = [conf["seed"], job["scene_index"], job["n"], job["draw"], 23]
+    seed = int(np.random.default_rng(key).integers(2**31))
+    records = []
+    with tempfile.TemporaryDirectory(prefix="rayinit-bench-") as tmp:
+        work = Path(tmp)
+        images_dir, masks_dir = stage_views(bench, ids, work / "input")
+        image_set = images.main(run_conf["images"], images_dir, work / "work", masks=masks_dir)
+        if len(image_set) != len(ids):
+            raise ValueError(f"{bench.name}: {len(ids) - len(image_set)} drawn image(s) unreadable")
+        for method in job["methods"]:
+            t0 = time.perf_counter()
+            extra, error = {}, None
+            try:
+                if method.func is not None:
+                    R, t, valid = method.func(image_set, work)
+                elif method.kind == "auto":
+                    R, t, valid, extra = _auto(method, images_dir, masks_dir, work, run_conf, seed)
+                elif method.kind == "colmap":
+                    R, t, valid, extra = _colmap(method, image_set, work, run_conf, seed)
+                else:
+                    R, t, valid, extra = _learned(method, image_set, work, run_conf, seed)
+            except (RuntimeError, ValueError, np.linalg.LinAlgError, run.RunError) as err:
+                n, error = len(ids), str(err)
+                R, t, valid = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.zeros(n, bool)
+            seconds = time.perf_counter() - t0
+            m = evaluate_cameras(R, t, gt_R, gt_t, valid=np.asarray(valid, bool))
+            records.append({
+                "scene": bench.name, "group": bench.group, "scene_index": job["scene_index"], "n": job["n"],
+                "draw": job["draw"], "views": [int(i) for i in ids], "method": method.label,
+                "kind": method.kind, "model": method.model, "seconds": round(seconds, 3),
+                "all_posed": bool(np.all(valid)), "n_posed": int(np.sum(valid)),
+                **{k: m[k] for k in ("rot@5", "rot@15", "rot@30", "cc@0.05", "cc@0.1", "cc@0.2", "rot_auc",
+                                     "cc_auc")},
+                "rot_errors": [round(float(e), 3) for e in m["rot_errors"]],
+                "cc_errors": [None if not np.isfinite(e) else round(float(e), 5) for e in m["cc_errors"]],
+                "extra": extra, "error": error})
+    return records
+
+
+def _init_worker(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    from rayinit.run import setup_logging
+
+    setup_logging(quiet=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# main
+
+
+def machine() -> dict:
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+
+
+def resolve_conf(conf: str | dict, **changes) -> dict:
+    """A named conf (``confs``) or a dict, with ``changes`` (None values ignored) -> complete conf."""
+    base = copy.deepcopy(confs[conf] if isinstance(conf, str) else {**confs["full"], **conf})
+    for key, value in changes.items():
+        if value is not None:
+            if key not in base:
+                raise ValueError(f"unknown benchmark setting {key!r}")
+            base[key] = value
+    if base["draws"] < 1 or min(base["n_views"]) < 2:
+        raise ValueError(f"need draws >= 1 and every N >= 2, got draws {base['draws']}, N {base['n_views']}")
+    base["methods"] = [parse_method(m) for m in base["methods"]]
+    return base
+
+
+def main(conf: str | dict, output: str | os.PathLike, cache: str | os.PathLike | None = None,
+         workers: int = 1, resume: bool = False, overwrite: bool = False, progress: bool = True,
+         name: str | None = None, **changes) -> dict:
+    """Run the benchmark into ``output`` (see the module docstring); returns ``benchmark_report.write``'s
+    dict. ``conf``: a name in ``confs`` or a dict over "full"; ``changes`` override its entries."""
+    from tqdm import tqdm
+
+    from rayinit import benchmark_report as report
+    from rayinit.io import check_writable
+
+    name = name or (conf if isinstance(conf, str) else "custom")
+    conf = resolve_conf(conf, **changes)
+    output = Path(output)
+    log_path = output / "draws.jsonl"
+    if not resume:
+        check_writable(output, overwrite)
+        if output.exists() and overwrite:
+            log_path.unlink(missing_ok=True)
+    output.mkdir(parents=True, exist_ok=True)
+    scenes = load_scenes(conf, Path(cache) if cache else REPO / "runs" / "benchmark_cache")
+    done: set[tuple] = set()
+    records: list[dict] = []
+    if resume and log_path.is_file():
+        for line in log_path.read_text().splitlines():
+            if line.strip():
+                rec = json.loads(line)
+                records.append(rec)
+                done.add((rec["scene"], rec["n"], rec["draw"], rec["method"]))
+    labels = [m.label for m in conf["methods"]]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"two methods share a label: {labels}")
+    jobs = []
+    for k, bench in enumerate(scenes):
+        for n in conf["n_views"]:
+            for d in range(conf["draws"]):
+                todo = [m for m in conf["methods"] if (bench.name, n, d, m.label) not in done]
+                if todo:
+                    ids = draw_views(len(bench.scene), n, conf["seed"], k, d)
+                    jobs.append({"scene": bench, "scene_index": k, "n": n, "draw": d, "ids": ids,
+                                 "methods": todo, "conf": conf})
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(jobs), desc=f"benchmark {name}", unit="draw", file=sys.stderr, disable=not progress)
+    with open(log_path, "a") as log:
+        def keep(new: list[dict]) -> None:
+            for rec in new:
+                log.write(json.dumps(rec) + "\n")
+            log.flush()
+            records.extend(new)
+            bar.update(1)
+
+        if workers <= 1:
+            from rayinit.run import setup_logging
+
+            setup_logging(quiet=True)
+            for job in jobs:
+                keep(run_draw(job))
+        else:
+            import multiprocessing as mp
+
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                     initargs=(1,)) as pool:
+                for new in pool.map(run_draw, jobs):
+                    keep(new)
+    bar.close()
+    methods = [{**m.__dict__, "func": None} for m in conf["methods"]]
+    command = " ".join(["rayinit", "benchmark", *sys.argv[2:]]) if sys.argv[1:2] == ["benchmark"] else None
+    meta = {"conf_name": name, "conf": {**conf, "methods": methods}, "machine": machine(), "workers": workers,
+            "wall_s": round(time.perf_counter() - t0, 1), "command": command,
+            "scenes": [{"name": s.name, "group": s.group, "folder": str(s.folder), "views": len(s.scene)}
+                       for s in scenes]}
+    wanted = {(s.name, n, d, m) for s in scenes for n in conf["n_views"] for d in range(conf["draws"])
+              for m in labels}
+    records = [r for r in records if (r["scene"], r["n"], r["draw"], r["method"]) in wanted]
+    return report.write(output, records, meta, labels, conf["n_views"])
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``benchmark`` sub-command."""
+    parser = subparsers.add_parser(
+        "benchmark", help="the paper's protocol for every method on synthetic and real scenes",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("-o", "--output", default=None, metavar="DIR",
+                        help="results folder (default runs/benchmark_<conf>)")
+    parser.add_argument("--conf", choices=sorted(confs), default="full",
+                        help="named settings: full (default: N = 2..8, 5 draws, synthetic split + fox + "
+                        "ethiopian_head), quick (10 synthetic scenes, N = 3 and 8, 2 draws), real_val "
+                        "(validation scenes of configs/splits/train_real.json, N = 3, 5, 8)")
+    parser.add_argument("--quick", action="store_true", help="same as --conf quick")
+    parser.add_argument("--scenes", nargs="*", default=None, metavar="DIR",
+                        help="scene folders with known cameras (replace the conf's real scenes)")
+    parser.add_argument("--split", default=None, help="also the validation scenes of this split file")
+    parser.add_argument("--no-synthetic", action="store_true", help="leave out the synthetic split")
+    parser.add_argument("--synthetic-scenes", type=int, default=None, metavar="K",
+                        help="number of held-out synthetic scenes")
+    parser.add_argument("--n-views", type=int, nargs="+", default=None, metavar="N", help="values of N")
+    parser.add_argument("--draws", type=int, default=None, help="draws per scene and N")
+    parser.add_argument("--seed", type=int, default=None, help="draw seed (default 0)")
+    parser.add_argument("--method", action="append", default=None, metavar="[LABEL=]KIND[@MODEL]",
+                        help=f"a method (repeat; default: the conf's): KIND in {', '.join(KINDS)}")
+    parser.add_argument("--fast-run", action="store_true", help="rayinit run's --fast settings for SfM and "
+                        "the auto pipeline (smaller processing copies)")
+    parser.add_argument("--workers", type=int, default=1, help="draws in parallel (processes; default 1)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (single worker)")
+    parser.add_argument("--cache", default=None, help="where the synthetic split is rendered "
+                        "(default runs/benchmark_cache)")
+    parser.add_argument("--resume", action="store_true", help="continue OUTPUT/draws.jsonl")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing OUTPUT")
+    parser.set_defaults(func=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    name = "quick" if args.quick else args.conf
+    base = confs[name]
+    syn = None if args.no_synthetic else copy.deepcopy(base["synthetic"])
+    if args.synthetic_scenes is not None:
+        syn = {**(syn or confs["full"]["synthetic"]), "scenes": args.synthetic_scenes}
+    changes = {"scenes": args.scenes, "split": args.split, "n_views": args.n_views, "draws": args.draws,
+               "seed": args.seed, "methods": args.method, "run_conf": "fast" if args.fast_run else None}
+    conf = {**copy.deepcopy(base), "synthetic": syn} if (args.no_synthetic or args.synthetic_scenes) else name
+    out = Path(args.output or REPO / "runs" / f"benchmark_{name}")
+    res = main(conf, out, args.cache, args.workers, args.resume, args.overwrite, name=name, **changes)
+    print(res["markdown"])
+    print(f"results in {out} ({res['meta']['wall_s']:.0f} s)")
+    return 0

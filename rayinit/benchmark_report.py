@@ -1,0 +1,190 @@
+"""Tables and plots of ``rayinit benchmark`` records: means per scene, per group and N, Markdown, JSON, PNG.
+
+Averages follow the paper: a draw's metrics, averaged over the draws of a scene and N, then over the
+scenes of a group ("synthetic" / "real"); "mean" columns average over N.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+METRICS = ("rot@5", "rot@15", "rot@30", "rot_auc", "cc@0.05", "cc@0.1", "cc@0.2", "cc_auc", "all_posed",
+           "seconds")
+HEADERS = {"rot@5": "rot@5", "rot@15": "rot@15", "rot@30": "rot@30", "rot_auc": "rot AUC",
+           "cc@0.05": "cc@0.05", "cc@0.1": "cc@0.1", "cc@0.2": "cc@0.2", "cc_auc": "cc AUC",
+           "all_posed": "all posed", "seconds": "s/draw"}
+
+
+def _mean(rows: list[dict], key: str) -> float:
+    return float(np.mean([float(r[key]) for r in rows]))
+
+
+def aggregate(records: list[dict]) -> dict:
+    """{"per_scene": {group: {scene: {method: {n: {metric: mean over draws}}}}},
+        "per_group": {group: {method: {n: {metric: mean over scenes}, "mean": {metric: mean over N}}}}}."""
+    cells: dict = defaultdict(list)
+    for r in records:
+        cells[(r["group"], r["scene"], r["method"], r["n"])].append(r)
+    per_scene: dict = defaultdict(lambda: defaultdict(dict))
+    for (group, scene, method, n), rows in cells.items():
+        cell = {k: _mean(rows, k) for k in METRICS} | {"draws": len(rows)}
+        per_scene[group].setdefault(scene, {}).setdefault(method, {})[n] = cell
+    per_group: dict = {}
+    for group, scenes in per_scene.items():
+        by: dict = defaultdict(lambda: defaultdict(list))
+        for methods in scenes.values():
+            for method, ns in methods.items():
+                for n, vals in ns.items():
+                    by[method][n].append(vals)
+        per_group[group] = {}
+        for method, ns in by.items():
+            out = {n: {k: float(np.mean([v[k] for v in vals])) for k in METRICS} | {"scenes": len(vals)}
+                   for n, vals in sorted(ns.items())}
+            out["mean"] = {k: float(np.mean([out[n][k] for n in ns])) for k in METRICS}
+            per_group[group][method] = out
+    return {"per_scene": {g: dict(s) for g, s in per_scene.items()}, "per_group": per_group}
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def _cell(metric: str, x: float) -> str:
+    return f"{x:.2f}" if metric == "seconds" else _pct(x)
+
+
+def markdown(agg: dict, meta: dict, labels: list[str], n_views: list[int]) -> str:
+    """The results as Markdown: per group a summary table (mean over N), rot@15 and cc@0.1 by N, and per
+    scene; percentages except s/draw."""
+    m = meta["machine"]
+    lines = [f"# rayinit benchmark: conf `{meta['conf_name']}`", "",
+             f"Machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, torch {m['torch']} "
+             f"({m['torch_threads']} threads), {'GPU ' + m['cuda'] if m['cuda'] else 'no GPU'}; "
+             f"{meta['workers']} worker(s); wall time {meta['wall_s']:.0f} s.",
+             f"N = {', '.join(map(str, n_views))}; {meta['conf']['draws']} draws per scene and N "
+             f"(seed {meta['conf']['seed']}). Accuracies in %; AUC in % (rotation 1..180 deg, centre "
+             "0.05..1); 'all posed': share of draws where the method posed every image.", ""]
+    if meta.get("command"):
+        lines += [f"Command: `{meta['command']}`", ""]
+    for group, methods in agg["per_group"].items():
+        scenes = agg["per_scene"][group]
+        lines += [f"## {group} scenes ({len(scenes)}: {', '.join(sorted(scenes))})", "",
+                  "Mean over N:", "",
+                  "| method | " + " | ".join(HEADERS[k] for k in METRICS) + " |",
+                  "|---|" + "---:|" * len(METRICS)]
+        for label in (x for x in labels if x in methods):
+            vals = [_cell(k, methods[label]["mean"][k]) for k in METRICS]
+            lines.append(f"| {label} | " + " | ".join(vals) + " |")
+        for metric in ("rot@15", "cc@0.1", "rot_auc", "all_posed"):
+            lines += ["", f"{HEADERS[metric]} by N:", "",
+                      "| method | " + " | ".join(f"N={n}" for n in n_views) + " | mean |",
+                      "|---|" + "---:|" * (len(n_views) + 1)]
+            for label in (x for x in labels if x in methods):
+                row = methods[label]
+                vals = [_pct(row[n][metric]) if n in row else "-" for n in n_views]
+                lines.append(f"| {label} | " + " | ".join(vals) + f" | {_pct(row['mean'][metric])} |")
+        lines += ["", "Per scene (mean over N):", "",
+                  "| scene | method | rot@15 | rot AUC | cc@0.1 | cc AUC | all posed | s/draw |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|"]
+        for scene in sorted(scenes):
+            for label in (x for x in labels if x in scenes[scene]):
+                ns = scenes[scene][label].values()
+                v = {k: float(np.mean([x[k] for x in ns])) for k in METRICS}
+                lines.append(f"| {scene} | {label} | {_pct(v['rot@15'])} | {_pct(v['rot_auc'])} | "
+                             f"{_pct(v['cc@0.1'])} | {_pct(v['cc_auc'])} | {_pct(v['all_posed'])} | "
+                             f"{v['seconds']:.2f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _errors(records: list[dict], group: str, label: str, key: str) -> np.ndarray:
+    vals = [np.inf if e is None else e for r in records if r["group"] == group and r["method"] == label
+            for e in r[key]]
+    return np.asarray(vals, dtype=np.float64)
+
+
+def plot(output: Path, records: list[dict], agg: dict, labels: list[str], n_views: list[int]) -> list[Path]:
+    """accuracy_vs_n.png (rot@15, cc@0.1, all posed vs N) and auc_curves.png (accuracy vs threshold,
+    errors pooled over every draw; the rotation panel also shows the curve of uniformly random rotations,
+    whose angle has the CDF (x - sin x) / pi) with one row per group."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = list(agg["per_group"])
+    colors = {label: plt.cm.tab10(i % 10) for i, label in enumerate(labels)}
+    paths = []
+    fig, axes = plt.subplots(len(groups), 3, figsize=(13, 3.6 * len(groups)), squeeze=False)
+    for row, group in zip(axes, groups, strict=True):
+        for ax, metric in zip(row, ("rot@15", "cc@0.1", "all_posed"), strict=True):
+            for label in labels:
+                res = agg["per_group"][group].get(label)
+                if res is None:
+                    continue
+                ns = [n for n in n_views if n in res]
+                ax.plot(ns, [100 * res[n][metric] for n in ns], "o-", color=colors[label], label=label)
+            ax.set(title=f"{group}: {HEADERS[metric]}", xlabel="N images", ylabel="%", ylim=(-3, 103))
+            ax.set_xticks(n_views)
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(output / "accuracy_vs_n.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(len(groups), 2, figsize=(11, 3.6 * len(groups)), squeeze=False)
+    rot_t, cc_t = np.arange(0, 181), np.linspace(0, 1, 101)
+    for row, group in zip(axes, groups, strict=True):
+        for label in labels:
+            rot = _errors(records, group, label, "rot_errors")
+            cc = _errors(records, group, label, "cc_errors")
+            if not len(rot):
+                continue
+            auc = agg["per_group"][group][label]["mean"]
+            row[0].plot(rot_t, [100 * np.mean(rot < t) for t in rot_t], color=colors[label],
+                        label=f"{label} (AUC {100 * auc['rot_auc']:.1f})")
+            row[1].plot(cc_t, [100 * np.mean(cc < t) for t in cc_t], color=colors[label],
+                        label=f"{label} (AUC {100 * auc['cc_auc']:.1f})")
+        th = np.radians(rot_t)
+        row[0].plot(rot_t, 100 * (th - np.sin(th)) / np.pi, "--", color="0.5", lw=1,
+                    label="uniformly random rotations (chance)")
+        row[0].set(title=f"{group}: relative rotation", xlabel="threshold (deg)", ylabel="% of pairs under",
+                   xlim=(0, 180), ylim=(-3, 103))
+        row[1].set(title=f"{group}: camera centre", xlabel="threshold (fraction of scene scale)",
+                   ylabel="% of cameras under", xlim=(0, 1), ylim=(-3, 103))
+        for ax in row:
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    paths.append(output / "auc_curves.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def write(output: Path, records: list[dict], meta: dict, labels: list[str], n_views: list[int]) -> dict:
+    """results.json, results.md and the plots in ``output`` (each replaced atomically); returns
+    {"meta", "aggregate", "markdown", "files"}."""
+    agg = aggregate(records)
+    text = markdown(agg, meta, labels, n_views)
+    files = plot(output, records, agg, labels, n_views) if records else []
+    per_group = {g: {m: {str(k): v for k, v in ns.items()} for m, ns in ms.items()}
+                 for g, ms in agg["per_group"].items()}
+    per_scene = {g: {s: {m: {str(n): v for n, v in ns.items()} for m, ns in ms.items()}
+                     for s, ms in ss.items()} for g, ss in agg["per_scene"].items()}
+    body = {"meta": meta, "per_group": per_group, "per_scene": per_scene}
+    _write_text(output / "results.json", json.dumps(body, indent=1, default=str) + "\n")
+    _write_text(output / "results.md", text + "\n")
+    return {"meta": meta, "aggregate": agg, "markdown": text,
+            "files": [output / "results.json", output / "results.md", *files]}

@@ -1,0 +1,131 @@
+"""rayinit benchmark: method specs, seeded draws, scoring of the harness, outputs, resume, the quick run."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from rayinit import benchmark
+from rayinit.benchmark import Method, draw_views, parse_method
+from rayinit.benchmark_report import aggregate
+from rayinit.conventions import apply_similarity
+from rayinit.io import read_scene
+
+SMALL = {"synthetic": {"scenes": 1, "seed": 3, "views": 5, "size": 64}, "scenes": [], "split": None,
+         "n_views": [3, 4], "draws": 2, "seed": 0, "run_conf": "default"}
+
+
+def test_parse_method_specs():
+    m = parse_method("diffusion")
+    assert (m.label, m.kind, m.model) == ("ray diffusion", "diffusion", "default")
+    assert parse_method("rt").model == "default_rt"
+    m = parse_method("mixed=diffusion@runs/x/latest")
+    assert (m.label, m.kind, m.model) == ("mixed", "diffusion", "runs/x/latest")
+    assert parse_method("auto@foo").label == "rayinit run (auto) [foo]"
+    with pytest.raises(ValueError, match="unknown method 'sfm'"):
+        parse_method("sfm")
+    with pytest.raises(ValueError, match="colmap takes no model"):
+        parse_method("colmap@default")
+
+
+def test_draws_are_seeded_distinct_and_vary():
+    a = draw_views(20, 5, 0, 1, 0)
+    assert a == draw_views(20, 5, 0, 1, 0) and len(set(a)) == 5 and all(0 <= i < 20 for i in a)
+    draws = {tuple(draw_views(20, 5, 0, 1, d)) for d in range(5)}
+    assert len(draws) == 5
+    assert draw_views(20, 5, 1, 1, 0) != a
+
+
+def _truth(folder_of: dict, drop_first: bool = False):
+    """A test method: the true cameras of the staged images, in a rotated, scaled, shifted world."""
+    def func(image_set, work):
+        scene = folder_of["scene"]
+        names = [p.name for p in scene.images]
+        idx = [names.index(im.name) for im in image_set]
+        cams = scene.cameras.subset(idx)
+        Q = Rotation.from_rotvec([0.3, -1.0, 0.5]).as_matrix()
+        R, t = apply_similarity(cams.R, cams.t, 2.5, Q, np.array([1.0, -2.0, 0.5]))
+        valid = np.ones(len(idx), bool)
+        valid[0] = not drop_first
+        return R, t, valid
+    return func
+
+
+def test_harness_scores_truth_and_missing_images(tmp_path):
+    cache = tmp_path / "cache"
+    scenes = benchmark.load_scenes(benchmark.resolve_conf(SMALL), cache)
+    holder = {"scene": scenes[0].scene}
+    methods = [Method("truth", "diffusion", func=_truth(holder)),
+               Method("drop0", "diffusion", func=_truth(holder, drop_first=True))]
+    out = tmp_path / "bench"
+    res = benchmark.main({**SMALL, "methods": methods}, out, cache=cache, progress=False)
+    g = res["aggregate"]["per_group"]["synthetic"]
+    for n in (3, 4):
+        assert g["truth"][n]["rot@5"] == 1.0 and g["truth"][n]["cc@0.05"] == 1.0
+        assert g["truth"][n]["all_posed"] == 1.0 and g["truth"][n]["rot_auc"] > 0.99
+        assert g["drop0"][n]["rot@15"] == pytest.approx((n - 2) / n)  # pairs without image 0
+        assert g["drop0"][n]["cc@0.1"] == pytest.approx((n - 1) / n)
+        assert g["drop0"][n]["all_posed"] == 0.0
+    lines = (out / "draws.jsonl").read_text().splitlines()
+    assert len(lines) == 2 * 2 * 2  # N values x draws x methods
+    body = json.loads((out / "results.json").read_text())
+    assert body["per_group"]["synthetic"]["truth"]["3"]["scenes"] == 1
+    assert "| truth |" in (out / "results.md").read_text()
+    assert (out / "accuracy_vs_n.png").stat().st_size > 10_000 and (out / "auc_curves.png").is_file()
+    with pytest.raises(FileExistsError):
+        benchmark.main({**SMALL, "methods": methods}, out, cache=cache, progress=False)
+    # resume: only the new method runs; old records are kept
+    more = methods + [Method("truth2", "diffusion", func=_truth(holder))]
+    res = benchmark.main({**SMALL, "methods": more}, out, cache=cache, progress=False, resume=True)
+    assert len((out / "draws.jsonl").read_text().splitlines()) == 12
+    assert res["aggregate"]["per_group"]["synthetic"]["truth2"][4]["rot@5"] == 1.0
+
+
+def test_learned_and_colmap_methods_on_a_small_scene(tmp_path, tiny_model):
+    conf = {**SMALL, "n_views": [3], "draws": 1,
+            "methods": [f"tiny=diffusion@{tiny_model}", f"tinyreg=regression@{tiny_model}", "colmap"]}
+    res = benchmark.main(conf, tmp_path / "b", cache=tmp_path / "cache", progress=False)
+    recs = [json.loads(x) for x in (tmp_path / "b" / "draws.jsonl").read_text().splitlines()]
+    by = {r["method"]: r for r in recs}
+    assert by["tiny"]["all_posed"] and by["tiny"]["n_posed"] == 3 and len(by["tiny"]["rot_errors"]) == 6
+    assert by["COLMAP (SIFT)"]["extra"]["registered"] == by["COLMAP (SIFT)"]["n_posed"]
+    assert set(res["aggregate"]["per_group"]["synthetic"]) == {"tiny", "tinyreg", "COLMAP (SIFT)"}
+
+
+def test_aggregate_means_draws_then_scenes():
+    def rec(scene, n, draw, rot15):
+        base = {k: 0.0 for k in ("rot@5", "rot@30", "rot_auc", "cc@0.05", "cc@0.1", "cc@0.2", "cc_auc",
+                                 "seconds")}
+        return {**base, "group": "real", "scene": scene, "method": "m", "n": n, "draw": draw,
+                "rot@15": rot15, "all_posed": True}
+
+    recs = [rec("a", 3, 0, 1.0), rec("a", 3, 1, 0.0), rec("a", 3, 2, 0.0), rec("b", 3, 0, 1.0)]
+    agg = aggregate(recs)
+    assert agg["per_scene"]["real"]["a"]["m"][3]["rot@15"] == pytest.approx(1 / 3)
+    assert agg["per_group"]["real"]["m"][3]["rot@15"] == pytest.approx((1 / 3 + 1) / 2)
+
+
+def test_missing_scene_is_named(tmp_path):
+    conf = {**SMALL, "synthetic": None, "scenes": [str(tmp_path / "nope")], "methods": ["colmap"]}
+    with pytest.raises(FileNotFoundError, match="nope"):
+        benchmark.main(conf, tmp_path / "b", progress=False)
+
+
+@pytest.mark.slow
+def test_quick_benchmark_end_to_end(tmp_path):
+    from rayinit.cli import main as cli_main
+
+    out = tmp_path / "quick"
+    assert cli_main(["benchmark", "--quick", "-o", str(out), "--cache", str(tmp_path / "cache")]) == 0
+    body = json.loads((out / "results.json").read_text())
+    group = body["per_group"]["synthetic"]
+    assert set(group) == {"ray diffusion", "ray regression", "R+T regression", "COLMAP (SIFT)",
+                          "rayinit run (auto)"}
+    for res in group.values():
+        assert res["3"]["scenes"] == 10 and res["8"]["scenes"] == 10
+    assert group["rayinit run (auto)"]["mean"]["all_posed"] == 1.0  # the fallback always poses everything
+    assert len((out / "draws.jsonl").read_text().splitlines()) == 10 * 2 * 2 * 5
+    scene = read_scene(Path(body["meta"]["scenes"][0]["folder"]))
+    assert len(scene) == 8
