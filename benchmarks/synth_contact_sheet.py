@@ -54,8 +54,12 @@ def main(argv: list[str] | None = None) -> None:
         print(f"seed {seed}: {views.meta['rig']}, symmetric={views.meta['symmetric']}, "
               f"{views.meta['background']} bg, {'; '.join(views.meta['parts'])}")
         rows.append(tile(views, args.cell, args.outline))
+    save_sheet(rows, Path(args.output))
+
+
+def save_sheet(rows: list[np.ndarray], out: Path) -> None:
+    """Stack equally wide uint8 RGB rows into one PNG at ``out``."""
     sheet = Image.fromarray(np.concatenate(rows, axis=0))
-    out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
     sheet.save(out, optimize=True)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB, {sheet.size[0]}x{sheet.size[1]})")

@@ -1,7 +1,8 @@
 """``rayinit benchmark``: the paper's evaluation protocol for every pose initialiser on the same draws.
 
-Protocol (FACTS section 1, CO3D): for every scene, every N in ``n_views`` and draw d < ``draws``, N
-views are drawn by a generator seeded with (seed, scene index, N, d); each method poses those N images;
+Protocol (the CO3D protocol of "Cameras as Rays", ICLR 2024): for every scene, every N in ``n_views``
+and draw d < ``draws``, N views are drawn by a generator seeded with (seed, scene index, N, d); each
+method poses those N images;
 rotation accuracy @5/15/30 deg over all ordered pairs (relative rotations R_j R_i^T), camera-centre
 accuracy @0.05/0.1/0.2 of the scene scale after the optimal similarity, and both AUCs
 (``rayinit.metrics.evaluate_cameras``). An image a method leaves without a pose counts as a failure in
@@ -16,6 +17,9 @@ Methods (``[LABEL=]KIND[@MODEL]``; MODEL is anything ``rayinit.load_model`` take
               images it does not register are failures
   auto        the whole ``rayinit run`` pipeline (SfM first, learned fallback with MODEL, alignment,
               bundle-adjustment refinement), read back from the transforms.json it writes
+  constant    the no-information answer: one rotation and one centre for every image (its rotation
+              scores are those of "all relative rotations are identity"; its centres all land on the
+              true centroid). A model below it has learned nothing usable
 The learned methods see the object boxes from the scene's masks (``masks/``) where it has them, else
 centre crops, exactly as ``rayinit run --masks`` does.
 
@@ -45,25 +49,27 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-KINDS = ("diffusion", "regression", "rt", "colmap", "auto")
+KINDS = ("diffusion", "regression", "rt", "colmap", "auto", "constant")
 DEFAULT_MODELS = {"diffusion": "default", "regression": "default_regression", "rt": "default_rt",
                   "auto": "default"}
 LABELS = {"diffusion": "ray diffusion", "regression": "ray regression", "rt": "R+T regression",
-          "colmap": "COLMAP (SIFT)", "auto": "rayinit run (auto)"}
+          "colmap": "COLMAP (SIFT)", "auto": "rayinit run (auto)",
+          "constant": "no-information baseline"}
 
+ALL_METHODS = ("diffusion", "regression", "rt", "colmap", "auto", "constant")
 confs = {
     # the paper's protocol on the held-out synthetic split and the two real scenes of shared/data
     "full": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 224},
              "scenes": ["../shared/data/fox", "../shared/data/ethiopian_head"], "split": None,
              "n_views": [2, 3, 4, 5, 6, 7, 8], "draws": 5, "seed": 0,
-             "methods": ["diffusion", "regression", "rt", "colmap", "auto"], "run_conf": "default"},
+             "methods": list(ALL_METHODS), "run_conf": "default"},
     # a rerunnable check: 10 synthetic scenes, N in {3, 8}, 2 draws (under 10 minutes on 2 CPU cores)
     "quick": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 224}, "scenes": [], "split": None,
               "n_views": [3, 8], "draws": 2, "seed": 0,
-              "methods": ["diffusion", "regression", "rt", "colmap", "auto"], "run_conf": "default"},
+              "methods": list(ALL_METHODS), "run_conf": "default"},
     # the real validation scenes of configs/splits/train_real.json (issue: real photos in training)
     "real_val": {"synthetic": None, "scenes": [], "split": "train_real", "n_views": [3, 5, 8], "draws": 5,
-                 "seed": 0, "methods": ["diffusion", "colmap", "auto"], "run_conf": "default"},
+                 "seed": 0, "methods": ["diffusion", "colmap", "auto", "constant"], "run_conf": "default"},
 }
 
 
@@ -86,8 +92,8 @@ def parse_method(spec: str | Method) -> Method:
     kind, _, model = rest.partition("@")
     if kind not in KINDS:
         raise ValueError(f"unknown method {kind!r} in {spec!r}: choose from {', '.join(KINDS)}")
-    if model and kind == "colmap":
-        raise ValueError(f"method {spec!r}: colmap takes no model")
+    if model and kind in ("colmap", "constant"):
+        raise ValueError(f"method {spec!r}: {kind} takes no model")
     model = model or DEFAULT_MODELS.get(kind)
     default_label = LABELS[kind] if model == DEFAULT_MODELS.get(kind) else f"{LABELS[kind]} [{model}]"
     return Method(label or default_label, kind, model)
@@ -261,6 +267,9 @@ def run_draw(job: dict) -> list[dict]:
                     R, t, valid = method.func(image_set, work)
                 elif method.kind == "auto":
                     R, t, valid, extra = _auto(method, images_dir, masks_dir, work, run_conf, seed)
+                elif method.kind == "constant":
+                    n = len(ids)
+                    R, t, valid = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.ones(n, bool)
                 elif method.kind == "colmap":
                     R, t, valid, extra = _colmap(method, image_set, work, run_conf, seed)
                 else:

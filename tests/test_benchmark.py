@@ -28,6 +28,7 @@ def test_parse_method_specs():
         parse_method("sfm")
     with pytest.raises(ValueError, match="colmap takes no model"):
         parse_method("colmap@default")
+    assert parse_method("constant").label == "no-information baseline"
 
 
 def test_draws_are_seeded_distinct_and_vary():
@@ -94,6 +95,19 @@ def test_learned_and_colmap_methods_on_a_small_scene(tmp_path, tiny_model):
     assert set(res["aggregate"]["per_group"]["synthetic"]) == {"tiny", "tinyreg", "COLMAP (SIFT)"}
 
 
+def test_constant_baseline_scores_the_true_relative_rotations(tmp_path):
+    from rayinit.metrics import relative_rotation_errors
+
+    conf = {**SMALL, "n_views": [4], "draws": 1, "methods": ["constant"]}
+    benchmark.main(conf, tmp_path / "b", cache=tmp_path / "cache", progress=False)
+    rec = json.loads((tmp_path / "b" / "draws.jsonl").read_text())
+    scene = read_scene(benchmark.load_scenes(benchmark.resolve_conf(conf), tmp_path / "cache")[0].folder)
+    cams = scene.cameras.subset(rec["views"])
+    truth = relative_rotation_errors(np.tile(np.eye(3), (4, 1, 1)), cams.R)  # = angles of R_j R_i^T
+    assert sorted(rec["rot_errors"]) == pytest.approx(sorted(truth), abs=1e-3)
+    assert rec["all_posed"] and rec["cc@0.2"] <= 1.0
+
+
 def test_aggregate_means_draws_then_scenes():
     def rec(scene, n, draw, rot15):
         base = {k: 0.0 for k in ("rot@5", "rot@30", "rot_auc", "cc@0.05", "cc@0.1", "cc@0.2", "cc_auc",
@@ -122,10 +136,10 @@ def test_quick_benchmark_end_to_end(tmp_path):
     body = json.loads((out / "results.json").read_text())
     group = body["per_group"]["synthetic"]
     assert set(group) == {"ray diffusion", "ray regression", "R+T regression", "COLMAP (SIFT)",
-                          "rayinit run (auto)"}
+                          "rayinit run (auto)", "no-information baseline"}
     for res in group.values():
         assert res["3"]["scenes"] == 10 and res["8"]["scenes"] == 10
     assert group["rayinit run (auto)"]["mean"]["all_posed"] == 1.0  # the fallback always poses everything
-    assert len((out / "draws.jsonl").read_text().splitlines()) == 10 * 2 * 2 * 5
+    assert len((out / "draws.jsonl").read_text().splitlines()) == 10 * 2 * 2 * 6
     scene = read_scene(Path(body["meta"]["scenes"][0]["folder"]))
     assert len(scene) == 8

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_train import TINY, TINY_MODEL
 
 from rayinit import train
 from rayinit.data.augment import PhotoAugConfig, augment_photo
@@ -14,17 +15,10 @@ from rayinit.data.scene_dataset import SceneFolderDataset, make_sample, optical_
 from rayinit.data.splits import load_split
 
 REPO = Path(__file__).resolve().parents[1]
-TINY_MODEL = {
-    "name": "tiny", "mode": "diffusion", "image_size": 32, "grid": 2,
-    "backbone": {"name": "cnn", "feature_dim": 16, "channels": [8, 8, 8]},
-    "transformer": {"hidden": 32, "depth": 1, "heads": 2, "mlp_ratio": 2.0, "max_images": 4},
-}
 TINY_MIX = {
-    "name": "tiny_mix", "model": TINY_MODEL,
+    **copy.deepcopy(TINY), "name": "tiny_mix", "batch_size": 4, "steps": 2,
     "data": {"source": "mix", "n_views": [2, 3], "render_size": 32, "real_ratio": 0.5, "wide_prob": 0.5},
-    "batch_size": 4, "steps": 2, "optim": {"lr": 1e-3, "warmup_steps": 1},
-    "num_workers": 0, "threads": 1, "log_every": 1, "checkpoint_every": 2, "val_every": 0,
-    "val": {"scenes": 1, "views": 3, "n_views": [2, 3], "render_size": 32, "steps": 2},
+    "optim": {"lr": 1e-3, "warmup_steps": 1},
 }
 ALL_ON = PhotoAugConfig(jitter_prob=1.0, blur_prob=1.0, noise_prob=1.0)
 
