@@ -14,14 +14,15 @@ views, then rotation accuracy @5/15/30 deg and camera-centre accuracy @0.05/0.1 
 from __future__ import annotations
 
 import argparse
-import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from rayinit import run
-from rayinit.io import read_scene, read_transforms
+from rayinit.benchmark import read_posed, stage_views
+from rayinit.data.scene_dataset import masks_beside
+from rayinit.io import read_scene
 from rayinit.metrics import evaluate_cameras, pair_indices
 
 
@@ -34,29 +35,16 @@ def pick(n: int, views: int, stride: int, start: int) -> list[int]:
 def main(scene_path: Path, views: int = 8, stride: int = 0, start: int = 0, output: Path | None = None,
          **options) -> dict:
     scene = read_scene(scene_path)
+    folder = Path(scene_path)
+    scene.masks = masks_beside(folder if folder.is_dir() else folder.parent, scene)
     idx = pick(len(scene), views, stride, start)
-    with tempfile.TemporaryDirectory(prefix="rayinit-eval-") as tmp:
-        tmp = Path(tmp)
-        (tmp / "images").mkdir()
-        masks = None
-        for i in idx:
-            os.symlink(scene.images[i].absolute(), tmp / "images" / scene.images[i].name)
-        if scene.masks is not None and all(scene.masks[i] is not None for i in idx):
-            masks = tmp / "masks"
-            masks.mkdir()
-            for i in idx:
-                mask = scene.masks[i]
-                os.symlink(mask.absolute(), masks / f"{scene.images[i].stem}{mask.suffix}")
-        out = Path(output) if output is not None else tmp / "out"
-        report = run.main(tmp / "images", out, masks=masks, **options)
-        result = read_transforms(out / "transforms.json")
     names = [scene.images[i].name for i in idx]
+    with tempfile.TemporaryDirectory(prefix="rayinit-eval-") as tmp:
+        images, masks = stage_views(scene, idx, Path(tmp))
+        out = Path(output) if output is not None else Path(tmp) / "out"
+        report = run.main(images, out, masks=masks, **options)
+        R, t, valid = read_posed(out, names)
     gt = scene.cameras.subset(idx)
-    R, t = np.tile(np.eye(3), (len(idx), 1, 1)), np.zeros((len(idx), 3))
-    valid = np.zeros(len(idx), dtype=bool)
-    for k, name in enumerate(result.names):
-        j = names.index(name)
-        R[j], t[j], valid[j] = result.cameras.R[k], result.cameras.t[k], True
     metrics = evaluate_cameras(R, t, gt.R, gt.t, valid=valid)
     sources = {r["name"]: r["source"] for r in report["images"]}
     pi, pj = pair_indices(len(idx))

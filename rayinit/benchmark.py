@@ -109,16 +109,11 @@ class BenchScene:
     scene: object  # rayinit.scene.Scene
 
 
-def resolve(path: str | os.PathLike) -> Path:
-    from rayinit.data.splits import resolve_path
-
-    return resolve_path(path)
-
-
 def load_scenes(conf: dict, cache: Path) -> list[BenchScene]:
     """The benchmark's scenes in order: synthetic split (written to ``cache`` if absent), then scene
     folders, then the split's validation scenes. FileNotFoundError names a missing folder."""
-    from rayinit.data.scene_dataset import _masks_beside
+    from rayinit.data.scene_dataset import masks_beside
+    from rayinit.data.splits import resolve_path
     from rayinit.io import read_scene
 
     folders: list[tuple[Path, str]] = []
@@ -128,7 +123,7 @@ def load_scenes(conf: dict, cache: Path) -> list[BenchScene]:
         folders += [(synthetic_scene(root, syn["seed"] + k, syn["views"], syn["size"]), "synthetic")
                     for k in range(syn["scenes"])]
     for s in conf.get("scenes") or []:
-        folders.append((resolve(s), "real"))
+        folders.append((resolve_path(s), "real"))
     if conf.get("split"):
         from rayinit.data.splits import load_split
 
@@ -140,7 +135,7 @@ def load_scenes(conf: dict, cache: Path) -> list[BenchScene]:
         scene = read_scene(folder)
         if len(scene) < max(conf["n_views"]):
             raise ValueError(f"{folder}: {len(scene)} views, fewer than N = {max(conf['n_views'])}")
-        scene.masks = _masks_beside(folder, scene)
+        scene.masks = masks_beside(folder, scene)
         scenes.append(BenchScene(folder.name, folder, group, scene))
     if not scenes:
         raise ValueError("the benchmark has no scenes (no synthetic split, scene folder or split)")
@@ -167,9 +162,9 @@ def draw_views(n_total: int, n: int, seed: int, scene_index: int, draw: int) -> 
     return sorted(rng.choice(n_total, n, replace=False).tolist())
 
 
-def stage_views(bench: BenchScene, ids: list[int], folder: Path) -> tuple[Path, Path | None]:
-    """Links to the drawn images (and masks, when every drawn view has one) under ``folder``."""
-    scene = bench.scene
+def stage_views(scene, ids: list[int], folder: Path) -> tuple[Path, Path | None]:
+    """Links to views ``ids`` of a Scene (and their masks, when every one has a mask file) under
+    ``folder``: (images folder, masks folder or None), ready for ``rayinit run``."""
     images = folder / "images"
     images.mkdir(parents=True)
     for i in ids:
@@ -216,21 +211,28 @@ def _colmap(method: Method, image_set, work: Path, run_conf: dict, seed: int) ->
     return sol.R, sol.t, sol.posed, {"registered": int(sol.posed.sum()), "models": result.n_models}
 
 
-def _auto(method: Method, images_dir: Path, masks_dir: Path | None, work: Path, run_conf: dict,
-          seed: int) -> tuple:
-    from rayinit import export, run
+def read_posed(out_dir: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World-to-camera OpenCV (R, t) of the images ``names`` from ``out_dir/transforms.json`` (as a
+    ``rayinit run`` wrote it), and ``valid``: False (identity pose) where the file has no frame."""
     from rayinit.io import read_transforms
 
-    conf = {**copy.deepcopy(run_conf), "export": export.confs["minimal"]}
-    report = run.main(images_dir, work / "auto", mode="auto", masks=masks_dir, model=method.model, seed=seed,
-                      conf=conf)
-    result = read_transforms(work / "auto" / "transforms.json")
-    names = sorted(p.name for p in images_dir.iterdir())
+    result = read_transforms(out_dir / "transforms.json")
     n = len(names)
     R, t, valid = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.zeros(n, bool)
     for k, name in enumerate(result.names):
         j = names.index(Path(name).name)
         R[j], t[j], valid[j] = result.cameras.R[k], result.cameras.t[k], True
+    return R, t, valid
+
+
+def _auto(method: Method, images_dir: Path, masks_dir: Path | None, work: Path, run_conf: dict,
+          seed: int) -> tuple:
+    from rayinit import export, run
+
+    conf = {**copy.deepcopy(run_conf), "export": export.confs["minimal"]}
+    report = run.main(images_dir, work / "auto", mode="auto", masks=masks_dir, model=method.model, seed=seed,
+                      conf=conf)
+    R, t, valid = read_posed(work / "auto", sorted(p.name for p in images_dir.iterdir()))
     sources = [r["source"] for r in report["images"]]
     return R, t, valid, {"sources": {s: sources.count(s) for s in sorted(set(sources))}}
 
@@ -255,7 +257,7 @@ def run_draw(job: dict) -> list[dict]:
     records = []
     with tempfile.TemporaryDirectory(prefix="rayinit-bench-") as tmp:
         work = Path(tmp)
-        images_dir, masks_dir = stage_views(bench, ids, work / "input")
+        images_dir, masks_dir = stage_views(bench.scene, ids, work / "input")
         image_set = images.main(run_conf["images"], images_dir, work / "work", masks=masks_dir)
         if len(image_set) != len(ids):
             raise ValueError(f"{bench.name}: {len(ids) - len(image_set)} drawn image(s) unreadable")

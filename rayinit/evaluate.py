@@ -84,7 +84,7 @@ def load_scenes(conf: dict | None = None) -> list[dict]:
         from rayinit import synth
 
         synth.main(root, conf["scenes"], conf["views"], conf["seed"], size=conf["render_size"])
-    from rayinit.data.scene_dataset import _masks_beside, find_scenes, load_views, read_bboxes
+    from rayinit.data.scene_dataset import find_scenes, load_views, masks_beside, read_bboxes
     from rayinit.io import read_scene
 
     scenes = []
@@ -92,7 +92,7 @@ def load_scenes(conf: dict | None = None) -> list[dict]:
         scene = read_scene(folder)
         if len(scene) < max(conf["n_views"]):
             continue
-        scene.masks = _masks_beside(folder, scene)
+        scene.masks = masks_beside(folder, scene)
         ids = list(range(len(scene)))
         images, masks, cams = load_views(scene, ids)
         boxes = read_bboxes(folder, scene)

@@ -232,7 +232,7 @@ def _lookup_box(data: dict, image: Path) -> np.ndarray | None:
     return None
 
 
-def _masks_beside(folder: Path, scene: Scene) -> list[Path | None] | None:
+def masks_beside(folder: Path, scene: Scene) -> list[Path | None] | None:
     """``folder/masks/<image name or stem>.{png,jpg,jpeg}`` for each image where the reader gave none."""
     if scene.masks is not None and any(m is not None for m in scene.masks):
         return scene.masks
@@ -302,7 +302,7 @@ class SceneFolderDataset(MultiViewDataset):
             if len(scene) < self.n_views[0]:
                 warnings.warn(f"{folder}: {len(scene)} views < {self.n_views[0]}; skipped", stacklevel=2)
                 continue
-            scene.masks = _masks_beside(folder, scene)
+            scene.masks = masks_beside(folder, scene)
             self.folders.append(folder)
             self.scenes.append(scene)
             self.bboxes.append(read_bboxes(folder, scene))
