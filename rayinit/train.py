@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from rayinit import evaluate as val_lib
+from rayinit.config_files import read_json_config
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG_DIR = REPO / "configs" / "train"
@@ -107,15 +108,7 @@ def load_config(config: str | os.PathLike | dict) -> dict:
 
     base_dir = REPO
     if not isinstance(config, dict):
-        path = Path(config)
-        if not path.suffix and not path.exists():
-            path = CONFIG_DIR / f"{config}.json"
-        if not path.is_file():
-            raise FileNotFoundError(f"train config not found: {config}")
-        try:
-            raw = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{path}: not valid JSON: {err}") from err
+        path, raw = read_json_config(config, CONFIG_DIR, "train config")
         raw.setdefault("name", path.stem)
         base_dir = path.resolve().parent
     else:

@@ -7,10 +7,11 @@ scene. Validation scenes are never handed to training code (``Split.train`` leav
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
+
+from rayinit.config_files import read_json_config
 
 REPO = Path(__file__).resolve().parents[2]
 SPLIT_DIR = REPO / "configs" / "splits"
@@ -39,15 +40,7 @@ def load_split(split: str | os.PathLike, root: str | os.PathLike | None = None) 
 
     FileNotFoundError names the missing split file, root or validation scene folder.
     """
-    path = Path(split)
-    if not path.suffix and not path.exists():
-        path = SPLIT_DIR / f"{split}.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"split file not found: {split}")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON: {err}") from err
+    path, data = read_json_config(split, SPLIT_DIR, "split file")
     base = resolve_path(root if root is not None else data["root"])
     if not base.is_dir():
         raise FileNotFoundError(f"split {path.name}: scene root not found: {base}")

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from rayinit.config_files import read_json_config
 from rayinit.models.backbones import DinoV2, build_backbone
 from rayinit.models.diffusion import NoiseScheduler, ddim_sample, ddpm_sample, project_rays
 from rayinit.models.dit import RayDiT
@@ -56,12 +57,7 @@ def resolve_config(config: dict | str | Path) -> dict:
     Missing entries take ``DEFAULT_CONFIG``'s values; unknown or invalid entries raise ValueError.
     """
     if not isinstance(config, dict):
-        path = Path(config)
-        if not path.suffix and not path.exists():
-            path = CONFIG_DIR / f"{config}.json"
-        if not path.is_file():
-            raise FileNotFoundError(f"model config not found: {path}")
-        config = json.loads(path.read_text())
+        _, config = read_json_config(config, CONFIG_DIR, "model config")
     out = copy.deepcopy(DEFAULT_CONFIG)
     for key, value in config.items():
         if key == "training":  # the trainer's settings: kept, not used by the model

@@ -1,0 +1,24 @@
+"""Config files under ``configs/``: a JSON path, or a bare name looked up in a config folder."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+
+def read_json_config(spec: str | os.PathLike, folder: Path, what: str) -> tuple[Path, dict]:
+    """``spec`` (a JSON file, or a name meaning ``folder/<name>.json``) -> (its path, its parsed content).
+
+    FileNotFoundError "<what> not found: <spec>" (with the path looked at); ValueError on invalid JSON.
+    """
+    path = Path(spec)
+    if not path.suffix and not path.exists():
+        path = folder / f"{spec}.json"
+    if not path.is_file():
+        looked = f" (looked for {path})" if path != Path(spec) else ""
+        raise FileNotFoundError(f"{what} not found: {spec}{looked}")
+    try:
+        return path, json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON: {err}") from err
