@@ -1,16 +1,21 @@
-"""Scaling with the number of images: ``rayinit run --mode rays`` and COLMAP alone, seconds and peak memory.
+"""Scaling with the number of images: ``rayinit run --mode rays``, COLMAP alone and the SfM stage's
+``auto`` strategy, seconds and peak memory.
 
     .venv/bin/python benchmarks/run_scaling.py [--scene ../shared/data/fox] [--n 2 4 8 16 32 43]
-        [--json runs/run_scaling.json] [--plot docs/images/run_scaling.png]
+        [--no-rays] [--json runs/run_scaling.json] [--plot docs/images/run_scaling.png]
 
-For every N, N frames spread evenly over the scene's sequence are linked into a folder and two commands
-run, each in its own process (so its peak memory is its own: ``os.wait4``'s ``ru_maxrss`` of that child):
+For every N, N frames spread evenly over the scene's sequence are linked into a folder and these
+commands run, each in its own process (so its peak memory is its own: ``os.wait4``'s ``ru_maxrss``):
 
-- ``rayinit run IMAGES -o OUT --mode rays``: the learned prediction (shipped diffusion model, DDPM to
-  t = 29; N > 8 by the mini-batch scheme) plus SIFT matching and bundle-adjustment refinement, and all
-  outputs (transforms.json, sparse/0, plots); the report's stage timings are printed beside the total;
+- ``rayinit run IMAGES -o OUT --mode rays`` (unless ``--no-rays``): the learned prediction (shipped
+  diffusion model, DDPM to t = 29; N > 8 by the mini-batch scheme) plus SIFT matching and
+  bundle-adjustment refinement, and all outputs (transforms.json, sparse/0, plots); the report's stage
+  timings are printed beside the total;
 - COLMAP alone: the same image loading, then pycolmap SIFT extraction, exhaustive matching and incremental
-  mapping (``rayinit.sfm``; this script re-runs itself with ``--child-colmap``).
+  mapping with COLMAP's thresholds (``rayinit.sfm.colmap_alone``; this script re-runs itself with
+  ``--child-sfm colmap``);
+- SfM auto: the same loading, features and matching, then ``--sfm auto`` (incremental, checks, and the
+  further strategies only while images are left out: their mapping seconds are printed).
 
 Wall-clock seconds include process start and imports (about 2-3 s). The accuracy of the poses is not
 measured here (see ``rayinit benchmark``).
@@ -44,16 +49,24 @@ def timed(cmd: list[str], env: dict) -> dict:
             "rc": proc.returncode, "tail": tail}
 
 
-def child_colmap(images_dir: str, work: str) -> None:
-    """COLMAP alone on ``images_dir`` (this process is the one measured); prints registered / N as JSON."""
+def child_sfm(which: str, images_dir: str, work: str) -> None:
+    """COLMAP alone (``which`` = "colmap") or the auto SfM stage ("auto") on ``images_dir`` (this process
+    is the one measured); prints registered / N and the stage timings as JSON."""
     from rayinit import images, sfm
 
     image_set = images.main(images.confs["default"], images_dir, Path(work) / "images")
-    result = sfm.main({**sfm.confs["default"], "min_observations": 0}, image_set, Path(work) / "sfm")
-    print(json.dumps({"registered": result.n_registered, "n": len(image_set), "timings": result.timings}))
+    conf = sfm.colmap_alone(sfm.confs["default"]) if which == "colmap" else sfm.confs["default"]
+    result = sfm.main(conf, image_set, Path(work) / "sfm")
+    print(json.dumps({"registered": result.n_registered, "n": len(image_set), "timings": result.timings,
+                      "strategy": result.strategy}))
 
 
-def main(scene: Path, ns: list[int], threads: int) -> list[dict]:
+def _child(which: str, images: str, work: Path, env: dict) -> tuple[dict, dict]:
+    run = timed([sys.executable, __file__, "--child-sfm", which, images, str(work)], env)
+    return run, next((json.loads(x) for x in run["tail"] if x.startswith("{")), {})
+
+
+def main(scene: Path, ns: list[int], threads: int, rays: bool = True) -> list[dict]:
     import numpy as np
 
     from rayinit.io import read_scene
@@ -71,34 +84,55 @@ def main(scene: Path, ns: list[int], threads: int) -> list[dict]:
             for i in pick:
                 os.symlink(frames[i].absolute(), tmp / "images" / frames[i].name)
             images = str(tmp / "images")
-            rays = timed([sys.executable, "-m", "rayinit.cli", "run", images, "-o", str(tmp / "out"),
-                          "--mode", "rays", "-q"], env)
-            report = json.loads((tmp / "out" / "report.json").read_text()) if rays["rc"] == 0 else {}
-            colmap = timed([sys.executable, __file__, "--child-colmap", images, str(tmp / "w")], env)
-            reg = next((json.loads(x) for x in colmap["tail"] if x.startswith("{")), {})
-        row = {"n": len(pick), "rays": rays, "rays_stages": report.get("timings", {}), "colmap": colmap,
-               "colmap_registered": reg.get("registered")}
+            row = {"n": len(pick)}
+            if rays:
+                out = tmp / "out"
+                row["rays"] = timed([sys.executable, "-m", "rayinit.cli", "run", images, "-o", str(out),
+                                     "--mode", "rays", "-q"], env)
+                report = json.loads((out / "report.json").read_text()) if row["rays"]["rc"] == 0 else {}
+                row["rays_stages"] = report.get("timings", {})
+            row["colmap"], reg = _child("colmap", images, tmp / "w", env)
+            row["auto"], auto = _child("auto", images, tmp / "a", env)
+        row |= {"colmap_registered": reg.get("registered"), "auto_registered": auto.get("registered"),
+                "auto_strategy": auto.get("strategy"), "auto_timings": auto.get("timings", {})}
         rows.append(row)
-        stages = ", ".join(f"{k} {v:.1f}" for k, v in row["rays_stages"].items()
-                           if k in ("images", "features", "predict", "refine"))
-        print(f"N={row['n']:>3}: rays {rays['seconds']:7.1f} s {rays['peak_mb']:7.0f} MB ({stages}) | "
-              f"colmap {colmap['seconds']:7.1f} s {colmap['peak_mb']:7.0f} MB, registered "
-              f"{row['colmap_registered']}/{row['n']}", flush=True)
-        for name in ("rays", "colmap"):
-            if row[name]["rc"] != 0:
+        line = f"N={row['n']:>3}: "
+        if rays:
+            stages = ", ".join(f"{k} {v:.1f}" for k, v in row["rays_stages"].items()
+                               if k in ("images", "features", "predict", "refine"))
+            line += f"rays {row['rays']['seconds']:7.1f} s {row['rays']['peak_mb']:7.0f} MB ({stages}) | "
+        mapping = ", ".join(f"{k[8:]} {v:.1f}" for k, v in row["auto_timings"].items()
+                            if k.startswith("mapping_"))
+        colmap, auto = row["colmap"], row["auto"]
+        print(line + f"colmap {colmap['seconds']:6.1f} s {colmap['peak_mb']:5.0f} MB, registered "
+              f"{row['colmap_registered']}/{row['n']} | sfm auto {auto['seconds']:6.1f} s "
+              f"({auto['seconds'] / colmap['seconds']:.2f}x), posed {row['auto_registered']}/"
+              f"{row['n']} by {row['auto_strategy']} (mapping s: {mapping})", flush=True)
+        for name in ("rays", "colmap", "auto"):
+            if name in row and row[name]["rc"] != 0:
                 print(f"  {name} failed (exit {row[name]['rc']}): {' | '.join(row[name]['tail'])}")
     return rows
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| N | rays: s | rays: peak MB | predict s | features s | refine s | COLMAP: s "
-             "| COLMAP: peak MB | COLMAP registered |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    rays = "rays" in rows[0]
+    head = "| N | rays: s | rays: peak MB | predict s | features s | refine s " if rays else "| N "
+    lines = [head + "| COLMAP: s | COLMAP: peak MB | COLMAP registered | SfM auto: s | auto / COLMAP "
+             "| auto posed | auto strategy | extra mapping s |",
+             "|---:|" + "---:|" * (5 if rays else 0) + "---:|---:|---:|---:|---:|---:|---|---:|"]
     for r in rows:
-        st = r["rays_stages"]
-        lines.append(f"| {r['n']} | {r['rays']['seconds']:.1f} | {r['rays']['peak_mb']:.0f} | "
+        line = f"| {r['n']} "
+        if rays:
+            st = r["rays_stages"]
+            line += (f"| {r['rays']['seconds']:.1f} | {r['rays']['peak_mb']:.0f} | "
                      f"{st.get('predict', float('nan')):.1f} | {st.get('features', float('nan')):.1f} | "
-                     f"{st.get('refine', float('nan')):.1f} | {r['colmap']['seconds']:.1f} | "
-                     f"{r['colmap']['peak_mb']:.0f} | {r['colmap_registered']}/{r['n']} |")
+                     f"{st.get('refine', float('nan')):.1f} ")
+        extra = sum(v for k, v in r["auto_timings"].items()
+                    if k.startswith("mapping_") and k != "mapping_incremental")
+        colmap, auto = r["colmap"]["seconds"], r["auto"]["seconds"]
+        lines.append(line + f"| {colmap:.1f} | {r['colmap']['peak_mb']:.0f} | "
+                     f"{r['colmap_registered']}/{r['n']} | {auto:.1f} | {auto / colmap:.2f} | "
+                     f"{r['auto_registered']}/{r['n']} | {r['auto_strategy']} | {extra:.1f} |")
     return "\n".join(lines)
 
 
@@ -110,11 +144,14 @@ def plot(rows: list[dict], path: Path) -> None:
 
     ns = [r["n"] for r in rows]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for key, label in (("rays", "rayinit run --mode rays"), ("colmap", "COLMAP alone (pycolmap)")):
-        axes[0].plot(ns, [r[key]["seconds"] for r in rows], "o-", label=label)
-        axes[1].plot(ns, [r[key]["peak_mb"] for r in rows], "o-", label=label)
-    axes[0].plot(ns, [r["rays_stages"].get("predict", float("nan")) for r in rows], "o--",
-                 label="  of which: prediction")
+    for key, label in (("rays", "rayinit run --mode rays"), ("colmap", "COLMAP alone (pycolmap)"),
+                       ("auto", "SfM stage, --sfm auto")):
+        if key in rows[0]:
+            axes[0].plot(ns, [r[key]["seconds"] for r in rows], "o-", label=label)
+            axes[1].plot(ns, [r[key]["peak_mb"] for r in rows], "o-", label=label)
+    if "rays" in rows[0]:
+        axes[0].plot(ns, [r["rays_stages"].get("predict", float("nan")) for r in rows], "o--",
+                     label="  of which: prediction")
     axes[0].set(xlabel="N images", ylabel="seconds", title="wall-clock time")
     axes[1].set(xlabel="N images", ylabel="MB", title="peak resident memory")
     for ax in axes:
@@ -128,20 +165,21 @@ def plot(rows: list[dict], path: Path) -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 4 and sys.argv[1] == "--child-colmap":
-        child_colmap(sys.argv[2], sys.argv[3])
+    if len(sys.argv) == 5 and sys.argv[1] == "--child-sfm":
+        child_sfm(sys.argv[2], sys.argv[3], sys.argv[4])
         sys.exit(0)
     fmt = argparse.RawDescriptionHelpFormatter
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=fmt)
     parser.add_argument("--scene", type=Path, default=REPO.parent / "shared" / "data" / "fox")
     parser.add_argument("--n", type=int, nargs="+", default=[2, 4, 8, 16, 32, 43])
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the children (default 1)")
+    parser.add_argument("--no-rays", action="store_true", help="only COLMAP alone and the SfM auto stage")
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "run_scaling.json")
     parser.add_argument("--plot", type=Path, default=REPO / "runs" / "run_scaling.png")
     args = parser.parse_args()
     import platform
 
-    result = main(args.scene, args.n, args.threads)
+    result = main(args.scene, args.n, args.threads, rays=not args.no_rays)
     print(table(result))
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"scene": str(args.scene), "threads": args.threads,

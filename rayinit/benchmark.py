@@ -13,8 +13,14 @@ Methods (``[LABEL=]KIND[@MODEL]``; MODEL is anything ``rayinit.load_model`` take
   diffusion   the ray diffusion model (deterministic DDPM to the model's stop step); default model "default"
   regression  ray regression (default model "default_regression")
   rt          the R+T regression baseline (default model "default_rt")
-  colmap      COLMAP alone: pycolmap SIFT, exhaustive matching, incremental mapping, largest model;
-              images it does not register are failures
+  colmap      COLMAP alone: pycolmap SIFT, exhaustive matching, incremental mapping with COLMAP's
+              default thresholds (two-view verification included), largest model, no checks; images
+              it does not register are failures
+  sfm         the SfM stage of ``rayinit run`` with the strategy given as MODEL (``sfm@global``;
+              default ``auto``): a named strategy as it is (no checks), ``auto`` the checked choice
+              (``rayinit.sfm_checks``); images left without a pose are failures. All SfM methods of a
+              draw share one feature extraction (and one matching per verification setting); their
+              seconds still count the features and matching they use
   auto        the whole ``rayinit run`` pipeline (SfM first, learned fallback with MODEL, alignment,
               bundle-adjustment refinement), read back from the transforms.json it writes
   constant    the no-information answer: one rotation and one centre for every image (its rotation
@@ -38,6 +44,7 @@ import copy
 import json
 import os
 import platform
+import shutil
 import sys
 import tempfile
 import time
@@ -49,12 +56,15 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-KINDS = ("diffusion", "regression", "rt", "colmap", "auto", "constant")
+KINDS = ("diffusion", "regression", "rt", "colmap", "sfm", "auto", "constant")
 DEFAULT_MODELS = {"diffusion": "default", "regression": "default_regression", "rt": "default_rt",
-                  "auto": "default"}
+                  "auto": "default", "sfm": "auto"}
 LABELS = {"diffusion": "ray diffusion", "regression": "ray regression", "rt": "R+T regression",
-          "colmap": "COLMAP (SIFT)", "auto": "rayinit run (auto)",
+          "colmap": "COLMAP (SIFT)", "sfm": "SfM", "auto": "rayinit run (auto)",
           "constant": "no-information baseline"}
+# the SfM strategies and the whole pipeline against COLMAP alone (issue: sparse-view SfM)
+SFM_METHODS = ["colmap", "sfm@incremental_fewview", "sfm@global", "sfm@global_fewview", "sfm@auto", "auto",
+               "constant"]
 
 ALL_METHODS = ("diffusion", "regression", "rt", "colmap", "auto", "constant")
 confs = {
@@ -62,14 +72,23 @@ confs = {
     "full": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 224},
              "scenes": ["../shared/data/fox", "../shared/data/ethiopian_head"], "split": None,
              "n_views": [2, 3, 4, 5, 6, 7, 8], "draws": 5, "seed": 0,
-             "methods": list(ALL_METHODS), "run_conf": "default"},
+             "methods": list(ALL_METHODS), "run_conf": "default", "sfm_threads": None},
     # a rerunnable check: 10 synthetic scenes, N in {3, 8}, 2 draws (under 10 minutes on 2 CPU cores)
     "quick": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 224}, "scenes": [], "split": None,
               "n_views": [3, 8], "draws": 2, "seed": 0,
-              "methods": list(ALL_METHODS), "run_conf": "default"},
+              "methods": list(ALL_METHODS), "run_conf": "default", "sfm_threads": None},
     # the real validation scenes of configs/splits/train_real.json (issue: real photos in training)
     "real_val": {"synthetic": None, "scenes": [], "split": "train_real", "n_views": [3, 5, 8], "draws": 5,
-                 "seed": 0, "methods": ["diffusion", "colmap", "auto", "constant"], "run_conf": "default"},
+                 "seed": 0, "methods": ["diffusion", "colmap", "auto", "constant"], "run_conf": "default",
+                 "sfm_threads": None},
+    # the SfM strategies on the real validation split (one SfM thread: reruns give the same numbers)
+    "sfm_real_val": {"synthetic": None, "scenes": [], "split": "train_real", "n_views": [3, 5, 8],
+                     "draws": 5, "seed": 0, "methods": SFM_METHODS, "run_conf": "default", "sfm_threads": 1},
+    # the same methods on fox, ethiopian_head and the synthetic split rendered at 512 px
+    "sfm_other": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 512},
+                  "scenes": ["../shared/data/fox", "../shared/data/ethiopian_head"], "split": None,
+                  "n_views": [3, 5, 8], "draws": 3, "seed": 0, "methods": SFM_METHODS, "run_conf": "default",
+                  "sfm_threads": 1},
 }
 
 
@@ -95,18 +114,26 @@ def parse_method(spec: str | Method) -> Method:
     if model and kind in ("colmap", "constant"):
         raise ValueError(f"method {spec!r}: {kind} takes no model")
     model = model or DEFAULT_MODELS.get(kind)
+    if kind == "sfm":
+        from rayinit.sfm import STRATEGY_NAMES
+
+        if model not in STRATEGY_NAMES:
+            raise ValueError(f"method {spec!r}: unknown SfM strategy {model!r} ({', '.join(STRATEGY_NAMES)})")
+        return Method(label or f"SfM {model}{' (checked)' if model == 'auto' else ''}", kind, model)
     default_label = LABELS[kind] if model == DEFAULT_MODELS.get(kind) else f"{LABELS[kind]} [{model}]"
     return Method(label or default_label, kind, model)
 
 
 @dataclass
 class BenchScene:
-    """A scene of the benchmark: folder, group ("synthetic" / "real"), and its cameras (internal)."""
+    """A scene of the benchmark: folder, group ("synthetic" / "real"), kind (the split file's scene kind,
+    else the group), and its cameras (internal)."""
 
     name: str
     folder: Path
     group: str
     scene: object  # rayinit.scene.Scene
+    kind: str = ""
 
 
 def load_scenes(conf: dict, cache: Path) -> list[BenchScene]:
@@ -117,6 +144,7 @@ def load_scenes(conf: dict, cache: Path) -> list[BenchScene]:
     from rayinit.io import read_scene
 
     folders: list[tuple[Path, str]] = []
+    kinds: dict[str, str] = {}
     syn = conf.get("synthetic")
     if syn:
         root = cache / f"synthetic_views{syn['views']}_size{syn['size']}"
@@ -127,7 +155,9 @@ def load_scenes(conf: dict, cache: Path) -> list[BenchScene]:
     if conf.get("split"):
         from rayinit.data.splits import load_split
 
-        folders += [(p, "real") for p in load_split(conf["split"]).validation]
+        split = load_split(conf["split"])
+        folders += [(p, "real") for p in split.validation]
+        kinds = split.kinds
     scenes = []
     for folder, group in folders:
         if not folder.exists():
@@ -136,7 +166,7 @@ def load_scenes(conf: dict, cache: Path) -> list[BenchScene]:
         if len(scene) < max(conf["n_views"]):
             raise ValueError(f"{folder}: {len(scene)} views, fewer than N = {max(conf['n_views'])}")
         scene.masks = masks_beside(folder, scene)
-        scenes.append(BenchScene(folder.name, folder, group, scene))
+        scenes.append(BenchScene(folder.name, folder, group, scene, kinds.get(folder.name) or group))
     if not scenes:
         raise ValueError("the benchmark has no scenes (no synthetic split, scene folder or split)")
     return scenes
@@ -202,13 +232,56 @@ def _learned(method: Method, image_set, work: Path, run_conf: dict, seed: int) -
     return pred["R"], pred["t"], np.ones(len(image_set), bool), {}
 
 
-def _colmap(method: Method, image_set, work: Path, run_conf: dict, seed: int) -> tuple:
+def _database(image_set, work: Path, conf: dict, shared: dict) -> tuple[Path, float]:
+    """A copy of the draw's SfM database for ``conf`` (features extracted once per feature setting, then
+    matched once per verification setting; ``shared`` holds them) and the seconds it took to make."""
     from rayinit import sfm
 
-    conf = {**run_conf["sfm"], "min_observations": 0, "seed": seed}
-    result = sfm.main(conf, image_set, work / "colmap")
+    sfm.quiet_logs()
+    features = json.dumps([conf[k] for k in ("max_num_features", "camera_model", "single_camera")])
+    matched = features + json.dumps(conf["two_view"], sort_keys=True)
+    if matched not in shared:
+        if features not in shared:
+            path = work / f"features{len(shared)}.db"
+            t0 = time.perf_counter()
+            sfm.extract_features(conf, image_set, path)
+            shared[features] = (path, time.perf_counter() - t0)
+        path = work / f"matches{len(shared)}.db"
+        shutil.copyfile(shared[features][0], path)
+        t0 = time.perf_counter()
+        sfm.match_features(conf, path)
+        shared[matched] = (path, shared[features][1] + time.perf_counter() - t0)
+    path, seconds = shared[matched]
+    copy_path = work / f"db{len(list(work.glob('db*')))}"
+    copy_path.mkdir()
+    shutil.copyfile(path, copy_path / "database.db")
+    return copy_path / "database.db", seconds
+
+
+def sfm_conf(method: Method, run_conf: dict, seed: int, threads: int | None) -> dict:
+    """The SfM conf of an SfM-kind method: COLMAP alone = incremental mapping with COLMAP's two-view
+    and mapper defaults and no checks; ``sfm@NAME`` = the run conf with strategy NAME (checked only
+    for ``auto``)."""
+    from rayinit import sfm
+
+    conf = {**run_conf["sfm"], "seed": seed}
+    if threads:
+        conf["num_threads"] = threads
+    if method.kind == "colmap":
+        return sfm.colmap_alone(conf)
+    return {**conf, "strategy": method.model, "verify": method.model == "auto"}
+
+
+def _sfm(method: Method, image_set, work: Path, conf: dict, shared: dict) -> tuple:
+    from rayinit import sfm
+
+    database, db_seconds = _database(image_set, work, conf, shared)
+    t0 = time.perf_counter()
+    result = sfm.map_database(conf, image_set, database, database.parent)
     sol = result.solution
-    return sol.R, sol.t, sol.posed, {"registered": int(sol.posed.sum()), "models": result.n_models}
+    extra = {"registered": int(sol.posed.sum()), "models": result.n_models, "strategy": result.strategy,
+             "seconds": round(db_seconds + time.perf_counter() - t0, 3)}
+    return sol.R, sol.t, sol.posed, extra
 
 
 def read_posed(out_dir: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -226,15 +299,38 @@ def read_posed(out_dir: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray,
 
 
 def _auto(method: Method, images_dir: Path, masks_dir: Path | None, work: Path, run_conf: dict,
-          seed: int) -> tuple:
+          seed: int, threads: int | None) -> tuple:
+    """The whole pipeline; ``supported`` in the extra: images posed by SfM or refined on matches."""
     from rayinit import export, run
 
     conf = {**copy.deepcopy(run_conf), "export": export.confs["minimal"]}
+    if threads:
+        conf["sfm"]["num_threads"] = threads
     report = run.main(images_dir, work / "auto", mode="auto", masks=masks_dir, model=method.model, seed=seed,
                       conf=conf)
-    R, t, valid = read_posed(work / "auto", sorted(p.name for p in images_dir.iterdir()))
-    sources = [r["source"] for r in report["images"]]
-    return R, t, valid, {"sources": {s: sources.count(s) for s in sorted(set(sources))}}
+    names = sorted(p.name for p in images_dir.iterdir())
+    R, t, valid = read_posed(work / "auto", names)
+    source = {r["name"]: r["source"] for r in report["images"]}
+    sources = list(source.values())
+    return R, t, valid, {"sources": {s: sources.count(s) for s in sorted(set(sources))},
+                         "strategy": report.get("sfm", {}).get("strategy"),
+                         "supported": [source.get(name) in ("sfm", "rays+ba") for name in names]}
+
+
+def registered_scores(R: np.ndarray, t: np.ndarray, gt_R: np.ndarray, gt_t: np.ndarray, posed: np.ndarray,
+                      registered: np.ndarray) -> dict:
+    """Scores of a method's own poses (world-to-camera OpenCV): ``n_wrong``, how many posed images are
+    > 15 deg off (per-image median relative-rotation error to the other posed images); ``cc@0.1 reg``,
+    the share of the ``registered`` images (SfM-posed or refined on matches; = posed for SfM methods)
+    within 0.1 of the scene scale after a similarity fitted on them alone (None with fewer than 3)."""
+    from rayinit.metrics import camera_center_errors, per_image_rotation_errors
+
+    errors = per_image_rotation_errors(R, gt_R, valid=posed)
+    wrong = int(np.sum(errors[posed] > 15.0)) if posed.sum() >= 2 else 0
+    cc = None
+    if registered.sum() >= 3:
+        cc = float(np.mean(camera_center_errors(R, t, gt_R, gt_t, valid=registered)[registered] < 0.1))
+    return {"n_wrong": wrong, "cc@0.1 reg": cc}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -254,7 +350,7 @@ def run_draw(job: dict) -> list[dict]:
     gt_R, gt_t = gt.R[order], gt.t[order]
     key = [conf["seed"], job["scene_index"], job["n"], job["draw"], 23]
     seed = int(np.random.default_rng(key).integers(2**31))
-    records = []
+    records, shared = [], {}
     with tempfile.TemporaryDirectory(prefix="rayinit-bench-") as tmp:
         work = Path(tmp)
         images_dir, masks_dir = stage_views(bench.scene, ids, work / "input")
@@ -268,24 +364,31 @@ def run_draw(job: dict) -> list[dict]:
                 if method.func is not None:
                     R, t, valid = method.func(image_set, work)
                 elif method.kind == "auto":
-                    R, t, valid, extra = _auto(method, images_dir, masks_dir, work, run_conf, seed)
+                    R, t, valid, extra = _auto(method, images_dir, masks_dir, work, run_conf, seed,
+                                               conf.get("sfm_threads"))
                 elif method.kind == "constant":
                     n = len(ids)
                     R, t, valid = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.ones(n, bool)
-                elif method.kind == "colmap":
-                    R, t, valid, extra = _colmap(method, image_set, work, run_conf, seed)
+                elif method.kind in ("colmap", "sfm"):
+                    method_conf = sfm_conf(method, run_conf, seed, conf.get("sfm_threads"))
+                    R, t, valid, extra = _sfm(method, image_set, work, method_conf, shared)
                 else:
                     R, t, valid, extra = _learned(method, image_set, work, run_conf, seed)
             except (RuntimeError, ValueError, np.linalg.LinAlgError, run.RunError) as err:
                 n, error = len(ids), str(err)
                 R, t, valid = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.zeros(n, bool)
-            seconds = time.perf_counter() - t0
-            m = evaluate_cameras(R, t, gt_R, gt_t, valid=np.asarray(valid, bool))
+            seconds = extra.pop("seconds", time.perf_counter() - t0)
+            valid = np.asarray(valid, bool)
+            m = evaluate_cameras(R, t, gt_R, gt_t, valid=valid)
+            supported = np.asarray(extra.pop("supported", valid), bool)
+            reg = registered_scores(R, t, gt_R, gt_t, valid, supported)
             records.append({
-                "scene": bench.name, "group": bench.group, "scene_index": job["scene_index"], "n": job["n"],
+                "scene": bench.name, "group": bench.group, "kind_of_scene": bench.kind,
+                "scene_index": job["scene_index"], "n": job["n"],
                 "draw": job["draw"], "views": [int(i) for i in ids], "method": method.label,
                 "kind": method.kind, "model": method.model, "seconds": round(seconds, 3),
                 "all_posed": bool(np.all(valid)), "n_posed": int(np.sum(valid)),
+                "n_supported": int(supported.sum()), **reg,
                 **{k: m[k] for k in ("rot@5", "rot@15", "rot@30", "cc@0.05", "cc@0.1", "cc@0.2", "rot_auc",
                                      "cc_auc")},
                 "rot_errors": [round(float(e), 3) for e in m["rot_errors"]],
@@ -337,9 +440,11 @@ def resolve_conf(conf: str | dict, **changes) -> dict:
 
 def main(conf: str | dict, output: str | os.PathLike, cache: str | os.PathLike | None = None,
          workers: int = 1, resume: bool = False, overwrite: bool = False, progress: bool = True,
-         name: str | None = None, **changes) -> dict:
+         name: str | None = None, baseline: str | None = None, **changes) -> dict:
     """Run the benchmark into ``output`` (see the module docstring); returns ``benchmark_report.write``'s
-    dict. ``conf``: a name in ``confs`` or a dict over "full"; ``changes`` override its entries."""
+    dict. ``conf``: a name in ``confs`` or a dict over "full"; ``changes`` override its entries.
+    ``baseline``: the label of the method paired differences are taken against (default: COLMAP alone
+    when it is among the methods)."""
     from tqdm import tqdm
 
     from rayinit import benchmark_report as report
@@ -408,7 +513,11 @@ def main(conf: str | dict, output: str | os.PathLike, cache: str | os.PathLike |
     wanted = {(s.name, n, d, m) for s in scenes for n in conf["n_views"] for d in range(conf["draws"])
               for m in labels}
     records = [r for r in records if (r["scene"], r["n"], r["draw"], r["method"]) in wanted]
-    return report.write(output, records, meta, labels, conf["n_views"])
+    if baseline is None and LABELS["colmap"] in labels:
+        baseline = LABELS["colmap"]
+    if baseline is not None and baseline not in labels:
+        raise ValueError(f"baseline {baseline!r} is not a method of this run ({', '.join(labels)})")
+    return report.write(output, records, meta, labels, conf["n_views"], baseline)
 
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -421,7 +530,10 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--conf", choices=sorted(confs), default="full",
                         help="named settings: full (default: N = 2..8, 5 draws, synthetic split + fox + "
                         "ethiopian_head), quick (10 synthetic scenes, N = 3 and 8, 2 draws), real_val "
-                        "(validation scenes of configs/splits/train_real.json, N = 3, 5, 8)")
+                        "(validation scenes of configs/splits/train_real.json, N = 3, 5, 8), sfm_real_val "
+                        "(the SfM strategies, checked auto and the pipeline against COLMAP alone on those "
+                        "scenes, one SfM thread), sfm_other (the same on fox, ethiopian_head and 512-px "
+                        "synthetic scenes)")
     parser.add_argument("--quick", action="store_true", help="same as --conf quick")
     parser.add_argument("--scenes", nargs="*", default=None, metavar="DIR",
                         help="scene folders with known cameras (replace the conf's real scenes)")
@@ -437,7 +549,10 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--fast-run", action="store_true", help="rayinit run's --fast settings for SfM and "
                         "the auto pipeline (smaller processing copies)")
     parser.add_argument("--workers", type=int, default=1, help="draws in parallel (processes; default 1)")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads (single worker)")
+    parser.add_argument("--threads", type=int, default=None, help="torch and SfM threads (single worker); "
+                        "1 makes COLMAP deterministic: reruns give the same numbers")
+    parser.add_argument("--baseline", default=None, metavar="LABEL", help="method label for the paired "
+                        "differences (default: COLMAP alone, when it runs)")
     parser.add_argument("--cache", default=None, help="where the synthetic split is rendered "
                         "(default runs/benchmark_cache)")
     parser.add_argument("--resume", action="store_true", help="continue OUTPUT/draws.jsonl")
@@ -457,10 +572,12 @@ def run(args: argparse.Namespace) -> int:
     if args.synthetic_scenes is not None:
         syn = {**(syn or confs["full"]["synthetic"]), "scenes": args.synthetic_scenes}
     changes = {"scenes": args.scenes, "split": args.split, "n_views": args.n_views, "draws": args.draws,
-               "seed": args.seed, "methods": args.method, "run_conf": "fast" if args.fast_run else None}
+               "seed": args.seed, "methods": args.method, "run_conf": "fast" if args.fast_run else None,
+               "sfm_threads": args.threads}
     conf = {**copy.deepcopy(base), "synthetic": syn} if (args.no_synthetic or args.synthetic_scenes) else name
     out = Path(args.output or REPO / "runs" / f"benchmark_{name}")
-    res = main(conf, out, args.cache, args.workers, args.resume, args.overwrite, name=name, **changes)
+    res = main(conf, out, args.cache, args.workers, args.resume, args.overwrite, name=name,
+               baseline=args.baseline, **changes)
     print(res["markdown"])
     print(f"results in {out} ({res['meta']['wall_s']:.0f} s)")
     return 0

@@ -20,7 +20,8 @@ HEADERS = {"rot@5": "rot@5", "rot@15": "rot@15", "rot@30": "rot@30", "rot_auc": 
 
 
 def _mean(rows: list[dict], key: str) -> float:
-    return float(np.mean([float(r[key]) for r in rows]))
+    vals = [float(r[key]) for r in rows if r.get(key) is not None]
+    return float(np.mean(vals)) if vals else float("nan")
 
 
 def aggregate(records: list[dict]) -> dict:
@@ -49,11 +50,128 @@ def aggregate(records: list[dict]) -> dict:
     return {"per_scene": {g: dict(s) for g, s in per_scene.items()}, "per_group": per_group}
 
 
+def _kind(r: dict) -> str:
+    return r.get("kind_of_scene") or r["group"]
+
+
+def _wrong_share(rows: list[dict]) -> float:
+    posed = sum(r["n_posed"] for r in rows)
+    return sum(r.get("n_wrong", 0) for r in rows) / posed if posed else float("nan")
+
+
+def by_kind(records: list[dict], labels: list[str]) -> dict:
+    """{kind: {method: {metric: value}}} pooled over the draws of every scene of a kind (and kind "all");
+    metrics: rot@15, cc@0.1, cc@0.1 reg (mean over draws where defined), all_posed, posed (share of
+    images with a pose), wrong (share of posed images > 15 deg off, pooled), seconds, draws."""
+    kinds = sorted({_kind(r) for r in records})
+    out: dict = {}
+    for kind in [*kinds, "all"]:
+        rows_k = [r for r in records if kind == "all" or _kind(r) == kind]
+        out[kind] = {}
+        for label in labels:
+            rows = [r for r in rows_k if r["method"] == label]
+            if not rows:
+                continue
+            out[kind][label] = {
+                **{k: _mean(rows, k) for k in ("rot@15", "cc@0.1", "cc@0.1 reg", "all_posed", "seconds")},
+                "posed": sum(r["n_posed"] for r in rows) / sum(r["n"] for r in rows),
+                "wrong": _wrong_share(rows), "draws": len(rows)}
+    return out
+
+
+PAIRED = ("rot@15", "cc@0.1", "cc@0.1 reg", "all_posed", "wrong")
+
+
+def paired(records: list[dict], labels: list[str], baseline: str, resamples: int = 10_000,
+           seed: int = 0) -> dict:
+    """{kind: {method: {metric: [mean difference, 2.5 %, 97.5 %]}}}: method minus ``baseline`` on the
+    same draws (scene, N, draw), with a bootstrap over draws; per kind and "all". "wrong" is the
+    difference of pooled wrong shares; "cc@0.1 reg" uses the draws where both define it."""
+    base = {(r["scene"], r["n"], r["draw"]): r for r in records if r["method"] == baseline}
+    rng = np.random.default_rng(seed)
+    out: dict = {}
+    for kind in [*sorted({_kind(r) for r in records}), "all"]:
+        out[kind] = {}
+        for label in labels:
+            if label == baseline:
+                continue
+            pairs = [(r, base[key]) for r in records
+                     if r["method"] == label and (key := (r["scene"], r["n"], r["draw"])) in base
+                     and (kind == "all" or _kind(r) == kind)]
+            if not pairs:
+                continue
+            res = {}
+            for metric in PAIRED:
+                if metric == "wrong":
+                    a = np.array([[r.get("n_wrong", 0), r["n_posed"], b.get("n_wrong", 0), b["n_posed"]]
+                                  for r, b in pairs], dtype=np.float64)
+
+                    def stat(x: np.ndarray) -> np.ndarray:
+                        s = x.sum(axis=-2)
+                        with np.errstate(invalid="ignore", divide="ignore"):
+                            return s[..., 0] / s[..., 1] - s[..., 2] / s[..., 3]
+                else:
+                    a = np.array([[float(r[metric]) - float(b[metric])] for r, b in pairs
+                                  if r.get(metric) is not None and b.get(metric) is not None])
+
+                    def stat(x: np.ndarray) -> np.ndarray:
+                        return x[..., 0].mean(axis=-1)
+                if not len(a):
+                    continue
+                idx = rng.integers(0, len(a), size=(resamples, len(a)))
+                boot = stat(a[idx])
+                finite = boot[np.isfinite(boot)]
+                lo, hi = np.percentile(finite, [2.5, 97.5]) if len(finite) else (np.nan, np.nan)
+                res[metric] = [float(stat(a)), float(lo), float(hi)]
+            res["draws"] = len(pairs)
+            out[kind][label] = res
+    return out
+
+
+def _ci(v: list[float] | None) -> str:
+    if v is None or not np.isfinite(v[0]):
+        return "-"
+    return f"{100 * v[0]:+.1f} [{100 * v[1]:+.1f}, {100 * v[2]:+.1f}]"
+
+
+def kind_markdown(records: list[dict], labels: list[str], baseline: str | None) -> list[str]:
+    """Per scene kind: accuracy, posed shares and wrong poses; paired differences against ``baseline``."""
+    table = by_kind(records, labels)
+    lines = ["## By scene kind (all groups pooled)", "",
+             "rot@15 and cc@0.1 as the paper counts them (unposed images fail); cc@0.1 reg: centre accuracy "
+             "of the images the method registered (SfM-posed or refined on matches), similarity fitted on "
+             "them alone, draws with >= 3 such images; posed: share of images with a pose; wrong: share of "
+             "posed images more than 15 deg off (median relative-rotation error to the other posed images).",
+             "",
+             "| kind | method | rot@15 | cc@0.1 | cc@0.1 reg | all posed | posed | wrong | s/draw | draws |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for kind, methods in table.items():
+        for label in (x for x in labels if x in methods):
+            v = methods[label]
+            lines.append(f"| {kind} | {label} | {_pct(v['rot@15'])} | {_pct(v['cc@0.1'])} | "
+                         f"{_pct(v['cc@0.1 reg'])} | {_pct(v['all_posed'])} | {_pct(v['posed'])} | "
+                         f"{_pct(v['wrong'])} | {v['seconds']:.2f} | {v['draws']} |")
+    if baseline and any(r["method"] == baseline for r in records):
+        diffs = paired(records, labels, baseline)
+        lines += ["", f"Paired differences against {baseline} (same draws; percentage points, mean "
+                  "[95 % bootstrap interval over draws]):", "",
+                  "| kind | method | rot@15 | cc@0.1 | cc@0.1 reg | all posed | wrong | draws |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|"]
+        for kind, methods in diffs.items():
+            for label in (x for x in labels if x in methods):
+                v = methods[label]
+                lines.append(f"| {kind} | {label} | " + " | ".join(_ci(v.get(m)) for m in PAIRED)
+                             + f" | {v['draws']} |")
+    return lines + [""]
+
+
 def _pct(x: float) -> str:
-    return f"{100 * x:.1f}"
+    return f"{100 * x:.1f}" if np.isfinite(x) else "-"
 
 
 def _cell(metric: str, x: float) -> str:
+    if not np.isfinite(x):
+        return "-"
     return f"{x:.2f}" if metric == "seconds" else _pct(x)
 
 
@@ -173,17 +291,24 @@ def _write_text(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def write(output: Path, records: list[dict], meta: dict, labels: list[str], n_views: list[int]) -> dict:
+def write(output: Path, records: list[dict], meta: dict, labels: list[str], n_views: list[int],
+          baseline: str | None = None) -> dict:
     """results.json, results.md and the plots in ``output`` (each replaced atomically); returns
-    {"meta", "aggregate", "markdown", "files"}."""
+    {"meta", "aggregate", "markdown", "files"}. With ``baseline`` (a method label), results.md also has
+    the per-kind tables and paired differences against it."""
     agg = aggregate(records)
     text = markdown(agg, meta, labels, n_views)
+    if baseline:
+        text += "\n" + "\n".join(kind_markdown(records, labels, baseline))
     files = plot(output, records, agg, labels, n_views) if records else []
     per_group = {g: {m: {str(k): v for k, v in ns.items()} for m, ns in ms.items()}
                  for g, ms in agg["per_group"].items()}
     per_scene = {g: {s: {m: {str(n): v for n, v in ns.items()} for m, ns in ms.items()}
                      for s, ms in ss.items()} for g, ss in agg["per_scene"].items()}
     body = {"meta": meta, "per_group": per_group, "per_scene": per_scene}
+    if baseline:
+        body |= {"by_kind": by_kind(records, labels), "paired": paired(records, labels, baseline),
+                 "baseline": baseline}
     _write_text(output / "results.json", json.dumps(body, indent=1, default=str) + "\n")
     _write_text(output / "results.md", text + "\n")
     return {"meta": meta, "aggregate": agg, "markdown": text,

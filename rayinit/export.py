@@ -130,9 +130,11 @@ def colmap_model(solution: Solution, image_set: ImageSet, index: np.ndarray) -> 
 
 
 def image_records(solution: Solution, image_set: ImageSet) -> list[dict]:
-    """One report entry per image (posed or not): pose world-to-camera OpenCV, K in original pixels."""
+    """One report entry per image (posed or not): pose world-to-camera OpenCV, K in original pixels; where
+    SfM ran with checks, "sfm": the strategy that posed it and each candidate's checks and evidence."""
     refine = solution.info.get("refine", {}).get("images", {})
     intrinsics = solution.info.get("merge", {}).get("intrinsics", {})
+    checks = solution.info.get("sfm_checks", {})
     records = []
     for i, image in enumerate(image_set):
         rec: dict[str, Any] = {"name": image.name, "source": solution.sources[i], "width": image.size[0],
@@ -152,6 +154,8 @@ def image_records(solution: Solution, image_set: ImageSet) -> list[dict]:
                 rec["intrinsics_from"] = intrinsics[image.name]
             if image.name in refine:
                 rec["refinement"] = refine[image.name]
+        if image.name in checks:
+            rec["sfm"] = checks[image.name]
         if image.rotated:
             rec["exif_orientation"] = image.orientation
         if tuple(image.work_size) != tuple(image.size):

@@ -139,6 +139,22 @@ def relative_rotation_errors(R_pred: Any, R_gt: Any, valid: Any | None = None) -
     return err
 
 
+def per_image_rotation_errors(R_pred: Any, R_gt: Any, valid: Any | None = None) -> np.ndarray:
+    """Per image (N,): the median over the other valid images j of the relative-rotation error of the
+    pair (i, j) (degrees, as :func:`relative_rotation_errors`; world-to-camera, column-vector rotations).
+    ``inf`` for invalid images, ``nan`` where fewer than two images are valid."""
+    R_gt = _rotations(R_gt, "R_gt")
+    n = R_gt.shape[0]
+    mask = _valid_mask(valid, n)
+    err = relative_rotation_errors(R_pred, R_gt, valid=mask)
+    i, j = pair_indices(n)
+    out = np.full(n, np.inf)
+    for k in np.flatnonzero(mask):
+        pairs = err[(i == k) & mask[j]]
+        out[k] = float(np.median(pairs)) if len(pairs) else np.nan
+    return out
+
+
 def rotation_accuracy(R_pred: Any, R_gt: Any, threshold: float = 15.0, valid: Any | None = None) -> float:
     """Fraction of ordered pairs with relative rotation error < ``threshold`` degrees.
 

@@ -2,12 +2,21 @@
 gsplat and COLMAP.
 
 Modes:
-  auto  (default) SfM first (pycolmap: SIFT, exhaustive matching, incremental mapping). If it
-        registers every image, its model is the answer. If it registers some, those poses are kept and
+  auto  (default) SfM first (pycolmap: SIFT, exhaustive matching, then the mapping strategy of --sfm).
+        If it poses every image, its model is the answer. If it poses some, those poses are kept and
         the others are placed from the learned prediction, aligned to the SfM model by a similarity
-        fitted on the images both have. If it registers none, the learned prediction alone.
+        fitted on the images both have. If it poses none, the learned prediction alone.
   rays  the learned prediction only (no SfM), refined by bundle adjustment where matches exist.
   sfm   SfM only; fails when SfM builds no model; images it cannot register are left out.
+
+SfM strategies (--sfm): incremental (COLMAP's incremental mapper, its default thresholds),
+incremental_fewview (the same with thresholds for few views), global (GLOMAP: rotation averaging +
+global positioning), global_fewview; every image a strategy registers is checked (points seen,
+reprojection error, cheirality, triangulation angles). auto (default) runs incremental first and the
+others, in that order, only while images are left out or fail the checks; where two strategies pose
+the same images their relative rotations must agree; it keeps the model with the most images that pass
+every check, and only those images (rayinit.sfm_checks states the rule). report.json says, per image,
+which strategy posed it and which checks it passed.
 
 Refinement (--refine, default on) runs where a prediction placed images: bundle adjustment of those
 poses on the verified SIFT matches, with the intrinsics fixed, the SfM poses (or one reference image)
@@ -119,7 +128,8 @@ def _merge_conf(conf: str | dict) -> dict:
     return {key: {**base[key], **given.get(key, {})} for key in base}
 
 
-def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", refine_poses: bool = True,
+def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_strategy: str | None = None,
+         refine_poses: bool = True,
          bboxes: str | Path | None = None, masks: str | Path | None = None, model: str = "default",
          method: str = "diffusion", samples: int = 1, device: str = "cpu", seed: int = 0, text: bool = False,
          overwrite: bool = False, conf: str | dict = "default") -> dict:
@@ -133,6 +143,10 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", refine
         raise ValueError(f"samples must be a positive integer, got {samples!r}")
     conf = _merge_conf(conf)
     conf["sfm"]["seed"] = seed
+    if sfm_strategy is not None:
+        if sfm_strategy not in sfm.STRATEGY_NAMES:
+            raise ValueError(f"--sfm must be one of {', '.join(sfm.STRATEGY_NAMES)}, got {sfm_strategy!r}")
+        conf["sfm"]["strategy"] = sfm_strategy
     src, dst = Path(images_dir).resolve(), Path(out_dir).resolve()
     if src == dst or dst in src.parents:
         raise ValueError(f"OUT_DIR {out_dir} is the image folder or holds it: choose another output folder")
@@ -140,7 +154,8 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", refine
     timings: dict[str, float] = {}
     t_run = time.perf_counter()
     report: dict = {"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),
-                    "options": {"refine": refine_poses, "bboxes": str(bboxes) if bboxes else None,
+                    "options": {"sfm": conf["sfm"]["strategy"], "refine": refine_poses,
+                                "bboxes": str(bboxes) if bboxes else None,
                                 "masks": str(masks) if masks else None, "model": str(model),
                                 "method": method, "samples": samples, "device": device, "seed": seed}}
     with tempfile.TemporaryDirectory(prefix="rayinit-") as tmp:
@@ -157,14 +172,18 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", refine
                  f", {rotated} EXIF-rotated" if rotated else "")
         result = None
         if mode in ("auto", "sfm"):
-            log.info("[sfm] SIFT features, exhaustive matching, incremental mapping ...")
+            log.info("[sfm] SIFT features, exhaustive matching, mapping (strategy %s) ...",
+                     conf["sfm"]["strategy"])
             t0 = time.perf_counter()
             result = sfm.main(conf["sfm"], image_set, work / "sfm")
             timings["sfm"] = time.perf_counter() - t0
             report["sfm"] = {"registered": result.n_registered, "models": result.n_models,
-                             "timings": result.timings}
-            log.info("[sfm] registered %d of %d images (%d model%s) in %.1f s", result.n_registered, n,
-                     result.n_models, "" if result.n_models == 1 else "s", timings["sfm"])
+                             "strategy": result.strategy, "timings": result.timings,
+                             "candidates": result.report.get("candidates", [])}
+            tried = ", ".join(f"{c['strategy']} {c.get('passed', c['registered'])}/{n}"
+                              for c in result.report.get("candidates", []))
+            log.info("[sfm] posed %d of %d images (%s) in %.1f s", result.n_registered, n, tried or "-",
+                     timings["sfm"])
         if mode == "sfm":
             if result.reconstruction is None:
                 raise RunError(f"SfM built no usable model from the {n} images of {images_dir} (fewer than 2 "
@@ -180,6 +199,8 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", refine
         else:
             solution = _rays(conf, image_set, result, work, timings, report, refine_poses, model, method,
                              samples, device, seed)
+        if result is not None and "images" in result.report:
+            solution.info["sfm_checks"] = dict(zip(image_set.names, result.report["images"], strict=True))
         timings["total_before_export"] = time.perf_counter() - t_run
         report["timings"] = timings
         log.info("[export] writing %s ...", out_dir)
@@ -188,6 +209,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", refine
     timings["total"] = time.perf_counter() - t_run
     report.update({"images": export.image_records(solution, image_set), "skipped": image_set.skipped,
                    "points": int(len(solution.points))})
+
     return report
 
 
@@ -270,6 +292,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("-o", "--output", metavar="OUT_DIR", required=True, help="output folder (created)")
     parser.add_argument("--mode", choices=MODES, default="auto", help="auto (default): SfM, learned "
                         "fallback for what SfM misses; rays: learned prediction only; sfm: SfM only")
+    parser.add_argument("--sfm", choices=sfm.STRATEGY_NAMES, default="auto", dest="sfm_strategy",
+                        help="SfM mapping strategy (default auto: the checked choice; see above)")
     parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                         help="bundle-adjust predicted poses on the matches (default: on)")
     boxes = parser.add_mutually_exclusive_group()
@@ -297,7 +321,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     setup_logging(args.quiet)
     try:
-        report = main(args.images, args.output, mode=args.mode, refine_poses=args.refine, bboxes=args.bboxes,
+        report = main(args.images, args.output, mode=args.mode, sfm_strategy=args.sfm_strategy,
+                      refine_poses=args.refine, bboxes=args.bboxes,
                       masks=args.masks, model=args.model, method=args.method, samples=args.samples,
                       device=args.device, seed=args.seed, text=args.text, overwrite=args.overwrite,
                       conf="fast" if args.fast else "default")

@@ -24,20 +24,48 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from rayinit.align import NONE, Solution, set_points, solution_from_reconstruction
+from rayinit import sfm_checks
+from rayinit.align import Solution
 from rayinit.images import ImageSet
 
 log = logging.getLogger("rayinit")
 
-_MAPPER = {"min_model_size": 2, "init_min_num_inliers": 100, "abs_pose_min_num_inliers": 30,
-           "structure_less_registration_fallback": False}
-confs = {
-    # min_observations: a registered image seeing fewer 3-D points is not trusted (treated as unregistered)
-    "default": {"max_num_features": 8192, "camera_model": "SIMPLE_RADIAL", "single_camera": False,
-                "num_threads": 2, "seed": 0, "min_observations": 30, "mapper": dict(_MAPPER)},
-    "fast": {"max_num_features": 4096, "camera_model": "SIMPLE_RADIAL", "single_camera": False,
-             "num_threads": 2, "seed": 0, "min_observations": 30, "mapper": dict(_MAPPER)},
+# Mapping strategies, each on the same database (features + two-view geometries). Option names are
+# pycolmap's; a dotted name sets a nested option ("mapper.init_min_num_inliers").
+_INCREMENTAL = {"min_model_size": 2, "structure_less_registration_fallback": False}
+strategies = {
+    # COLMAP's incremental mapper with its dense-video thresholds (only tiny models allowed)
+    "incremental": {"mapper": "incremental", "options": dict(_INCREMENTAL)},
+    # the same with thresholds for few views (FACTS section 8)
+    "incremental_fewview": {"mapper": "incremental", "options": {
+        **_INCREMENTAL, "min_num_matches": 10, "mapper.init_min_num_inliers": 15,
+        "mapper.abs_pose_min_num_inliers": 12, "mapper.init_min_tri_angle": 4.0}},
+    # GLOMAP: rotation averaging + global positioning
+    "global": {"mapper": "global", "options": {"min_model_size": 2}},
+    "global_fewview": {"mapper": "global", "options": {"min_model_size": 2, "min_num_matches": 10}},
 }
+# what ``--sfm auto`` tries, in order, while images are left out or fail the checks
+AUTO_ORDER = ("incremental", "incremental_fewview", "global", "global_fewview")
+STRATEGY_NAMES = ("auto", *strategies)
+
+_BASE = {"camera_model": "SIMPLE_RADIAL", "single_camera": False, "num_threads": 2, "seed": 0,
+         # two-view verification: 10 inliers keep the pairs few-view strategies need; the default
+         # strategies still ignore pairs under their own min_num_matches (15)
+         "two_view": {"min_num_inliers": 10},
+         "strategy": "auto", "verify": True, "checks": sfm_checks.confs["default"],
+         # min_observations: a registered image seeing fewer 3-D points is not trusted
+         "min_observations": 30}
+confs = {
+    "default": {**_BASE, "max_num_features": 8192},
+    "fast": {**_BASE, "max_num_features": 4096},
+}
+
+
+def colmap_alone(conf: dict) -> dict:
+    """``conf`` turned into COLMAP alone: incremental mapping with COLMAP's two-view and mapper
+    thresholds, every registered image kept (no checks, no trust rule)."""
+    return {**conf, "strategy": "incremental", "verify": False, "min_observations": 0,
+            "two_view": {"min_num_inliers": 15}}
 
 
 def quiet_logs(level: int = 2) -> None:
@@ -56,6 +84,8 @@ class SfMResult:
     solution: Solution
     n_models: int = 0
     timings: dict = field(default_factory=dict)
+    strategy: str | None = None
+    report: dict = field(default_factory=dict)
 
     @property
     def n_registered(self) -> int:
@@ -108,27 +138,50 @@ def match_features(conf: dict, database: str | os.PathLike) -> None:
     options.num_threads = conf["num_threads"]
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = conf["seed"]
+    for key, value in conf["two_view"].items():
+        _set_option(verification, key, value)
     pycolmap.match_exhaustive(database, matching_options=options, verification_options=verification,
                               device=pycolmap.Device.cpu)
 
 
-def reconstruct(conf: dict, image_set: ImageSet, database: str | os.PathLike,
-                output: str | os.PathLike) -> tuple[pycolmap.Reconstruction | None, int]:
-    """Incremental mapping -> (the model with the most registered images or None, number of models)."""
+def _set_option(options, key: str, value) -> None:
+    """Set a (dotted, nested) pycolmap option; an unknown name is an error, not silently ignored."""
+    *path, name = key.split(".")
+    for part in path:
+        options = getattr(options, part)
+    if not hasattr(options, name):
+        raise ValueError(f"unknown pycolmap option {key!r} for {type(options).__name__}")
+    setattr(options, name, value)
+
+
+def mapper_options(strategy: str, conf: dict):
+    """pycolmap pipeline options of a strategy (``strategies``) with the threads and seed of ``conf``."""
+    if strategy not in strategies:
+        raise ValueError(f"unknown SfM strategy {strategy!r}: choose from {', '.join(STRATEGY_NAMES)}")
+    spec = strategies[strategy]
+    options = (pycolmap.IncrementalPipelineOptions() if spec["mapper"] == "incremental"
+               else pycolmap.GlobalPipelineOptions())
+    for target in (options, options.mapper):
+        target.num_threads = conf["num_threads"]
+        target.random_seed = conf["seed"]
+    for key, value in spec["options"].items():
+        _set_option(options, key, value)
+    return options
+
+
+def reconstruct(conf: dict, image_set: ImageSet, database: str | os.PathLike, output: str | os.PathLike,
+                strategy: str = "incremental") -> tuple[pycolmap.Reconstruction | None, int]:
+    """One mapping strategy on the database -> (the model with the most registered images, or None if
+    it has fewer than 2; the number of models). The database is not changed."""
     conf = {**confs["default"], **conf}
+    options = mapper_options(strategy, conf)
     output = Path(output)
     shutil.rmtree(output, ignore_errors=True)
     output.mkdir(parents=True)
-    options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = conf["num_threads"]
-    options.random_seed = conf["seed"]
-    for key, value in conf["mapper"].items():
-        if hasattr(options, key):
-            setattr(options, key, value)
-        else:
-            setattr(options.mapper, key, value)
     pycolmap.set_random_seed(conf["seed"])
-    models = pycolmap.incremental_mapping(database, image_set.work_dir, output, options)
+    run = pycolmap.incremental_mapping if strategies[strategy]["mapper"] == "incremental" else \
+        pycolmap.global_mapping
+    models = run(database, image_set.work_dir, output, options)
     if not models:
         return None, 0
     best = max(models.values(), key=lambda r: r.num_reg_images())
@@ -136,8 +189,12 @@ def reconstruct(conf: dict, image_set: ImageSet, database: str | os.PathLike,
 
 
 def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: bool = True) -> SfMResult:
-    """Features, matches and (with ``mapping``) incremental SfM of ``image_set`` in ``work_dir``."""
+    """Features, matches and (with ``mapping``) SfM of ``image_set`` in ``work_dir`` with
+    ``conf["strategy"]`` (a name in ``strategies``, or "auto": the checked choice of ``sfm_checks``)."""
     conf = {**confs["default"], **conf}
+    strategy = conf["strategy"]
+    if strategy not in STRATEGY_NAMES:
+        raise ValueError(f"unknown SfM strategy {strategy!r}: choose from {', '.join(STRATEGY_NAMES)}")
     quiet_logs()
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
@@ -150,25 +207,35 @@ def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: 
     t0 = time.perf_counter()
     match_features(conf, database)
     timings["matching"] = time.perf_counter() - t0
-    rec, n_models = None, 0
-    if mapping:
+    if not mapping:
+        return SfMResult(database, None, Solution.empty(len(image_set)), 0, timings)
+    return map_database(conf, image_set, database, work_dir, timings)
+
+
+def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path,
+                 timings: dict | None = None) -> SfMResult:
+    """The mapping half of ``main`` on an existing database (features and matches done)."""
+    conf = {**confs["default"], **conf}
+    timings = dict(timings or {})
+    names = AUTO_ORDER if conf["strategy"] == "auto" else (conf["strategy"],)
+    candidates: list[sfm_checks.Candidate] = []
+    for name in names:
         t0 = time.perf_counter()
-        rec, n_models = reconstruct(conf, image_set, database, work_dir / "sfm")
-        timings["mapping"] = time.perf_counter() - t0
-    sol = solution_from_reconstruction(rec, image_set) if rec is not None else Solution.empty(len(image_set))
-    weak = [i for i in np.flatnonzero(sol.posed) if sol.observations[i] < conf["min_observations"]]
-    for i in weak:
-        log.warning("SfM registered %s seeing only %d points (< %d): not trusted", image_set[i].name,
-                    sol.observations[i], conf["min_observations"])
-        sol.sources[i] = NONE
-    if 0 < sol.posed.sum() < 2:
-        sol.sources = [NONE] * len(sol.sources)
-    if not sol.posed.any():
-        rec, sol = None, Solution.empty(len(image_set))
-    elif weak:
-        for image in rec.images.values():
-            if image.has_pose and image.name in {image_set[i].work_name for i in weak}:
-                rec.deregister_frame(image.frame_id)
-        set_points(sol, rec, image_set)
-    sol.info["sfm_untrusted"] = [image_set[i].name for i in weak]
-    return SfMResult(database, rec, sol, n_models, timings)
+        rec, n_models = reconstruct(conf, image_set, database, work_dir / name, name)
+        seconds = time.perf_counter() - t0
+        timings[f"mapping_{name}"] = seconds
+        candidates.append(sfm_checks.Candidate(name, rec, n_models, seconds))
+        if conf["strategy"] == "auto":
+            choice = sfm_checks.choose(conf["checks"], candidates, image_set, conf["min_observations"])
+            if choice.complete:
+                break
+    if conf["verify"]:
+        choice = sfm_checks.choose(conf["checks"], candidates, image_set, conf["min_observations"])
+    else:
+        choice = sfm_checks.unchecked(candidates[-1], image_set)
+    timings["mapping"] = sum(c.seconds for c in candidates)
+    result = SfMResult(database, choice.reconstruction, choice.solution, choice.n_models, timings,
+                       strategy=choice.strategy, report=choice.report)
+    for name in result.solution.info.get("sfm_untrusted", []):
+        log.info("[sfm] %s failed the checks: left to the learned fallback", name)
+    return result

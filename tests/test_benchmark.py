@@ -24,8 +24,13 @@ def test_parse_method_specs():
     m = parse_method("mixed=diffusion@runs/x/latest")
     assert (m.label, m.kind, m.model) == ("mixed", "diffusion", "runs/x/latest")
     assert parse_method("auto@foo").label == "rayinit run (auto) [foo]"
-    with pytest.raises(ValueError, match="unknown method 'sfm'"):
-        parse_method("sfm")
+    with pytest.raises(ValueError, match="unknown method 'sift'"):
+        parse_method("sift")
+    assert parse_method("sfm").label == "SfM auto (checked)" and parse_method("sfm").model == "auto"
+    m = parse_method("sfm@global_fewview")
+    assert (m.label, m.kind, m.model) == ("SfM global_fewview", "sfm", "global_fewview")
+    with pytest.raises(ValueError, match="unknown SfM strategy 'glomap'"):
+        parse_method("sfm@glomap")
     with pytest.raises(ValueError, match="colmap takes no model"):
         parse_method("colmap@default")
     assert parse_method("constant").label == "no-information baseline"
@@ -143,3 +148,63 @@ def test_quick_benchmark_end_to_end(tmp_path):
     assert len((out / "draws.jsonl").read_text().splitlines()) == 10 * 2 * 2 * 6
     scene = read_scene(Path(body["meta"]["scenes"][0]["folder"]))
     assert len(scene) == 8
+
+
+def test_registered_scores_count_wrong_images_and_fit_centres_on_registered_ones():
+    rng = np.random.default_rng(0)
+    R = Rotation.random(5, random_state=1).as_matrix()
+    t = rng.normal(size=(5, 3))
+    posed = np.ones(5, bool)
+    bad_R = R.copy()
+    bad_R[0] = Rotation.from_rotvec([0, np.radians(40), 0]).as_matrix() @ R[0]
+    bad_t = t.copy()
+    bad_t[1] += 10.0  # centre of image 1 far off
+    res = benchmark.registered_scores(bad_R, bad_t, R, t, posed, posed)
+    assert res["n_wrong"] == 1  # image 0; the others have 3 of 4 pairs right
+    registered = np.array([False, False, True, True, True])
+    assert benchmark.registered_scores(bad_R, bad_t, R, t, posed, registered)["cc@0.1 reg"] == 1.0
+    assert benchmark.registered_scores(R, t, R, t, posed, registered[::-1] & registered)["cc@0.1 reg"] is None
+
+
+def test_paired_differences_and_bootstrap_intervals():
+    from rayinit.benchmark_report import by_kind, paired
+
+    def rec(method, scene, draw, rot15, wrong, posed=4):
+        return {"method": method, "scene": scene, "group": "real", "kind_of_scene": f"k{scene}", "n": 4,
+                "draw": draw, "rot@15": rot15, "cc@0.1": 0.5, "cc@0.1 reg": None, "all_posed": posed == 4,
+                "n_posed": posed, "n_wrong": wrong, "seconds": 1.0}
+
+    recs = []
+    for d in range(6):
+        recs += [rec("base", "a", d, 0.2 * (d % 3), 1), rec("better", "a", d, 0.2 * (d % 3) + 0.25, 0),
+                 rec("base", "b", d, 0.5, 0, posed=2), rec("better", "b", d, 0.5 + 0.05 * d, 0)]
+    diffs = paired(recs, ["base", "better"], "base", resamples=2000)
+    mean, lo, hi = diffs["ka"]["better"]["rot@15"]
+    assert mean == pytest.approx(0.25) and lo == pytest.approx(0.25) and hi == pytest.approx(0.25)
+    mean, lo, hi = diffs["kb"]["better"]["rot@15"]
+    assert mean == pytest.approx(0.125) and lo < mean < hi and lo > 0
+    assert diffs["ka"]["better"]["wrong"][0] == pytest.approx(-0.25)  # 6 of 24 posed -> 0 of 24
+    assert diffs["all"]["better"]["all_posed"][0] == pytest.approx(0.5)
+    assert diffs["all"]["better"]["draws"] == 12
+    assert "cc@0.1 reg" not in diffs["all"]["better"]  # never defined
+    table = by_kind(recs, ["base", "better"])
+    assert table["kb"]["base"]["posed"] == pytest.approx(0.5)
+    assert table["all"]["base"]["wrong"] == pytest.approx(6 / 36)
+
+
+def test_sfm_methods_share_one_database_per_draw(tmp_path, monkeypatch):
+    from rayinit import sfm
+
+    calls = []
+    real = sfm.extract_features
+    monkeypatch.setattr(sfm, "extract_features", lambda *a, **k: calls.append(1) or real(*a, **k))
+    conf = {**SMALL, "synthetic": {**SMALL["synthetic"], "size": 256}, "n_views": [3], "draws": 1,
+            "methods": ["colmap", "sfm@incremental", "sfm@global", "sfm@auto"], "sfm_threads": 1}
+    benchmark.main(conf, tmp_path / "b", cache=tmp_path / "cache", progress=False)
+    lines = (tmp_path / "b" / "draws.jsonl").read_text().splitlines()
+    recs = {r["method"]: r for r in map(json.loads, lines)}
+    assert len(calls) == 1  # one extraction for four SfM methods
+    assert set(recs) == {"COLMAP (SIFT)", "SfM incremental", "SfM global", "SfM auto (checked)"}
+    assert all(r["seconds"] > 0 and r["error"] is None for r in recs.values())
+    md = (tmp_path / "b" / "results.md").read_text()
+    assert "Paired differences against COLMAP (SIFT)" in md

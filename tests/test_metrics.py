@@ -315,3 +315,15 @@ def test_shape_errors():
     R = np.repeat(np.eye(3)[None], 3, axis=0)
     with pytest.raises(ValueError):
         M.camera_center_errors(R, np.zeros((3, 3)), R, np.zeros((3, 3)))  # coincident true centres
+
+
+def test_per_image_rotation_errors_single_out_the_wrong_image():
+    R = Rotation.random(5, random_state=3).as_matrix()
+    bad = R.copy()
+    bad[0] = Rotation.from_rotvec([np.radians(40), 0, 0]).as_matrix() @ R[0]
+    err = M.per_image_rotation_errors(bad, R)
+    assert err[0] == pytest.approx(40.0) and np.allclose(err[1:], 0.0, atol=1e-9)
+    valid = np.array([True, True, False, True, True])
+    err = M.per_image_rotation_errors(bad, R, valid=valid)
+    assert np.isinf(err[2]) and err[0] == pytest.approx(40.0)
+    assert np.isnan(M.per_image_rotation_errors(R, R, valid=np.eye(5, dtype=bool)[0])[0])

@@ -1,19 +1,26 @@
-"""SfM stage (rayinit.sfm) on real photos: fox registers fully and matches the known poses; a
-wide-baseline turntable triple gives no trusted model."""
+"""SfM stage (rayinit.sfm, rayinit.sfm_checks) on real photos: every strategy poses fox; a
+forward-facing triple that COLMAP's defaults cannot initialise is posed by ``auto`` through a few-view
+strategy; a corrupted pose is rejected by the checks; a wide-baseline turntable triple gives no trusted
+model; one thread is deterministic."""
 
 import time
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 import pytest
+from scipy.spatial.transform import Rotation
 
-from rayinit import images, run, sfm
+from rayinit import images, run, sfm, sfm_checks
 from rayinit.io import read_scene, read_transforms
 from rayinit.metrics import evaluate_cameras
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FOX8 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg", "0022.jpg", "0025.jpg", "0026.jpg", "0027.jpg"]
 HEAD3 = ["DSC_0010.jpg", "DSC_0030.jpg", "DSC_0050.jpg"]  # ~125 and ~60 degrees apart on a turntable
+# forward-facing, small baselines: COLMAP's incremental defaults find no initial pair (16 deg minimum
+# triangulation angle); the few-view thresholds do (a draw of benchmarks/sfm_checks_tuning.py)
+FLOWER3 = ["026_img027.jpg", "031_img032.jpg", "032_img033.jpg"]
 
 
 def subset(tmp_path: Path, scene: str, names: list[str]) -> Path:
@@ -24,6 +31,121 @@ def subset(tmp_path: Path, scene: str, names: list[str]) -> Path:
     for name in names:
         (d / name).symlink_to(SHARED / scene / "images" / name)
     return d
+
+
+def truth(scene: str, image_set) -> tuple[np.ndarray, np.ndarray]:
+    """Known world-to-camera (R, t) of the images of ``image_set`` (in its order)."""
+    gt = read_scene(SHARED / scene)
+    idx = [[p.name for p in gt.images].index(name) for name in image_set.names]
+    cams = gt.cameras.subset(idx)
+    return cams.R, cams.t
+
+
+def rot15(sol, scene: str, image_set) -> float:
+    R, t = truth(scene, image_set)
+    return evaluate_cameras(sol.R, sol.t, R, t, valid=sol.posed)["rot@15"]
+
+
+@pytest.fixture(scope="module")
+def fox_db(tmp_path_factory):
+    """8 fox views with features and matches (one database for every strategy)."""
+    tmp = tmp_path_factory.mktemp("fox")
+    d = subset(tmp, "fox", FOX8)
+    image_set = images.main(images.confs["fast"], d, tmp / "work")
+    result = sfm.main(sfm.confs["fast"], image_set, tmp / "sfm", mapping=False)
+    return {"images": image_set, "db": result.database, "tmp": tmp}
+
+
+@pytest.mark.parametrize("strategy", list(sfm.strategies))
+def test_each_strategy_poses_fox(fox_db, strategy):
+    """Every strategy, as it is (no checks), poses the 8 neighbouring fox views to within 5 deg."""
+    conf = {**sfm.confs["fast"], "strategy": strategy, "verify": False}
+    result = sfm.map_database(conf, fox_db["images"], fox_db["db"], fox_db["tmp"] / strategy)
+    assert result.strategy == strategy and result.complete
+    R, t = truth("fox", fox_db["images"])
+    m = evaluate_cameras(result.solution.R, result.solution.t, R, t)
+    assert m["rot@5"] == 1.0, (strategy, np.max(m["rot_errors"]))
+
+
+def test_auto_stops_at_incremental_when_it_poses_everything(fox_db):
+    result = sfm.map_database(sfm.confs["fast"], fox_db["images"], fox_db["db"], fox_db["tmp"] / "auto")
+    assert result.strategy == "incremental" and result.complete
+    assert [c["strategy"] for c in result.report["candidates"]] == ["incremental"]
+    assert all(r["strategy"] == "incremental" and all(r["incremental"]["checks"].values())
+               for r in result.report["images"])
+
+
+def test_auto_poses_a_forward_facing_triple_that_the_defaults_cannot(tmp_path):
+    d = subset(tmp_path, "train_real/llff_flower", FLOWER3)
+    image_set = images.main(images.confs["default"], d, tmp_path / "work")
+    result = sfm.main(sfm.confs["default"], image_set, tmp_path / "sfm", mapping=False)
+    plain = {**sfm.confs["default"], "strategy": "incremental", "verify": False}
+    assert sfm.map_database(plain, image_set, result.database, tmp_path / "inc").reconstruction is None
+    auto = sfm.map_database(sfm.confs["default"], image_set, result.database, tmp_path / "auto")
+    assert auto.complete and auto.strategy == "incremental_fewview"
+    assert rot15(auto.solution, "train_real/llff_flower", image_set) == 1.0
+    assert auto.report["candidates"][0] == {"strategy": "incremental", "models": 0, "seconds": pytest.approx(
+        auto.report["candidates"][0]["seconds"]), "registered": 0, "passed": 0}
+    assert {r["strategy"] for r in auto.report["images"]} == {"incremental_fewview"}
+
+
+def _perturbed(rec: pycolmap.Reconstruction, name: str, degrees: float) -> pycolmap.Reconstruction:
+    """A copy of ``rec`` with the image ``name`` turned by ``degrees`` about its camera's y axis."""
+    out = pycolmap.Reconstruction(rec)
+    image = next(im for im in out.images.values() if im.name == name)
+    pose = image.cam_from_world().matrix()
+    turn = Rotation.from_rotvec([0.0, np.radians(degrees), 0.0]).as_matrix()
+    out.frames[image.frame_id].rig_from_world = pycolmap.Rigid3d(
+        pycolmap.Rotation3d(turn @ pose[:, :3]), turn @ pose[:, 3])
+    return out
+
+
+def test_checks_reject_a_pose_turned_by_30_degrees(fox_db):
+    conf = {**sfm.confs["fast"], "strategy": "incremental", "verify": False}
+    good = sfm.map_database(conf, fox_db["images"], fox_db["db"], fox_db["tmp"] / "good").reconstruction
+    name = fox_db["images"][3].work_name
+    bad = sfm_checks.Candidate("incremental", _perturbed(good, name, 30.0), 1)
+    choice = sfm_checks.choose(sfm_checks.confs["default"], [bad], fox_db["images"], 30)
+    assert choice.strategy == "incremental" and choice.solution.posed.sum() == 7
+    assert not choice.solution.posed[3]
+    checks = choice.report["images"][3]["incremental"]["checks"]
+    assert not checks["reprojection"] and choice.report["images"][3]["strategy"] is None
+    assert choice.solution.info["sfm_untrusted"] == [fox_db["images"][3].name]
+    others = [r for k, r in enumerate(choice.report["images"]) if k != 3]
+    assert all(all(r["incremental"]["checks"].values()) for r in others)
+    # the chosen model is a copy: the candidate keeps its 8 images
+    assert bad.reconstruction.num_reg_images() == 8
+
+
+def test_disagreeing_models_lose_the_images_they_disagree_on():
+    """Two candidates whose per-image evidence passes but whose rotations of image 2 differ by 30 deg:
+    image 2 fails ``agreement`` in both (either may be the wrong one), the others are kept."""
+    stats = {"observations": 500, "reprojection_px": 0.5, "in_front": 1.0,
+             "median_nearest_angle_deg": 10.0,
+             **{f"points_over_{a}deg": 400 for a in sfm_checks.TRI_ANGLES},
+             **{f"group_rank_{k}": 0 for k in sfm_checks.LINKS}}
+    rots = {i: Rotation.from_rotvec([0, 0.3 * i, 0]).as_matrix() for i in range(4)}
+    turned = {**rots, 2: Rotation.from_rotvec([0, np.radians(30), 0]).as_matrix() @ rots[2]}
+    world = Rotation.from_rotvec([0.2, 0.1, -0.4]).as_matrix()  # any world frame of the second model
+    second = {i: R @ world for i, R in turned.items()}
+    evidence = [("incremental", {i: stats for i in range(4)}, rots),
+                ("global", {i: stats for i in range(4)}, second)]
+    chosen, checks, disagreements = sfm_checks.decide(sfm_checks.confs["default"], evidence, 30)
+    assert chosen == "incremental"
+    assert [all(c.values()) for c in checks["incremental"].values()] == [True, True, False, True]
+    assert not checks["global"][2]["agreement"] and set(disagreements) == {"incremental", "global"}
+    assert disagreements["global"][2] == pytest.approx(30.0, abs=0.5)
+    same = [evidence[0], ("global", evidence[1][1], {i: R @ world for i, R in rots.items()})]
+    assert sfm_checks.decide(sfm_checks.confs["default"], same, 30)[2] == {}
+
+
+def test_one_thread_is_deterministic(tmp_path):
+    d = subset(tmp_path, "train_real/llff_flower", FLOWER3)
+    image_set = images.main(images.confs["default"], d, tmp_path / "work")
+    conf = {**sfm.confs["default"], "num_threads": 1}
+    a = sfm.main(conf, image_set, tmp_path / "a").solution
+    b = sfm.main(conf, image_set, tmp_path / "b").solution
+    assert a.posed.all() and np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
 
 
 def test_fox_auto_mode_registers_all_by_sfm(tmp_path):
@@ -59,3 +181,15 @@ def test_turntable_triple_gives_no_trusted_model(tmp_path):
     with pytest.raises(run.RunError, match="SfM built no usable model"):
         run.main(d, tmp_path / "out", mode="sfm")
     assert not (tmp_path / "out").exists()
+
+
+def test_images_outside_the_largest_linked_group_fail():
+    linked = {"observations": 500, "reprojection_px": 0.5, "in_front": 1.0,
+              "median_nearest_angle_deg": 10.0,
+              **{f"points_over_{a}deg": 400 for a in sfm_checks.TRI_ANGLES},
+              **{f"group_rank_{k}": 0 for k in sfm_checks.LINKS}}
+    apart = {**linked, "group_rank_15": 1}
+    rots = {i: Rotation.from_rotvec([0, 0.3 * i, 0]).as_matrix() for i in range(5)}
+    stats = {0: linked, 1: linked, 2: linked, 3: apart, 4: apart}
+    chosen, checks, _ = sfm_checks.decide(sfm_checks.confs["default"], [("global", stats, rots)], 30)
+    assert chosen == "global" and [c["linked"] for c in checks["global"].values()] == [True] * 3 + [False] * 2

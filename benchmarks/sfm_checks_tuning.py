@@ -1,0 +1,166 @@
+"""Per-image evidence of every SfM strategy on sparse draws of the *training* scenes, with each posed
+image's true rotation error: the data the thresholds of ``rayinit.sfm_checks`` were set from (the
+validation scenes are kept for ``rayinit benchmark``).
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/sfm_checks_tuning.py --out runs/sfm_tuning.jsonl
+    .venv/bin/python benchmarks/sfm_checks_tuning.py --out runs/sfm_tuning.jsonl --summary
+
+One JSON line per (scene, N, draw, strategy, image): the image's ``image_stats`` and ``error_deg``, the
+median over the other images the strategy posed of the relative-rotation error against the known
+cameras. ``--summary`` replays the rule of ``rayinit.sfm_checks.decide`` on that evidence for the
+default thresholds and variants of each, and prints rot@15 over all pairs, the share of draws with
+every image posed, and how many posed images are wrong (> 15 deg).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from rayinit import benchmark, images, sfm, sfm_checks
+from rayinit.data.splits import load_split
+from rayinit.io import read_scene
+from rayinit.metrics import rotation_angle_deg
+
+
+def image_errors(rec, image_set, gt_R: np.ndarray) -> dict[int, float]:
+    """Median relative-rotation error (deg) of each posed image to the other posed images."""
+    rot = {image_set.index(im.name): im.cam_from_world().rotation.matrix() for im in rec.images.values()
+           if im.has_pose}
+    out = {}
+    for i in rot:
+        errs = [rotation_angle_deg((rot[i] @ rot[j].T) @ (gt_R[i] @ gt_R[j].T).T) for j in rot if j != i]
+        out[i] = float(np.median(errs)) if errs else float("nan")
+    return out
+
+
+def collect(out: Path, n_views: list[int], draws: int, seed: int) -> None:
+    done = set()
+    if out.is_file():
+        done = {(r["scene"], r["n"], r["draw"]) for r in map(json.loads, out.read_text().splitlines())}
+    sfm.quiet_logs()
+    scenes = load_split("train_real").train
+    with open(out, "a") as log:
+        for k, folder in enumerate(scenes):
+            scene = read_scene(folder)
+            for n in n_views:
+                for d in range(draws):
+                    if (folder.name, n, d) in done or len(scene) < n:
+                        continue
+                    ids = benchmark.draw_views(len(scene), n, seed, k, d)
+                    with tempfile.TemporaryDirectory(prefix="rayinit-tune-") as tmp:
+                        work = Path(tmp)
+                        images_dir, _ = benchmark.stage_views(scene, ids, work / "input")
+                        image_set = images.main(images.confs["default"], images_dir, work / "work")
+                        order = np.argsort([scene.images[i].name for i in ids], kind="stable")
+                        gt_R = scene.cameras.subset(ids).R[order]
+                        conf = {**sfm.confs["default"], "num_threads": 1}
+                        result = sfm.main(conf, image_set, work / "sfm", mapping=False)
+                        rows = []
+                        for name in sfm.strategies:
+                            rec, _ = sfm.reconstruct(conf, image_set, result.database, work / name, name)
+                            if rec is None:
+                                rows.append({"strategy": name, "image": None})
+                                continue
+                            stats = sfm_checks.image_stats(rec, image_set)
+                            errors = image_errors(rec, image_set, gt_R)
+                            rot = {image_set.index(im.name): im.cam_from_world().rotation.matrix()
+                                   for im in rec.images.values() if im.has_pose}
+                            rows += [{"strategy": name, "image": i, "error_deg": errors[i], **s,
+                                      "R": rot[i].round(6).tolist(), "R_true": gt_R[i].round(6).tolist()}
+                                     for i, s in stats.items()]
+                    for row in rows:
+                        log.write(json.dumps({"scene": folder.name, "n": n, "draw": d, **row}) + "\n")
+                    log.flush()
+                    posed = {s: sum(r["image"] is not None for r in rows if r["strategy"] == s)
+                             for s in sfm.strategies}
+                    print(folder.name, n, d, posed, flush=True)
+
+
+def _simulate(conf: dict, draw: list[dict], n: int, min_observations: int,
+              order: tuple) -> tuple[str | None, list[int]]:
+    """The strategy and images ``--sfm auto`` would keep on one draw's evidence (strategies tried in
+    ``order``, stopping once every image passes)."""
+    evidence = []
+    for name in order:
+        rows = [r for r in draw if r["strategy"] == name and r["image"] is not None]
+        evidence.append((name, {r["image"]: r for r in rows}, {r["image"]: np.array(r["R"]) for r in rows}))
+        chosen, checks, _ = sfm_checks.decide(conf, evidence, min_observations)
+        kept = [i for i, c in checks.get(chosen, {}).items() if all(c.values())]
+        if len(kept) == n:
+            break
+    return chosen, kept
+
+
+def _score(draw: list[dict], strategy: str | None, kept: list[int]) -> tuple[int, int, int]:
+    """(pairs within 15 deg, posed images, posed images > 15 deg off) of the images ``kept`` of one
+    strategy's model."""
+    rows = {r["image"]: r for r in draw if r["strategy"] == strategy and r["image"] in kept}
+    R = {i: np.array(r["R"]) for i, r in rows.items()}
+    G = {i: np.array(r["R_true"]) for i, r in rows.items()}
+    err = {(i, j): float(rotation_angle_deg((R[i] @ R[j].T) @ (G[i] @ G[j].T).T))
+           for i in R for j in R if i < j}
+    good = sum(e <= 15 for e in err.values())
+    if len(R) < 2:
+        return good, len(R), 0
+    wrong = sum(np.median([e for (a, b), e in err.items() if i in (a, b)]) > 15 for i in R)
+    return good, len(R), int(wrong)
+
+
+def summary(out: Path) -> None:
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    draws: dict = {}
+    for r in rows:
+        draws.setdefault((r["scene"], r["n"], r["draw"]), []).append(r)
+    print(f"{len(draws)} draws of {len({k[0] for k in draws})} training scenes")
+    base = sfm_checks.confs["default"]
+    variants = {"incremental, unchecked": None, "default": {}}
+    variants |= {f"min_observations={v}": {"min_observations": v} for v in (15, 60, 100)}
+    variants |= {f"max_disagreement_deg={v}": {"max_disagreement_deg": v} for v in (2.0, 10.0, 1e9)}
+    variants |= {f"small_model={k}, min {v}": {"small_model": k, "min_small_model_observations": v}
+                 for k, v in ((2, 60), (3, 30), (3, 100), (4, 60))}
+    variants |= {f"disagreement={v}": {"disagreement": v} for v in ("both", "later")}
+    variants |= {f"min_wide_points={v}": {"min_wide_points": v} for v in (0, 30)}
+    variants |= {f"max_nearest_angle_deg={v}": {"max_nearest_angle_deg": v} for v in (30.0, 45.0, 90.0, 1e9)}
+    variants |= {f"min_shared_points={v}": {"min_shared_points": v} for v in sfm_checks.LINKS}
+    variants |= {"incremental only": {"order": ("incremental",)},
+                 "incremental + fewview": {"order": ("incremental", "incremental_fewview")},
+                 "global first": {"order": ("global", "global_fewview", "incremental",
+                                            "incremental_fewview")}}
+    print(f"{'variant':<34} {'rot@15':>7} {'all posed':>9} {'posed':>6} {'wrong':>6} {'wrong %':>7}")
+    for label, change in variants.items():
+        good = pairs = all_posed = posed = wrong = 0
+        change = {"unchecked": True} if change is None else dict(change)
+        order = change.pop("order", sfm.AUTO_ORDER)
+        min_obs = change.pop("min_observations", sfm.confs["default"]["min_observations"])
+        for (_, n, _), draw in draws.items():
+            if change.get("unchecked"):
+                chosen = "incremental"
+                kept = [r["image"] for r in draw if r["strategy"] == chosen and r["image"] is not None]
+            else:
+                chosen, kept = _simulate({**base, **change}, draw, n, min_obs, order)
+            g, p, w = _score(draw, chosen, kept)
+            good, pairs, posed, wrong = good + g, pairs + n * (n - 1) // 2, posed + p, wrong + w
+            all_posed += p == n
+        print(f"{label:<34} {100 * good / pairs:7.1f} {100 * all_posed / len(draws):9.1f} {posed:6d} "
+              f"{wrong:6d} {100 * wrong / max(posed, 1):7.1f}")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("runs/sfm_tuning.jsonl"))
+    parser.add_argument("--n-views", type=int, nargs="+", default=[3, 5, 8])
+    parser.add_argument("--draws", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--summary", action="store_true", help="summarise an existing --out file")
+    args = parser.parse_args()
+    if args.summary:
+        summary(args.out)
+    else:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        collect(args.out, args.n_views, args.draws, args.seed)

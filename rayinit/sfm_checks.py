@@ -1,0 +1,270 @@
+"""Checks of SfM models and the checked choice of ``--sfm auto`` (``choose``).
+
+A candidate is the model one mapping strategy built on the shared database. Every registered image of
+a candidate is checked on its own evidence (``image_stats``, ``decide``):
+
+- ``observations``: it sees at least ``min_observations`` 3-D points;
+- ``reprojection``: their mean reprojection error is at most ``max_reprojection_px``;
+- ``cheirality``: at least ``min_in_front`` of them lie in front of the camera;
+- ``triangulation``: at least ``min_wide_points`` of them are triangulated from rays at least
+  ``min_tri_angle_deg`` apart (a pose resting only on near-parallel rays is not fixed by its points),
+  and the median angle between each of its points' rays and the nearest other view of that point is
+  at most ``max_nearest_angle_deg`` (SIFT does not match across such wide angles: a model that says
+  its points were matched across them has the geometry wrong);
+- ``linked``: it belongs to the largest group of images linked by pairs that share at least
+  ``min_shared_points`` 3-D points (a global mapper can place two unlinked groups relative to each
+  other on rotations alone, and get that wrong);
+
+A model of at most ``small_model`` passing images rests on one or a few two-view geometries: each of
+its images must see at least ``min_small_model_observations`` points. Where two candidates pose the
+same images, they must agree (``agreement``): an image whose relative rotations to the other shared
+images differ between the two models by more than ``max_disagreement_deg`` (median over the shared
+images) fails ``agreement`` in both (``disagreement="both"``: either model may be the wrong one;
+``"later"`` fails it only in the candidate later in ``sfm.AUTO_ORDER``). The choice is the candidate
+with the most images passing every check (ties: the earlier one); only its passing images keep their
+poses, every other image goes to the learned fallback. ``report`` records, per image, which strategy
+posed it and the outcome of each check, and per candidate how many images it registered and passed.
+
+The thresholds were set on sparse draws of the training scenes of ``configs/splits/train_real.json``
+(``benchmarks/sfm_checks_tuning.py`` replays the rule on every strategy's evidence), never on the
+validation scenes the benchmark reports.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from itertools import combinations
+
+import numpy as np
+import pycolmap
+
+from rayinit.align import NONE, Solution, solution_from_reconstruction
+from rayinit.images import ImageSet
+from rayinit.metrics import rotation_angle_deg
+
+confs = {
+    "default": {"max_reprojection_px": 2.0, "min_in_front": 0.99, "min_tri_angle_deg": 2.0,
+                "min_wide_points": 10, "max_nearest_angle_deg": 60.0,
+                "max_disagreement_deg": 5.0, "disagreement": "both",
+                "small_model": 3, "min_small_model_observations": 60, "min_shared_points": 15},
+}
+TRI_ANGLES = (1, 2, 4, 8)  # degrees: image_stats counts points triangulated at least this wide
+LINKS = (5, 15, 50)  # shared 3-D points: image_stats groups images linked by at least this many
+CHECKS = ("observations", "reprojection", "cheirality", "triangulation", "linked", "agreement")
+
+
+@dataclass
+class Candidate:
+    """The model (or None) one strategy built, its number of models and mapping seconds."""
+
+    strategy: str
+    reconstruction: pycolmap.Reconstruction | None
+    n_models: int = 0
+    seconds: float = 0.0
+    stats: dict = field(default_factory=dict)  # image index -> image_stats record
+
+
+@dataclass
+class Choice:
+    """The chosen model reduced to the images that passed, as a Solution, and the report."""
+
+    strategy: str | None
+    reconstruction: pycolmap.Reconstruction | None
+    solution: Solution
+    n_models: int
+    report: dict
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.solution.posed.all())
+
+
+def image_stats(rec: pycolmap.Reconstruction, image_set: ImageSet) -> dict[int, dict]:
+    """Per registered image (index in ``image_set``): observations (2-D points with a 3-D point), their
+    mean reprojection error (px), share in front of the camera, how many have a triangulation angle
+    (largest angle between two of the point's viewing rays) of at least 1, 2, 4 and 8 degrees, the
+    median over its points of the angle to the nearest other view of the point (the baseline across
+    which the point was matched), and the rank of its linked group (``_group_ranks``)."""
+    names = {name: i for i, name in enumerate(image_set.work_names)}
+    centers = {im.image_id: im.projection_center() for im in rec.images.values() if im.has_pose}
+    angle_of: dict[int, float] = {}
+    nearest: dict[tuple[int, int], float] = {}  # (point id, image id) -> angle to the nearest other view
+    for pid, point in rec.points3D.items():
+        ids = [el.image_id for el in point.track.elements if el.image_id in centers]
+        rays = np.array([centers[i] for i in ids]) - point.xyz
+        rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+        angles = np.degrees(np.arccos(np.clip(rays @ rays.T, -1.0, 1.0)))
+        angle_of[pid] = float(angles.max()) if len(ids) > 1 else 0.0
+        np.fill_diagonal(angles, np.inf)
+        for k, image_id in enumerate(ids):
+            nearest[pid, image_id] = float(angles[k].min()) if len(ids) > 1 else 0.0
+    groups = {k: _group_ranks(rec, k) for k in LINKS}
+    out = {}
+    for im in rec.images.values():
+        if not im.has_pose or im.name not in names:
+            continue
+        pose = im.cam_from_world().matrix()
+        ids = [p.point3D_id for p in im.points2D if p.has_point3D()]
+        xy = np.array([p.xy for p in im.points2D if p.has_point3D()]).reshape(-1, 2)
+        X = np.array([rec.points3D[i].xyz for i in ids]).reshape(-1, 3)
+        Xc = X @ pose[:, :3].T + pose[:, 3]
+        front = Xc[:, 2] > 1e-9
+        errors = [np.linalg.norm(np.asarray(proj) - xy[k]) for k, pid in enumerate(ids)
+                  if front[k] and (proj := im.project_point(rec.points3D[pid].xyz)) is not None]
+        angles = np.array([angle_of[i] for i in ids])
+        out[names[im.name]] = {
+            "observations": len(ids),
+            "reprojection_px": float(np.mean(errors)) if errors else float("nan"),
+            "in_front": float(front.mean()) if len(ids) else 0.0,
+            **{f"points_over_{a}deg": int((angles >= a).sum()) for a in TRI_ANGLES},
+            "median_nearest_angle_deg": float(np.median([nearest[i, im.image_id] for i in ids]))
+            if ids else 0.0,
+            **{f"group_rank_{k}": groups[k][im.image_id] for k in LINKS},
+        }
+    return out
+
+
+def _group_ranks(rec: pycolmap.Reconstruction, min_shared: int) -> dict[int, int]:
+    """Image id -> rank of its group among the groups of registered images linked by pairs that share
+    >= ``min_shared`` 3-D points (0: the largest group; ties: more observations first)."""
+    shared: Counter = Counter()
+    for point in rec.points3D.values():
+        ids = sorted({el.image_id for el in point.track.elements})
+        shared.update(combinations(ids, 2))
+    posed = [im.image_id for im in rec.images.values() if im.has_pose]
+    parent = {i: i for i in posed}
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for (a, b), count in shared.items():
+        if count >= min_shared and a in parent and b in parent:
+            parent[root(a)] = root(b)
+    members: dict[int, list[int]] = {}
+    for i in posed:
+        members.setdefault(root(i), []).append(i)
+    weight = {i: rec.images[i].num_points3D for i in posed}
+    order = sorted(members.values(), key=lambda g: (len(g), sum(weight[i] for i in g)), reverse=True)
+    return {i: rank for rank, group in enumerate(order) for i in group}
+
+
+def _passes(conf: dict, s: dict, min_observations: int) -> dict[str, bool]:
+    key = f"points_over_{conf['min_tri_angle_deg']:g}deg"
+    if key not in s:
+        raise ValueError(f"min_tri_angle_deg must be one of {TRI_ANGLES}, got {conf['min_tri_angle_deg']}")
+    return {"observations": s["observations"] >= min_observations,
+            "reprojection": bool(s["reprojection_px"] <= conf["max_reprojection_px"]),
+            "cheirality": s["in_front"] >= conf["min_in_front"],
+            "triangulation": bool(s[key] >= conf["min_wide_points"]
+                                  and s["median_nearest_angle_deg"] <= conf["max_nearest_angle_deg"]),
+            "linked": s[f"group_rank_{conf['min_shared_points']}"] == 0}
+
+
+def _poses(rec: pycolmap.Reconstruction, image_set: ImageSet) -> dict[int, np.ndarray]:
+    names = {name: i for i, name in enumerate(image_set.work_names)}
+    return {names[im.name]: im.cam_from_world().rotation.matrix() for im in rec.images.values()
+            if im.has_pose and im.name in names}
+
+
+def agreement(rot_a: dict[int, np.ndarray], rot_b: dict[int, np.ndarray]) -> dict[int, float]:
+    """Per image posed by both models (world-to-camera rotations, any world frames): the median over the
+    other shared images j of the angle between R_i R_j^T in one model and in the other (deg)."""
+    shared = sorted(set(rot_a) & set(rot_b))
+    if len(shared) < 2:
+        return {}
+    out = {}
+    for i in shared:
+        errs = [rotation_angle_deg((rot_a[i] @ rot_a[j].T) @ (rot_b[i] @ rot_b[j].T).T)
+                for j in shared if j != i]
+        out[i] = float(np.median(errs))
+    return out
+
+
+def decide(conf: dict, evidence: list[tuple[str, dict[int, dict], dict[int, np.ndarray]]],
+           min_observations: int) -> tuple[str | None, dict[str, dict[int, dict]], dict]:
+    """The rule of the module docstring on plain evidence: per candidate, in order, (strategy, image
+    index -> ``image_stats`` record, image index -> world-to-camera rotation). Returns the chosen
+    strategy (None when no candidate has 2 passing images), per strategy and image the outcome of each
+    check, and the disagreements found (strategy -> image -> degrees)."""
+    checks = {name: {i: {**_passes(conf, s, min_observations), "agreement": True} for i, s in stats.items()}
+              for name, stats, _ in evidence}
+    rotations = {name: rot for name, _, rot in evidence}
+    names = [name for name, _, _ in evidence]
+    disagreements: dict[str, dict[int, float]] = {}
+    for a, first in enumerate(names):
+        for second in names[a + 1:]:
+            ok_a = {i: R for i, R in rotations[first].items() if all(checks[first][i].values())}
+            ok_b = {i: R for i, R in rotations[second].items() if all(checks[second][i].values())}
+            for i, err in agreement(ok_a, ok_b).items():
+                if err > conf["max_disagreement_deg"]:
+                    for name in (first, second) if conf["disagreement"] == "both" else (second,):
+                        checks[name][i]["agreement"] = False
+                        disagreements.setdefault(name, {})[i] = round(err, 2)
+    for name, stats, _ in evidence:  # a model of two or three images rests on few geometries: more points
+        kept = [i for i, c in checks[name].items() if all(c.values())]
+        if 0 < len(kept) <= conf["small_model"] and \
+                min(stats[i]["observations"] for i in kept) < conf["min_small_model_observations"]:
+            for i in kept:
+                checks[name][i]["observations"] = False
+    passing = {name: sum(all(c.values()) for c in checks[name].values()) for name in names}
+    best = max(names, key=lambda name: passing[name], default=None)
+    return (best if best is not None and passing[best] >= 2 else None), checks, disagreements
+
+
+def choose(conf: dict, candidates: list[Candidate], image_set: ImageSet, min_observations: int) -> Choice:
+    """The checked choice among ``candidates`` (module docstring); the chosen model keeps only the images
+    that passed (the others are de-registered from a copy)."""
+    n = len(image_set)
+    evidence = []
+    for cand in candidates:
+        if cand.reconstruction is None:
+            continue
+        if not cand.stats:
+            cand.stats = image_stats(cand.reconstruction, image_set)
+        evidence.append((cand.strategy, cand.stats, _poses(cand.reconstruction, image_set)))
+    chosen, checks, disagreements = decide(conf, evidence, min_observations)
+    rec, sol = None, Solution.empty(n)
+    if chosen is not None:
+        rec = pycolmap.Reconstruction(next(c for c in candidates if c.strategy == chosen).reconstruction)
+        keep = {image_set[i].work_name for i, c in checks[chosen].items() if all(c.values())}
+        for image in rec.images.values():
+            if image.has_pose and image.name not in keep:
+                rec.deregister_frame(image.frame_id)
+        sol = solution_from_reconstruction(rec, image_set)
+    report = {
+        "chosen": chosen,
+        "candidates": [{"strategy": c.strategy, "models": c.n_models, "seconds": round(c.seconds, 3),
+                        "registered": len(checks.get(c.strategy, {})),
+                        "passed": sum(all(v.values()) for v in checks.get(c.strategy, {}).values())}
+                       for c in candidates],
+        "images": [_image_report(i, chosen, checks, candidates) for i in range(n)],
+        "disagreement_deg": disagreements,
+    }
+    sol.info["sfm_untrusted"] = [image_set[i].name for i in checks.get(chosen, {}) if sol.sources[i] == NONE]
+    return Choice(chosen, rec, sol, next((c.n_models for c in candidates if c.strategy == chosen), 0), report)
+
+
+def _image_report(i: int, chosen: str | None, checks: dict, candidates: list[Candidate]) -> dict:
+    posed = chosen is not None and i in checks[chosen] and all(checks[chosen][i].values())
+    rec = {"strategy": chosen if posed else None}
+    for cand in candidates:
+        if i in checks.get(cand.strategy, {}):
+            rec[cand.strategy] = {"checks": checks[cand.strategy][i],
+                                  "stats": {k: round(v, 3) if isinstance(v, float) else v
+                                            for k, v in cand.stats[i].items()}}
+    return rec
+
+
+def unchecked(candidate: Candidate, image_set: ImageSet) -> Choice:
+    """A strategy's model taken as it is (no checks): every registered image keeps its pose."""
+    rec = candidate.reconstruction
+    sol = solution_from_reconstruction(rec, image_set) if rec is not None else Solution.empty(len(image_set))
+    report = {"chosen": candidate.strategy if rec is not None else None, "verified": False,
+              "candidates": [{"strategy": candidate.strategy, "models": candidate.n_models,
+                              "seconds": round(candidate.seconds, 3), "registered": int(sol.posed.sum())}]}
+    return Choice(report["chosen"], rec, sol, candidate.n_models, report)
+
