@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
+
+from rayinit.jsonfile import read_json
 
 
 def read_json_config(spec: str | os.PathLike, folder: Path, what: str) -> tuple[Path, dict]:
@@ -18,7 +19,4 @@ def read_json_config(spec: str | os.PathLike, folder: Path, what: str) -> tuple[
     if not path.is_file():
         looked = f" (looked for {path})" if path != Path(spec) else ""
         raise FileNotFoundError(f"{what} not found: {spec}{looked}")
-    try:
-        return path, json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON: {err}") from err
+    return path, read_json(path)

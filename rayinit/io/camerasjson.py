@@ -19,6 +19,7 @@ import numpy as np
 from rayinit.conventions import nearest_rotation
 from rayinit.io.atomic import atomic_write_text, check_writable
 from rayinit.io.nerfstudio import relative_path
+from rayinit.jsonfile import has_bool, read_json
 from rayinit.scene import Cameras, Scene
 
 CONVENTION = "opencv_w2c"
@@ -29,6 +30,8 @@ def _array(frame: dict, key: str, shape: tuple[int, ...], what: str) -> np.ndarr
     if key not in frame:
         raise ValueError(f"{what}: missing {key!r}")
     try:
+        if has_bool(frame[key]):
+            raise TypeError
         a = np.asarray(frame[key], dtype=np.float64)
     except (TypeError, ValueError):
         raise ValueError(f"{what}: {key!r} is not numeric") from None
@@ -41,7 +44,8 @@ def _array(frame: dict, key: str, shape: tuple[int, ...], what: str) -> np.ndarr
 
 def _size(frame: dict, key: str, what: str) -> int:
     value = frame.get(key)
-    if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0 or value != int(value):
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    if not number or not math.isfinite(value) or value <= 0 or value != int(value):
         raise ValueError(f"{what}: {key!r} must be a positive integer, got {value!r}")
     return int(value)
 
@@ -53,11 +57,7 @@ def read_cameras_json(path: str | os.PathLike) -> Scene:
         path = path / "cameras.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: cameras.json not found")
-    try:
-        with open(path, encoding="utf-8") as f:
-            meta = json.load(f)
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: invalid JSON ({err})") from None
+    meta = read_json(path)
     if not isinstance(meta, dict) or meta.get("convention") != CONVENTION:
         raise ValueError(f"{path}: expected an object with \"convention\": \"{CONVENTION}\"")
     frames = meta.get("frames")

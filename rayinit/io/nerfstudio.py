@@ -18,6 +18,7 @@ from PIL import Image
 
 from rayinit.conventions import from_opengl_c2w, intrinsics_matrix, to_opengl_c2w
 from rayinit.io.atomic import atomic_write_text, check_writable
+from rayinit.jsonfile import has_bool, read_json
 from rayinit.scene import Cameras, Scene
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
@@ -50,6 +51,8 @@ def _resolve_image(base: Path, rel: str) -> Path:
 
 
 def _number(value: Any, what: str) -> float:
+    if isinstance(value, bool):
+        raise ValueError(f"{what} must be a number, got {str(value).lower()}")
     try:
         number = float(value)
     except (TypeError, ValueError):
@@ -64,6 +67,8 @@ def _pose(frame: dict, what: str) -> np.ndarray:
     if "transform_matrix" not in frame:
         raise ValueError(f"{what}: missing 'transform_matrix'")
     try:
+        if has_bool(frame["transform_matrix"]):
+            raise TypeError
         M = np.asarray(frame["transform_matrix"], dtype=np.float64)
     except (TypeError, ValueError):
         raise ValueError(f"{what}: transform_matrix is not a numeric 4x4 matrix") from None
@@ -120,11 +125,7 @@ def _frame_intrinsics(
 
 
 def _load_json(path: Path) -> dict:
-    try:
-        with open(path, encoding="utf-8") as f:
-            meta = json.load(f)
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: invalid JSON ({err})") from None
+    meta = read_json(path)
     if not isinstance(meta, dict):
         raise ValueError(f"{path}: expected a JSON object at the top level")
     return meta
