@@ -11,6 +11,7 @@ from rayinit.models.dit import RayDiT
 from rayinit.models.raymodel import (
     RayModel,
     build_model,
+    check_device,
     count_parameters,
     load_model,
     predict_cameras,
@@ -27,6 +28,7 @@ __all__ = [
     "RayModel",
     "SmallCNN",
     "build_model",
+    "check_device",
     "count_parameters",
     "ddim_sample",
     "ddpm_sample",

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from rayinit.config_files import read_json_config
+from rayinit.jsonfile import read_json
 from rayinit.models.backbones import DinoV2, build_backbone
 from rayinit.models.diffusion import NoiseScheduler, ddim_sample, ddpm_sample, project_rays
 from rayinit.models.dit import RayDiT
@@ -419,13 +420,32 @@ def _load_safetensors_model(weights: Path, device: str | torch.device) -> RayMod
         raise FileNotFoundError(f"model weights not found: {weights}")
     if not meta.is_file():
         raise FileNotFoundError(f"model config not found: {meta} (written beside the weights by save_model)")
-    info = json.loads(meta.read_text())
-    if "config" not in info:
+    info = read_json(meta, "model config")
+    if not isinstance(info, dict) or not isinstance(info.get("config"), dict):
         raise ValueError(f"{meta}: no 'config' entry; not a rayinit model file")
-    model = RayModel(info["config"])
-    load_state_dict_strict(model, load_file(str(weights)), str(weights))
+    try:
+        model = RayModel(info["config"])
+    except (TypeError, KeyError, RuntimeError) as err:  # ValueError already names the entry
+        raise ValueError(f"{meta}: invalid model config ({type(err).__name__}: {err})") from None
+    try:
+        state = load_file(str(weights))
+    except Exception as err:  # safetensors raises SafetensorError (or OSError) for damaged files
+        raise ValueError(f"{weights}: not a readable .safetensors file ({err})") from None
+    load_state_dict_strict(model, state, str(weights))
     model.training_info = info.get("training", {})
     return model.to(device).eval()
+
+
+def check_device(device: str | torch.device) -> torch.device:
+    """``device`` as a torch.device that works here; ValueError (one line) for a malformed name or a
+    device this machine or this torch build lacks (e.g. cuda without a GPU)."""
+    try:
+        dev = torch.device(device)
+        torch.empty(0, device=dev)
+    except (RuntimeError, AssertionError, ValueError, TypeError) as err:
+        reason = str(err).strip().split(". ")[0][:160] or type(err).__name__
+        raise ValueError(f"device {str(device)!r} is not usable here ({reason})") from None
+    return dev
 
 
 def load_model(name_or_path: str | Path | RayModel = "default",
@@ -438,6 +458,7 @@ def load_model(name_or_path: str | Path | RayModel = "default",
       ``checkpoints/*.pth`` and ``hydra/config.yaml``) or a ``.pth`` inside it (see reference.py);
     - a name, resolved to ``rayinit/weights/<name>.safetensors`` (the shipped ``default``).
     """
+    device = check_device(device)
     if isinstance(name_or_path, RayModel):
         return name_or_path.to(device).eval()
     path = Path(name_or_path)
