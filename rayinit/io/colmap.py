@@ -13,6 +13,7 @@ import pycolmap
 
 from rayinit.conventions import intrinsics_matrix
 from rayinit.io.atomic import atomic_output, check_writable
+from rayinit.io.colmapbin import check_binary_model
 from rayinit.io.nerfstudio import check_skew
 from rayinit.scene import Cameras, Scene
 
@@ -46,6 +47,15 @@ def image_names(scene: Scene, image_root: str | os.PathLike) -> list[str]:
     if len(set(names)) != len(names):
         raise ValueError(f"duplicate image names relative to {root}")
     return names
+
+
+def check_text_names(names) -> None:
+    """ValueError for image names with whitespace: COLMAP's text format splits lines at it (the binary
+    format keeps any name)."""
+    spaced = [name for name in names if any(ch.isspace() for ch in name)]
+    if spaced:
+        raise ValueError(f"a COLMAP text model cannot hold file names with spaces ({len(spaced)}, e.g. "
+                         f"{spaced[0]!r}): rename the files or write the binary model (no --text)")
 
 
 def default_image_root(scene: Scene) -> Path:
@@ -165,6 +175,8 @@ def read_colmap(model_dir: str | os.PathLike, image_root: str | os.PathLike | No
     model, workspace = find_model(model_dir)
     if image_root is None:
         image_root = workspace / "images" if (workspace / "images").is_dir() else model.parent
+    if (model / "cameras.bin").is_file():
+        check_binary_model(model)
     try:
         rec = pycolmap.Reconstruction(str(model))
     except Exception as err:  # pycolmap raises ValueError / RuntimeError with its own message
@@ -182,6 +194,8 @@ def write_colmap(
     """
     model_dir = check_writable(model_dir, overwrite)
     rec = scene_to_reconstruction(scene, default_image_root(scene) if image_root is None else image_root)
+    if text:
+        check_text_names(im.name for im in rec.images.values())
     with atomic_output(model_dir, overwrite=overwrite) as tmp:
         tmp.mkdir()
         (rec.write_text if text else rec.write)(str(tmp))
