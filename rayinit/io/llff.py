@@ -47,6 +47,25 @@ def _masks(folder: Path, images: list[Path]) -> list[Path | None] | None:
     return masks if any(m is not None for m in masks) else None
 
 
+def _row_problem(row: np.ndarray) -> str | None:
+    """What is wrong with one poses_bounds row (None if nothing): finite numbers, a rotation, positive
+    image size and focal length, 0 <= near <= far."""
+    if not np.isfinite(row).all():
+        return "contains NaN or Inf"
+    mat = row[:15].reshape(3, 5)
+    rot = mat[:, :3]
+    if (np.abs(rot).max() > 1 + 1e-3 or not np.allclose(rot.T @ rot, np.eye(3), atol=1e-3)
+            or abs(np.linalg.det(rot) - 1) > 1e-2):
+        return "the 3 x 3 pose block is not a rotation"
+    h, w, f = mat[:, 4]
+    if h <= 0 or w <= 0 or f <= 0:
+        return f"image size and focal length must be positive, got H={h:g}, W={w:g}, focal={f:g}"
+    near, far = row[15:17]
+    if not 0 <= near <= far:
+        return f"bounds must satisfy 0 <= near <= far, got near={near:g}, far={far:g}"
+    return None
+
+
 def read_llff(folder: str | os.PathLike, images_subdir: str | None = None) -> Scene:
     """Read ``folder/poses_bounds.npy`` with its images -> Scene (internal world-to-camera OpenCV).
 
@@ -61,12 +80,19 @@ def read_llff(folder: str | os.PathLike, images_subdir: str | None = None) -> Sc
         poses_bounds = np.load(path, allow_pickle=False)
     except (ValueError, OSError) as err:
         raise ValueError(f"{path}: not a readable .npy file ({err})") from None
+    if poses_bounds.ndim != 2 or poses_bounds.shape[1] != 17 or poses_bounds.dtype.kind not in "fiu":
+        raise ValueError(f"{path}: expected an (N, 17) array of numbers, one row per image, got shape "
+                         f"{poses_bounds.shape} of {poses_bounds.dtype}")
     image_dir = _images_folder(folder, images_subdir)
     if not image_dir.is_dir():
         raise FileNotFoundError(f"{image_dir}: image folder not found")
     images = list_images(image_dir)
     if len(images) != len(poses_bounds):
         raise ValueError(f"{path}: {len(poses_bounds)} poses but {len(images)} images in {image_dir}")
+    for i, image in enumerate(images):
+        problem = _row_problem(poses_bounds[i].astype(np.float64))
+        if problem:
+            raise ValueError(f"{path}: row {i} ({image.name}): {problem}")
     sizes = []
     for image in images:
         with Image.open(image) as img:
