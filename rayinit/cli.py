@@ -1,10 +1,18 @@
-"""The ``rayinit`` command: one sub-command per stage, each defined in its own module."""
+"""The ``rayinit`` command: one sub-command per stage, each defined in its own module.
+
+Exit codes: 0 done; 1 the work failed (an error of the machine or a library, e.g. a disk error);
+2 bad input or usage (one line naming the file or option); 130 interrupted (Ctrl-C, SIGINT);
+143 terminated (SIGTERM). Interrupted or terminated, a command removes its temporary files and partial
+outputs and leaves existing outputs as they were (``rayinit.io.atomic``).
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 # sub-command name -> module exposing ``register(subparsers)``; the parser it adds sets ``func``
 COMMANDS = {
@@ -29,13 +37,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised where the program is so that clean-up runs as for Ctrl-C."""
+
+
+def _terminate(signum, frame) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the clean-up short
+    raise Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if in_main else None
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError, FileExistsError) as err:
         print(f"rayinit {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"rayinit {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Terminated:
+        print(f"rayinit {args.command}: terminated", file=sys.stderr)
+        return 143
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -1,18 +1,95 @@
-"""Atomic outputs: a file or folder appears complete or not at all, and never half-overwritten."""
+"""Atomic outputs: a file or folder appears complete or not at all, and never half-overwritten.
+
+Clean-up rule: temporary outputs (``.NAME.<tag>.tmp`` beside NAME) and work folders
+(``$TMPDIR/rayinit-<tag>-*``) are removed when the writer fails or is interrupted (SIGINT, and SIGTERM
+through the command line's handler). A killed process (SIGKILL, power loss) cannot clean up; its
+leftovers carry the tag of the process (machine and pid), so the next writer of the same output on
+the same machine removes them once that process is gone (``remove_leftovers``,
+``remove_stale_work_folders``), and restores an output a killed replacement had moved aside.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
+import re
 import shutil
+import socket
+import tempfile
 import uuid
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
+log = logging.getLogger("rayinit")
+
+_HOST = f"{zlib.crc32(socket.gethostname().encode()) & 0xFFFF:04x}"
+_TAG = r"([0-9a-f]{4})-(\d{1,10})"  # machine, pid
+
+
+def _owner() -> str:
+    return f"{_HOST}-{os.getpid()}"
+
 
 def _temp_sibling(path: Path, tag: str) -> Path:
-    """A hidden path beside ``path`` in the same folder, keeping its suffix (some writers need it)."""
-    return path.parent / f".{path.name}.{uuid.uuid4().hex[:8]}.{tag}{path.suffix}"
+    """A hidden path beside ``path`` in the same folder, keeping its suffix (some writers need it), named
+    after this process."""
+    return path.parent / f".{path.name}.{_owner()}-{uuid.uuid4().hex[:6]}.{tag}{path.suffix}"
+
+
+def _gone(host: str, pid: str) -> bool:
+    """True for the tag of a process of this machine that no longer runs."""
+    if host != _HOST:
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except (PermissionError, OverflowError):  # another user's live process; not a pid at all
+        return False
+    return False
+
+
+def remove_leftovers(path: str | os.PathLike) -> list[str]:
+    """Remove the temporary siblings of ``path`` that killed processes of this machine left; where one
+    had moved the old ``path`` aside and died before the new one was in, move the old one back. Returns
+    one line per action."""
+    path = Path(path).absolute()
+    name, suffix = re.escape(path.name), re.escape(path.suffix)
+    pattern = re.compile(rf"\.{name}\.{_TAG}-[0-9a-f]{{6}}\.(tmp|old|probe){suffix}")
+    if not path.parent.is_dir():
+        return []
+    done = []
+    for p in sorted(path.parent.iterdir()):
+        m = pattern.fullmatch(p.name)
+        if not m or not _gone(m[1], m[2]):
+            continue
+        if m[3] == "old" and not (path.exists() or path.is_symlink()):
+            os.replace(p, path)
+            done.append(f"restored {path} from {p.name}, moved aside by a run that was killed (pid {m[2]})")
+        else:
+            _remove(p)
+            done.append(f"removed {p}, left by a run that was killed (pid {m[2]})")
+    return done
+
+
+def work_folder(prefix: str = "rayinit") -> tempfile.TemporaryDirectory:
+    """A temporary work folder ``$TMPDIR/<prefix>-<machine>-<pid>-*`` (removed on exit)."""
+    return tempfile.TemporaryDirectory(prefix=f"{prefix}-{_owner()}-")
+
+
+def remove_stale_work_folders(prefix: str = "rayinit") -> list[str]:
+    """Remove the work folders (``work_folder``) of killed processes of this machine; one line each."""
+    pattern = re.compile(rf"{re.escape(prefix)}-{_TAG}-[a-z0-9_]+")
+    done = []
+    with contextlib.suppress(OSError):
+        for p in sorted(Path(tempfile.gettempdir()).iterdir()):
+            m = pattern.fullmatch(p.name)
+            if m and p.is_dir() and not p.is_symlink() and _gone(m[1], m[2]):
+                shutil.rmtree(p, ignore_errors=True)
+                done.append(f"removed {p}, the work folder of a run that was killed (pid {m[2]})")
+    return done
 
 
 def _fsync_path(path: Path) -> None:
@@ -48,10 +125,22 @@ def _is_empty_dir(path: Path) -> bool:
 
 
 def check_writable(path: str | os.PathLike, overwrite: bool = False) -> Path:
-    """Raise FileExistsError if ``path`` exists (an empty folder does not count) and not ``overwrite``."""
+    """Raise FileExistsError if ``path`` exists (an empty folder does not count) and not ``overwrite``;
+    ValueError if nothing can be created beside it (its nearest existing folder is read-only, or a file),
+    checked by creating and removing a hidden folder there."""
     path = Path(path)
     if (path.exists() or path.is_symlink()) and not overwrite and not _is_empty_dir(path):
         raise FileExistsError(f"{path} already exists; pass --overwrite (overwrite=True) to replace it")
+    parent = path.absolute().parent
+    while not (parent.exists() or parent.is_symlink()):
+        parent = parent.parent
+    probe = _temp_sibling(parent / (path.absolute().name or "out"), "probe")
+    try:
+        probe.mkdir()
+        probe.rmdir()
+    except OSError as err:
+        raise ValueError(f"cannot write {path}: {parent} is not a writable folder "
+                         f"({err.strerror or type(err).__name__})") from None
     return path
 
 
@@ -64,6 +153,8 @@ def atomic_output(path: str | os.PathLike, overwrite: bool = False) -> Iterator[
     ``overwrite``, the old output is replaced only once the new one is complete (files: one os.replace;
     folders: old moved aside, new moved in, old deleted).
     """
+    for line in remove_leftovers(path):
+        log.warning("%s", line)
     path = check_writable(path, overwrite)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _temp_sibling(path, "tmp")
