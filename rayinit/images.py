@@ -5,10 +5,12 @@ Rules (each one tested):
 - Images: the files of IMAGES_DIR (not sub-folders, not hidden files) whose suffix is one of
   ``IMAGE_SUFFIXES`` (any case), in sorted file-name order. A missing folder, no images, or fewer than
   two usable images is an error.
-- Unreadable or corrupt files (truncated, not an image) are skipped with a warning as long as at
-  least two good images remain; identical files (same bytes) are skipped the same way, keeping the
-  first in name order (a duplicate adds no view and gives SfM a zero-baseline pair). Skipped files
-  are listed in ``ImageSet.skipped`` and in report.json.
+- Unreadable or corrupt files (no read permission, truncated, not an image, a broken or looping
+  symlink) are skipped with a warning as long as at least two good images remain; so are unusable
+  ones (shorter side of the processing copy under ``MIN_SIDE`` px, or every pixel the same colour:
+  nothing to match, nothing for the model to see) and identical files (same bytes, keeping the first
+  in name order: a duplicate adds no view and gives SfM a zero-baseline pair). Skipped files are
+  listed in ``ImageSet.skipped`` and in report.json.
 - EXIF orientation is applied: every stage sees the image upright, as a viewer shows it, and the
   reported poses and intrinsics are in the pixels of that upright original. Outputs hold upright
   copies (``export``), so downstream tools need not know about EXIF.
@@ -23,13 +25,13 @@ Rules (each one tested):
   file-name order, or an object {file name: box}; or ``--masks DIR``: a mask per image with the
   same stem) are given in the pixels of the file as stored, before EXIF orientation (the format of
   the RayDiffusion example files, whose masks are stored that way too); they are rotated with the
-  image. A mask already the size of the upright image is used as it is.
+  image. A mask already the size of the upright image is used as it is. A box must overlap its
+  image and reach at most one image size beyond it.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
 from dataclasses import dataclass, field
@@ -39,11 +41,14 @@ import numpy as np
 from PIL import Image, ImageOps
 from tqdm import tqdm
 
+from rayinit.jsonfile import has_bool, read_json
+
 log = logging.getLogger("rayinit")
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 SYMLINK_FORMATS = ("JPEG", "PNG")  # formats the SfM reader takes as they are (no copy needed)
 EXIF_ORIENTATION = 0x0112
+MIN_SIDE = 16  # px, shorter side of a processing copy
 
 confs = {
     # max_size: longer side of the processing copies; max_pixels: refuse larger images (memory)
@@ -53,6 +58,10 @@ confs = {
     "colmap": {"max_size": None, "max_pixels": 250_000_000, "duplicates": "keep", "boxes_frame": "stored",
                "exif": False, "link_always": True},
 }
+
+
+class Unusable(ValueError):
+    """A readable image that cannot be used (too small, uniform)."""
 
 
 @dataclass
@@ -133,14 +142,21 @@ class ImageSet:
 
 
 def list_images(folder: str | os.PathLike) -> list[Path]:
-    """Image files of ``folder`` (suffix in IMAGE_SUFFIXES, any case; no hidden files), sorted by name."""
+    """Image files of ``folder`` (suffix in IMAGE_SUFFIXES, any case; no hidden files), sorted by name.
+
+    Broken and looping symlinks with an image suffix are listed too (the loader skips them loudly).
+    """
     folder = Path(folder)
     if not folder.exists():
         raise FileNotFoundError(f"image folder {folder} does not exist")
     if not folder.is_dir():
         raise ValueError(f"{folder} is not a folder (pass the folder holding the photos)")
-    files = sorted(p for p in folder.iterdir()
-                   if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES)
+    try:
+        entries = list(folder.iterdir())
+    except OSError as err:
+        raise ValueError(f"cannot read the image folder {folder}: {err.strerror or err}") from None
+    files = sorted(p for p in entries if (p.is_file() or (p.is_symlink() and not p.exists()))
+                   and not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
         raise ValueError(f"{folder} holds no images (looked for {', '.join(IMAGE_SUFFIXES)})")
     return files
@@ -152,10 +168,7 @@ def read_bboxes(path: str | os.PathLike, files: list[Path]) -> list[np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"bbox file {path} does not exist")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"bbox file {path}: invalid JSON ({err})") from None
+    data = read_json(path, "bbox file")
     if isinstance(data, dict):
         missing = [f.name for f in files if f.name not in data]
         if missing:
@@ -169,6 +182,8 @@ def read_bboxes(path: str | os.PathLike, files: list[Path]) -> list[np.ndarray]:
     boxes = []
     for i, (box, f) in enumerate(zip(data, files, strict=True)):
         try:
+            if has_bool(box):
+                raise TypeError
             b = np.asarray(box, dtype=np.float64)
         except (TypeError, ValueError):
             b = np.zeros(0)
@@ -243,6 +258,10 @@ def _to_rgb(img: Image.Image) -> Image.Image:
 # the stage
 
 
+def _first_line(err: BaseException) -> str:
+    return str(err).splitlines()[0] if str(err).strip() else type(err).__name__
+
+
 def _work_size(size: tuple[int, int], max_size: int | None) -> tuple[int, int]:
     W, H = size
     if max_size is None or max(W, H) <= max_size:
@@ -266,7 +285,13 @@ def _load_one(path: Path, work_dir: Path, conf: dict) -> InputImage:
         stored_work = (work_size[1], work_size[0]) if orientation in (5, 6, 7, 8) else work_size
         if fmt == "JPEG" and work_size != upright:
             img.draft("RGB", stored_work)  # fast DCT-domain downscale, never below the target size
+        if min(work_size) < MIN_SIDE:
+            raise Unusable(f"too small ({upright[0]} x {upright[1]} pixels; the processing copy needs "
+                           f"at least {MIN_SIDE} px on its shorter side)")
         img.load()  # full decode: raises on truncated / corrupt data
+        extrema = img.getextrema()
+        if all(lo == hi for lo, hi in (extrema if isinstance(extrema[0], tuple) else [extrema])):
+            raise Unusable("featureless (every pixel has the same value)")
         keep = conf.get("link_always", False) or (work_size == upright and orientation == 1
                                                    and fmt in SYMLINK_FORMATS and mode in ("RGB", "L"))
         work = work_dir / (path.name if keep else f"{path.name}.png")
@@ -326,20 +351,24 @@ def main(
 
     digests: dict[str, str] = {}
     for k, path in enumerate(tqdm(files, desc="images", unit="img", disable=None, leave=False)):
-        digest = hashlib.sha1(path.read_bytes()).hexdigest()
-        if digest in digests and conf["duplicates"] != "keep":
-            if conf["duplicates"] == "error":
-                raise ValueError(f"{path.name} is identical to {digests[digest]}")
-            skip(path, f"identical to {digests[digest]}")
-            continue
         limit, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, conf["max_pixels"]
         try:
-            image = _load_one(path, work_dir, conf)
+            digest = hashlib.sha1(path.read_bytes()).hexdigest()  # inside: reading may fail too
+            twin = digests.get(digest) if conf["duplicates"] != "keep" else None
+            image = _load_one(path, work_dir, conf) if twin is None else None
+        except Unusable as err:
+            skip(path, str(err))
+            continue
         except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as err:
-            skip(path, f"unreadable ({str(err).splitlines()[0] if str(err) else type(err).__name__})")
+            skip(path, f"unreadable ({_first_line(err)})")
             continue
         finally:
             Image.MAX_IMAGE_PIXELS = limit
+        if image is None:
+            if conf["duplicates"] == "error":
+                raise ValueError(f"{path.name} is identical to {twin}")
+            skip(path, f"identical to {twin}")
+            continue
         digests.setdefault(digest, path.name)
         stored = (image.size[1], image.size[0]) if image.orientation in (5, 6, 7, 8) else image.size
         if boxes is not None:
@@ -350,6 +379,9 @@ def main(
             if box[2] <= 0 or box[3] <= 0 or box[0] >= W or box[1] >= H:
                 raise ValueError(f"bbox of {path.name} {boxes[k].tolist()} lies outside the {stored[0]} x "
                                  f"{stored[1]} image")
+            if box[0] < -W or box[1] < -H or box[2] > 2 * W or box[3] > 2 * H:
+                raise ValueError(f"bbox of {path.name} {boxes[k].tolist()} reaches more than one image size "
+                                 f"beyond the {stored[0]} x {stored[1]} image")
             image.box = box / np.tile(image.scale, 2)
         elif masks_dir is not None:
             mask_path = _find_mask(masks_dir, path)
