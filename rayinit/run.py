@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import tempfile
 import time
 from importlib import metadata
 from pathlib import Path
@@ -45,6 +44,8 @@ import numpy as np
 
 from rayinit import __version__, align, export, images, refine, sfm
 from rayinit.io import check_writable
+from rayinit.io.atomic import remove_leftovers, remove_stale_work_folders, work_folder
+from rayinit.io.colmap import check_text_names
 
 log = logging.getLogger("rayinit")
 
@@ -133,17 +134,28 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", refine
         raise ValueError(f"samples must be a positive integer, got {samples!r}")
     conf = _merge_conf(conf)
     conf["sfm"]["seed"] = seed
-    src, dst = Path(images_dir).resolve(), Path(out_dir).resolve()
-    if src == dst or dst in src.parents:
-        raise ValueError(f"OUT_DIR {out_dir} is the image folder or holds it: choose another output folder")
+    src, dst, cwd = Path(images_dir).resolve(), Path(out_dir).resolve(), Path.cwd().resolve()
+    if src == dst or dst in src.parents or src in dst.parents:
+        raise ValueError(f"OUT_DIR {out_dir} is the image folder, holds it or lies inside it: choose another "
+                         "output folder")
+    if dst == cwd or dst in cwd.parents:
+        raise ValueError(f"OUT_DIR {out_dir} is the current folder or holds it: choose another output folder")
+    for line in remove_leftovers(dst) + remove_stale_work_folders():
+        log.warning("%s", line)
     check_writable(out_dir, overwrite)
+    if text:
+        check_text_names(p.name for p in images.list_images(images_dir))
+    if mode != "sfm":
+        from rayinit.models import check_device
+
+        check_device(device)
     timings: dict[str, float] = {}
     t_run = time.perf_counter()
     report: dict = {"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),
                     "options": {"refine": refine_poses, "bboxes": str(bboxes) if bboxes else None,
                                 "masks": str(masks) if masks else None, "model": str(model),
                                 "method": method, "samples": samples, "device": device, "seed": seed}}
-    with tempfile.TemporaryDirectory(prefix="rayinit-") as tmp:
+    with work_folder() as tmp:
         work = Path(tmp)
         t0 = time.perf_counter()
         image_set = images.main(conf["images"], images_dir, work / "images", bboxes=bboxes, masks=masks)
@@ -285,7 +297,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "(default 1)")
     parser.add_argument("--device", default="cpu", help="torch device for the model (default cpu)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--text", action="store_true", help="also write the COLMAP model as text")
+    parser.add_argument("--text", action="store_true", help="also write the COLMAP model as text (refused "
+                        "when a file name has spaces: that format cannot hold them)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR")
     parser.add_argument("--fast", action="store_true", help="smaller processing copies (800 px) and fewer "
                         "features: faster, less accurate")

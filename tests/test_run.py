@@ -133,7 +133,7 @@ def test_help_explains_the_options():
 @pytest.mark.parametrize("case, message", [
     ("missing", "does not exist"), ("empty", "holds no images"), ("one", "holds one image"),
     ("bboxes", "has 2 boxes but the folder has 3 images"), ("exists", "already exists"),
-    ("inside", "is the image folder or holds it"),
+    ("inside", "is the image folder, holds it"),
 ])
 def test_bad_input_fails_with_one_line_and_touches_nothing(tmp_path, capsys, case, message):
     d = tmp_path / "in"
