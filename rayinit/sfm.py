@@ -40,8 +40,11 @@ confs = {
 }
 
 
-def quiet_logs(level: int = 2) -> None:
-    """pycolmap (glog) prints errors only (level 2); 0 shows its progress log."""
+def quiet_logs(level: int = 3) -> None:
+    """pycolmap's log (glog) goes to stderr only, never to log files in the temp folder, from ``level``
+    on: 3 (default) fatal errors only (failures reach rayinit as exceptions or empty results; COLMAP's
+    ERROR lines such as "Failed to create any sparse model" are expected outcomes here), 0 everything."""
+    pycolmap.logging.logtostderr = True
     pycolmap.logging.minloglevel = level
     pycolmap.logging.stderrthreshold = max(level, 2)
 
