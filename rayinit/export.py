@@ -29,6 +29,7 @@ import logging
 import os
 import shutil
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -300,7 +301,9 @@ def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict) ->
         name = image.name if len(image.name) <= 22 else image.name[:9] + "..." + image.name[-10:]
         tax.set_title(f"{i}: {name}\n{SOURCE_LABELS[src]}, {detail}", fontsize=8,
                       color=SOURCE_COLORS[src] if src != "rays" else "#c05000")
-    fig.savefig(path, format="png")
+    with warnings.catch_warnings():  # names in scripts the font lacks are drawn as boxes: no warning
+        warnings.filterwarnings("ignore", message="Glyph .* missing from font", category=UserWarning)
+        fig.savefig(path, format="png")
 
 
 def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict) -> None:
