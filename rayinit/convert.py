@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 from rayinit.io import detect_kind, read_scene, write_scene
@@ -40,7 +41,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("dst", metavar="DST",
                         help="output: a .json path (transforms.json) or a COLMAP model folder")
     parser.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
-    parser.add_argument("--text", action="store_true", help="write a COLMAP text model instead of binary")
+    parser.add_argument("--text", action="store_true", help="write a COLMAP text model instead of binary "
+                        "(refused when an image name has spaces: that format cannot hold them)")
     parser.add_argument("--image-root", metavar="DIR", default=None,
                         help="folder COLMAP image names are relative to (reading and writing)")
     parser.set_defaults(func=run)
@@ -61,6 +63,12 @@ def main(
     src, dst = Path(src), Path(dst)
     kind, _ = detect_kind(src)
     scene = read_scene(src, image_root=image_root if kind == "colmap" else None)
+    missing = [path for path in scene.images if not Path(path).is_file()]
+    if missing:
+        hint = (" (COLMAP image names are relative to --image-root: pass the folder holding the images)"
+                if kind == "colmap" else "")
+        print(f"rayinit convert: warning: {len(missing)} of {len(scene)} images not found, e.g. "
+              f"{missing[0]}; the paths written will not exist{hint}", file=sys.stderr)
     to_json = dst.suffix.lower() == ".json"
     root = None if to_json else Path(image_root) if image_root is not None else default_image_root(scene)
     written = write_scene(scene, dst, overwrite=overwrite, text=text, image_root=root)

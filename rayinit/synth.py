@@ -14,6 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rayinit.data.synthetic import RIGS, SyntheticViews, synthesize
+from rayinit.data.textures import list_photos
 from rayinit.io.atomic import atomic_output
 from rayinit.io.nerfstudio import write_transforms
 from rayinit.scene import Scene
@@ -69,8 +70,12 @@ def main(out_dir: str | os.PathLike, scenes: int, views: int, seed: int, size: i
     Raises FileExistsError if ``out_dir`` exists (and is not empty) and not ``overwrite``; returns the
     scene folders.
     """
-    if scenes < 1 or views < 1 or seed < 0:
-        raise ValueError(f"need --scenes >= 1, --views >= 1 and --seed >= 0, got {scenes}, {views}, {seed}")
+    if scenes < 1 or views < 1 or seed < 0 or size < 8:
+        raise ValueError(f"need --scenes >= 1, --views >= 1, --seed >= 0 and --size >= 8, got {scenes}, "
+                         f"{views}, {seed}, {size}")
+    if photo_dir is not None and not isinstance(photo_dir, list | tuple) and not list_photos(str(photo_dir)):
+        raise FileNotFoundError(f"--photo-dir {photo_dir}: no photos there (a missing folder, or a folder or "
+                                "glob without .jpg / .png files)")
     out_dir = Path(out_dir)
     names = [scene_name(seed + k) for k in range(scenes)]
     with atomic_output(out_dir, overwrite=overwrite) as tmp:
