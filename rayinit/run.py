@@ -26,9 +26,14 @@ transforms.json (nerfstudio), sparse/0 (COLMAP binary; --text adds .txt), points
 cameras.png and cameras.html (plots). Poses: world-to-camera OpenCV in the files of COLMAP and
 report.json, camera-to-world OpenGL in transforms.json; K in pixels of the upright originals.
 
-Input rules: unreadable and duplicate files are skipped with a warning while >= 2 good images
+Input rules: unreadable files (corrupt, no permission, broken symlinks), images under 16 px on the
+shorter side or of one colour, and duplicates are skipped with a warning while >= 2 good images
 remain; EXIF orientation is applied; any mix of sizes, grayscale and RGBA is fine; images larger
-than 1600 px are processed downscaled (poses still in original pixels).
+than 1600 px are processed downscaled (poses still in original pixels). OUT_DIR may not be, hold or
+lie inside IMAGES_DIR, nor be the current folder; it must be writable (checked first).
+
+Exit codes: 0 done, 1 the run failed (not the input), 2 bad input, 130 Ctrl-C, 143 SIGTERM; every
+way out removes the work folder and any partial output (see ``rayinit.io.atomic``).
 """
 
 from __future__ import annotations
