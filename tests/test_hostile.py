@@ -1,0 +1,524 @@
+"""Hostile input, one test per failure mode: each names the file or option, exits 2 for bad input, leaves
+inputs and existing outputs alone and leaves nothing behind. Permission cases run in a subprocess as
+an unprivileged user (root reads everything)."""
+
+import ctypes
+import json
+import os
+import resource
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+from PIL import Image
+
+from rayinit import cli, convert, images, run, synth
+from rayinit.io import read_cameras_json, read_colmap, read_llff, read_transforms, write_colmap
+from rayinit.io.atomic import _temp_sibling, remove_leftovers
+from rayinit.models import check_device, load_model
+from rayinit.scene import Cameras, Scene
+
+FAST = images.confs["fast"]
+
+
+def textured(w: int, h: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8)
+
+
+def photo_folder(path: Path, names=("a0.png", "a1.png", "a2.png"), size=(128, 96)) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    for i, name in enumerate(names):
+        Image.fromarray(textured(*size, i)).save(path / name)
+    return path
+
+
+def one_error_line(err: str, *words: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert "Traceback" not in err and all(w in lines[0] for w in words), lines[0]
+    return lines[0]
+
+
+def tree(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() if p.is_file() else None
+            for p in sorted(folder.rglob("*"))}
+
+
+# ----------------------------------------------------------------------------------------------------
+# file permissions (root would read everything: it runs these without its permission override)
+
+
+def without_override(args: list[str], cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
+    """``python args`` in ``cwd`` with file permissions enforced: as root, without the capabilities that
+    bypass them (CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH); as anyone else, as is."""
+    libc = ctypes.CDLL(None, use_errno=True)
+
+    def drop() -> None:
+        if os.geteuid() == 0:
+            for cap in (1, 2):
+                if libc.prctl(24, cap, 0, 0, 0) != 0:  # PR_CAPBSET_DROP
+                    raise OSError(ctypes.get_errno(), "prctl")
+
+    (cwd / "tmp").mkdir(exist_ok=True)
+    env = {**os.environ, "TMPDIR": str(cwd / "tmp"), "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, *args], cwd=cwd, env=env, preexec_fn=drop, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_a_file_without_read_permission_is_skipped(tmp_path):
+    d = photo_folder(tmp_path / "in", names=("a0.png", "a1.png", "a2.png", "secret.png"))
+    (d / "secret.png").chmod(0)
+    script = ("import json; from rayinit import images; "
+              "s = images.main(images.confs['fast'], 'in', 'tmp/work'); print(json.dumps(s.skipped))")
+    out = without_override(["-c", script], tmp_path)
+    assert out.returncode == 0, out.stderr
+    skipped = json.loads(out.stdout.strip().splitlines()[-1])
+    assert [s["name"] for s in skipped] == ["secret.png"] and "Permission denied" in skipped[0]["reason"]
+
+
+def test_an_unreadable_input_folder_is_bad_input(tmp_path):
+    photo_folder(tmp_path / "in")
+    (tmp_path / "in").chmod(0o333)  # enter and write, not list
+    out = without_override(["-m", "rayinit.cli", "run", "in", "-o", "out"], tmp_path)
+    (tmp_path / "in").chmod(0o755)
+    assert out.returncode == 2
+    one_error_line(out.stderr, "rayinit run: error:", "cannot read the image folder", "in")
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_read_only_output_parent_fails_before_the_pipeline(tmp_path, tiny_model):
+    photo_folder(tmp_path / "in")
+    (tmp_path / "ro").mkdir(mode=0o555)
+    out = without_override(["-m", "rayinit.cli", "run", "in", "-o", "ro/out", "--mode", "rays", "--no-refine",
+                            "--model", str(tiny_model)], tmp_path)
+    assert out.returncode == 2
+    one_error_line(out.stderr, "cannot write ro/out", "not a writable folder")
+    assert list((tmp_path / "ro").iterdir()) == []
+
+
+# ----------------------------------------------------------------------------------------------------
+# where the output goes
+
+
+def test_an_output_inside_the_input_is_refused(tmp_path, capsys):
+    d = photo_folder(tmp_path / "in")
+    before = tree(d)
+    assert cli.main(["run", str(d), "-o", str(d / "out"), "--mode", "rays", "--no-refine"]) == 2
+    one_error_line(capsys.readouterr().err, "is the image folder, holds it or lies inside it")
+    assert tree(d) == before
+
+
+def test_an_output_under_a_file_fails_before_the_pipeline(tmp_path, tiny_model, capsys):
+    d = photo_folder(tmp_path / "in")
+    (tmp_path / "afile").write_text("not a folder")
+    argv = ["run", str(d), "-o", str(tmp_path / "afile" / "out"), "--mode", "rays", "--no-refine", "--model",
+            str(tiny_model)]
+    assert cli.main(argv) == 2
+    one_error_line(capsys.readouterr().err, "not a writable folder")
+    assert (tmp_path / "afile").read_text() == "not a folder"
+
+
+def test_the_current_folder_as_output_is_refused(tmp_path, tiny_model, capsys, monkeypatch):
+    d = photo_folder(tmp_path / "in")
+    here = tmp_path / "here"
+    here.mkdir()
+    (here / "mine.txt").write_text("keep")
+    monkeypatch.chdir(here)
+    argv = ["run", str(d), "-o", ".", "--overwrite", "--mode", "rays", "--no-refine", "--model",
+            str(tiny_model)]
+    assert cli.main(argv) == 2
+    one_error_line(capsys.readouterr().err, "is the current folder")
+    assert sorted(p.name for p in here.iterdir()) == ["mine.txt"]
+
+
+# ----------------------------------------------------------------------------------------------------
+# COLMAP text models and names with spaces
+
+
+def small_scene(folder: Path, names: list[str]) -> Scene:
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        (folder / name).write_bytes(b"")
+    n = len(names)
+    K = np.tile(np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]]), (n, 1, 1))
+    t = np.stack([np.array([float(i), 0.0, 0.0]) for i in range(n)])
+    cams = Cameras(np.tile(np.eye(3), (n, 1, 1)), t, K, np.tile([128, 96], (n, 1)))
+    return Scene(cams, [folder / name for name in names])
+
+
+def test_text_models_refuse_names_with_spaces(tmp_path, capsys):
+    scene = small_scene(tmp_path / "imgs", ["my photo 1.jpg", "b.jpg"])
+    with pytest.raises(ValueError, match="cannot hold file names with spaces.*my photo 1.jpg"):
+        write_colmap(scene, tmp_path / "text", text=True)
+    assert not (tmp_path / "text").exists()
+    write_colmap(scene, tmp_path / "bin")  # the binary format keeps them
+    names = sorted(im.name for im in pycolmap.Reconstruction(str(tmp_path / "bin")).images.values())
+    assert names == ["b.jpg", "my photo 1.jpg"]
+    d = photo_folder(tmp_path / "in", names=("my photo 1.png", "b.png", "c.png"))
+    assert cli.main(["run", str(d), "-o", str(tmp_path / "out"), "--text"]) == 2
+    one_error_line(capsys.readouterr().err, "my photo 1.png", "no --text")
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(SystemExit):
+        cli.main(["run", "--help"])
+    assert "spaces" in capsys.readouterr().out
+
+
+# ----------------------------------------------------------------------------------------------------
+# models and devices
+
+
+def test_garbage_and_truncated_model_files_are_one_line(tmp_path, tiny_model, capsys):
+    garbage = tmp_path / "garbage.safetensors"
+    garbage.write_bytes(os.urandom(300))
+    shutil.copy(tiny_model.with_suffix(".json"), garbage.with_suffix(".json"))
+    with pytest.raises(ValueError, match="garbage.safetensors: not a readable .safetensors file"):
+        load_model(garbage)
+    cut = tmp_path / "cut.safetensors"
+    cut.write_bytes(tiny_model.read_bytes()[: tiny_model.stat().st_size // 2])
+    shutil.copy(tiny_model.with_suffix(".json"), cut.with_suffix(".json"))
+    with pytest.raises(ValueError, match="cut.safetensors: not a readable"):
+        load_model(cut)
+    (tmp_path / "cfg.safetensors").write_bytes(tiny_model.read_bytes())
+    (tmp_path / "cfg.json").write_text(json.dumps({"config": {"transformer": {"hidden": "wide"}}}))
+    with pytest.raises(ValueError, match="cfg.json"):
+        load_model(tmp_path / "cfg.safetensors")
+    d = photo_folder(tmp_path / "in")
+    argv = ["run", str(d), "-o", str(tmp_path / "out"), "--mode", "rays", "--no-refine", "-q", "--model",
+            str(garbage)]
+    assert cli.main(argv) == 2
+    one_error_line(capsys.readouterr().err, "garbage.safetensors")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_a_device_this_machine_lacks_is_bad_input(tmp_path, capsys):
+    d = photo_folder(tmp_path / "in")
+    assert cli.main(["run", str(d), "-o", str(tmp_path / "out"), "--device", "cuda"]) == 2
+    one_error_line(capsys.readouterr().err, "device 'cuda' is not usable here")  # before any stage line
+    with pytest.raises(ValueError, match="device 'banana' is not usable"):
+        check_device("banana")
+
+
+# ----------------------------------------------------------------------------------------------------
+# JSON files
+
+
+def json_readers(tmp_path: Path):
+    files = [Path("a0.png")] * 2
+    return {
+        "transforms.json": read_transforms,
+        "cameras.json": read_cameras_json,
+        "bboxes.json": lambda p: images.read_bboxes(p, files),
+        "model.json": lambda p: load_model(p.with_suffix(".safetensors")),
+    }
+
+
+@pytest.mark.parametrize("content, words", [
+    (b"[" * 200_000 + b"]" * 200_000, "nested too deeply"),
+    (b'{"frames": "\xff\xfe"}', "not UTF-8"),
+    (b'{"a": ' + b"1" * 5000 + b"}", "invalid JSON"),
+])
+def test_json_that_cannot_be_parsed_names_the_file(tmp_path, content, words):
+    (tmp_path / "model.safetensors").write_bytes(b"")
+    for name, reader in json_readers(tmp_path).items():
+        path = tmp_path / name
+        path.write_bytes(content)
+        with pytest.raises(ValueError) as info:
+            reader(path)
+        assert str(path) in str(info.value) and words in str(info.value), (name, str(info.value)[:200])
+
+
+def test_true_is_not_a_number(tmp_path):
+    Image.fromarray(textured(64, 48, 0)).save(tmp_path / "a.png")
+    frame = {"file_path": "a.png", "transform_matrix": np.eye(4).tolist()}
+    for key, value in (("fl_x", True), ("w", True), ("cx", False)):
+        meta = {"fl_x": 50.0, "w": 64, "h": 48, "frames": [frame], key: value}
+        (tmp_path / "transforms.json").write_text(json.dumps(meta))
+        with pytest.raises(ValueError, match=f"{key} must be a number"):
+            read_transforms(tmp_path / "transforms.json")
+    matrix = [[True, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+    meta = {"fl_x": 50.0, "w": 64, "h": 48, "frames": [{**frame, "transform_matrix": matrix}]}
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="not a numeric 4x4"):
+        read_transforms(tmp_path / "transforms.json")
+    cam = {"file": "a.png", "width": True, "height": 48, "K": np.eye(3).tolist(), "R": np.eye(3).tolist(),
+           "t": [0, 0, 0]}
+    (tmp_path / "cameras.json").write_text(json.dumps({"convention": "opencv_w2c", "frames": [cam]}))
+    with pytest.raises(ValueError, match="'width' must be a positive integer, got True"):
+        read_cameras_json(tmp_path / "cameras.json")
+    (tmp_path / "b.json").write_text(json.dumps([[True, 0, 5, 5]]))
+    with pytest.raises(ValueError, match="box 0"):
+        images.read_bboxes(tmp_path / "b.json", [Path("a.png")])
+
+
+def test_boxes_far_outside_the_image_are_refused(tmp_path, capsys):
+    d = photo_folder(tmp_path / "in")
+    (tmp_path / "b.json").write_text(json.dumps([[0, 0, 50, 50], [0, 0, 1e308, 1e308], [0, 0, 50, 50]]))
+    argv = ["run", str(d), "-o", str(tmp_path / "out"), "--mode", "rays", "--bboxes",
+            str(tmp_path / "b.json")]
+    assert cli.main(argv) == 2
+    one_error_line(capsys.readouterr().err, "bbox of a1.png", "more than one image size beyond")
+
+
+# ----------------------------------------------------------------------------------------------------
+# COLMAP binary models
+
+
+def test_a_truncated_points3d_is_refused_without_allocating(tmp_path):
+    rng = np.random.default_rng(0)
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=100, height=80,
+                                                    params=[90, 90, 50, 40], camera_id=1))
+    for i in (1, 2):
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=f"{i}.jpg", keypoints=rng.uniform(0, 80, (500, 2)), camera_id=1, image_id=i),
+            pycolmap.Rigid3d(pycolmap.Rotation3d(), [i, 0, 0]))
+    for k in range(500):
+        rec.add_point3D(rng.normal(size=3) + [0, 0, 5],
+                        pycolmap.Track([pycolmap.TrackElement(1, k), pycolmap.TrackElement(2, k)]), [1, 2, 3])
+    model = tmp_path / "model"
+    model.mkdir()
+    rec.write(str(model))
+    assert len(read_colmap(model, image_root=tmp_path)) == 2
+    data = (model / "points3D.bin").read_bytes()
+    script = textwrap.dedent(f"""
+        import resource, sys
+        resource.setrlimit(resource.RLIMIT_AS, ({3 << 30}, {3 << 30}))
+        from rayinit.io import read_colmap
+        for cut in {[100, 10_000, 20_000, len(data) - 1]}:
+            open({str(model / "points3D.bin")!r}, "wb").write({data!r}[:cut])
+            try:
+                read_colmap({str(model)!r})
+            except ValueError as err:
+                print("refused", err)
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                         preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_CORE, (0, 0)))
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.strip().splitlines()
+    assert len(lines) == 4, lines
+    assert all("points3D.bin: corrupt or truncated COLMAP file" in x for x in lines), lines
+
+
+# ----------------------------------------------------------------------------------------------------
+# LLFF
+
+
+@pytest.fixture
+def llff_folder(tmp_path) -> Path:
+    for i in range(3):
+        photo_folder(tmp_path / "images", names=(f"im{i}.png",))
+    rows = []
+    for i in range(3):
+        rotation = np.eye(3)[:, [1, 0, 2]] * [1, 1, -1]  # columns down, right, back
+        pose = np.concatenate([rotation, [[i], [0], [0]], [[96], [128], [100]]], 1)
+        rows.append(np.concatenate([pose.ravel(), [1.0, 10.0]]))
+    np.save(tmp_path / "poses_bounds.npy", np.array(rows))
+    return tmp_path
+
+
+@pytest.mark.parametrize("change, words", [
+    (lambda pb: pb[1].__setitem__(14, 0.0), "row 1 (im1.png): image size and focal length must be positive"),
+    (lambda pb: pb[2].__setitem__(14, -50.0), "row 2 (im2.png): image size and focal length"),
+    (lambda pb: pb[0].__setitem__(slice(0, 15), 0.0), "row 0 (im0.png): the 3 x 3 pose block is not a"),
+    (lambda pb: pb[1].__setitem__([0, 1, 2, 5, 6, 7, 10, 11, 12], pb[1][[0, 1, 2, 5, 6, 7, 10, 11, 12]] * 2),
+     "row 1 (im1.png): the 3 x 3 pose block is not a rotation"),
+    (lambda pb: pb[0].__setitem__(15, -1.0), "row 0 (im0.png): bounds"),
+])
+def test_llff_rows_are_validated(llff_folder, change, words):
+    read_llff(llff_folder)
+    pb = np.load(llff_folder / "poses_bounds.npy")
+    change(pb)
+    np.save(llff_folder / "poses_bounds.npy", pb)
+    with pytest.raises(ValueError) as info:
+        read_llff(llff_folder)
+    assert "poses_bounds.npy: " + words in str(info.value)
+
+
+def test_llff_array_of_the_wrong_shape(llff_folder):
+    np.save(llff_folder / "poses_bounds.npy", np.zeros(17))
+    with pytest.raises(ValueError, match=r"expected an \(N, 17\) array .* got shape \(17,\)"):
+        read_llff(llff_folder)
+
+
+def test_llff_with_a_bad_focal_does_not_convert(llff_folder, tmp_path, capsys):
+    pb = np.load(llff_folder / "poses_bounds.npy")
+    pb[0, 14] = 0
+    np.save(llff_folder / "poses_bounds.npy", pb)
+    assert cli.main(["convert", str(llff_folder), str(tmp_path / "t.json")]) == 2
+    one_error_line(capsys.readouterr().err, "row 0 (im0.png)")
+    assert not (tmp_path / "t.json").exists()
+
+
+# ----------------------------------------------------------------------------------------------------
+# images that must be skipped loudly
+
+
+def test_symlink_loops_and_broken_links_are_skipped_loudly(tmp_path):
+    d = photo_folder(tmp_path / "in")
+    os.symlink(d / "loop.png", d / "loop.png")
+    os.symlink(d / "nowhere.png", d / "broken.jpg")
+    s = images.main(FAST, d, tmp_path / "work")
+    assert s.names == ["a0.png", "a1.png", "a2.png"]
+    assert sorted(x["name"] for x in s.skipped) == ["broken.jpg", "loop.png"]
+    assert all(x["reason"].startswith("unreadable") for x in s.skipped)
+
+
+def test_tiny_thin_and_featureless_images_are_skipped_by_name(tmp_path):
+    d = photo_folder(tmp_path / "in")
+    Image.fromarray(textured(3000, 2, 5)).save(d / "thin.png")
+    Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(d / "black8.png")
+    Image.fromarray(np.full((96, 128, 3), 77, np.uint8)).save(d / "grey.png")
+    s = images.main(FAST, d, tmp_path / "work")
+    assert s.names == ["a0.png", "a1.png", "a2.png"]
+    reasons = {x["name"]: x["reason"] for x in s.skipped}
+    assert set(reasons) == {"thin.png", "black8.png", "grey.png"}
+    assert "too small (3000 x 2" in reasons["thin.png"] and "featureless" in reasons["grey.png"]
+
+
+# ----------------------------------------------------------------------------------------------------
+# other commands
+
+
+def test_synth_with_a_missing_photo_dir_is_bad_input(tmp_path, capsys):
+    argv = ["synth", "-o", str(tmp_path / "out"), "--views", "2", "--size", "64", "--photo-dir",
+            str(tmp_path / "missing")]
+    assert cli.main(argv) == 2
+    one_error_line(capsys.readouterr().err, "--photo-dir", "missing")
+    assert not (tmp_path / "out").exists()
+    assert synth.main(tmp_path / "ok", 1, 2, 0, size=64, photo_dir=None)
+
+
+def test_convert_warns_when_the_images_are_not_where_the_paths_point(tmp_path, capsys):
+    (tmp_path / "scene").mkdir()
+    for i in range(2):
+        Image.fromarray(textured(64, 48, i)).save(tmp_path / "scene" / f"{i:04d}.png")
+    frames = [{"file_path": f"{i:04d}.png", "transform_matrix": np.eye(4).tolist()} for i in range(2)]
+    meta = {"fl_x": 50.0, "w": 64, "h": 48, "frames": frames}
+    (tmp_path / "scene" / "transforms.json").write_text(json.dumps(meta))
+    convert.main(tmp_path / "scene" / "transforms.json", tmp_path / "model")
+    assert capsys.readouterr().err == ""
+    convert.main(tmp_path / "model", tmp_path / "back.json")
+    err = capsys.readouterr().err
+    one_error_line(err, "warning: 2 of 2 images not found", "--image-root")
+    convert.main(tmp_path / "model", tmp_path / "back2.json", image_root=tmp_path / "scene")
+    assert capsys.readouterr().err == ""
+
+
+def test_pycolmap_logs_nothing_and_leaves_no_log_files(tmp_path):
+    photo_folder(tmp_path / "in")
+    (tmp_path / "tmp").mkdir()
+    script = ("from rayinit import images, sfm; s = images.main(images.confs['fast'], 'in', 'work'); "
+              "r = sfm.main(sfm.confs['fast'], s, 'work/sfm'); print('registered', r.n_registered)")
+    env = {**os.environ, "TMPDIR": str(tmp_path / "tmp"), "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0 and "registered 0" in out.stdout, out.stderr
+    assert "Failed to create" not in out.stderr and "sfm.cc" not in out.stderr, out.stderr
+    assert list((tmp_path / "tmp").iterdir()) == []
+
+
+def test_non_latin_names_plot_without_glyph_warnings(tmp_path, tiny_model):
+    d = photo_folder(tmp_path / "in", names=("写真1.png", "фото2.png", "صورة3.png"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run.main(d, tmp_path / "out", mode="rays", refine_poses=False, model=str(tiny_model), conf="fast")
+    assert not [w for w in caught if "Glyph" in str(w.message)]
+    assert (tmp_path / "out" / "cameras.png").is_file()
+
+
+# ----------------------------------------------------------------------------------------------------
+# leftovers of killed runs
+
+
+def dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_leftovers_of_a_killed_run_are_removed_and_an_output_moved_aside_is_restored(tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    mine = _temp_sibling(out, "tmp")
+    mine.mkdir()  # this (live) process: kept
+    pid = dead_pid()
+    fake = str(os.getpid())
+    left = tmp_path / _temp_sibling(out, "tmp").name.replace(f"-{fake}-", f"-{pid}-")
+    left.mkdir()
+    (left / "partial.json").write_text("{")
+    aside = tmp_path / _temp_sibling(out, "old").name.replace(f"-{fake}-", f"-{pid}-")
+    aside.mkdir()
+    (aside / "report.json").write_text("the user's previous output")
+    lines = remove_leftovers(out)
+    assert len(lines) == 2 and any("restored" in x for x in lines)
+    assert (out / "report.json").read_text() == "the user's previous output"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["out", mine.name])
+
+
+# ----------------------------------------------------------------------------------------------------
+# signals
+
+
+def start_run(tmp_path: Path, tiny_model: Path, out: Path, mode: str = "auto") -> subprocess.Popen:
+    d = tmp_path / "in"
+    if not d.exists():
+        views = __import__("rayinit.data.synthetic", fromlist=["synthesize"]).synthesize(3, 4, 160)
+        d.mkdir()
+        for i, im in enumerate(views.images):
+            Image.fromarray(im).save(d / f"v{i}.png")
+    (tmp_path / "tmp").mkdir(exist_ok=True)
+    env = {**os.environ, "TMPDIR": str(tmp_path / "tmp"), "OMP_NUM_THREADS": "1"}
+    argv = [sys.executable, "-m", "rayinit.cli", "run", str(d), "-o", str(out), "--model", str(tiny_model),
+            "--fast", "--overwrite", "--mode", mode]
+    return subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+
+
+def interrupt_at(proc: subprocess.Popen, marker: str, sig: int) -> tuple[int, str]:
+    """Send ``sig`` once a stderr line holds ``marker``; (exit code, all of stderr)."""
+    lines = []
+    for line in proc.stderr:
+        lines.append(line)
+        if marker in line:
+            proc.send_signal(sig)
+            break
+    rest = proc.communicate(timeout=300)[1]
+    return proc.returncode, "".join(lines) + rest
+
+
+def no_leftovers(tmp_path: Path) -> None:
+    assert list((tmp_path / "tmp").iterdir()) == []
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".out")]
+
+
+@pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted"),
+                                             (signal.SIGTERM, 143, "terminated")])
+def test_a_signal_cleans_up_and_exits_with_one_line(tmp_path, tiny_model, sig, code, word):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.txt").write_text("previous run")
+    rc, err = interrupt_at(start_run(tmp_path, tiny_model, out), "[sfm]", sig)
+    assert rc == code, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == f"rayinit run: {word}"
+    assert [p.name for p in out.iterdir()] == ["old.txt"]
+    no_leftovers(tmp_path)
+
+
+def test_after_sigkill_the_next_run_removes_the_leftovers(tmp_path, tiny_model):
+    out = tmp_path / "out"
+    rc, _ = interrupt_at(start_run(tmp_path, tiny_model, out), "[sfm]", signal.SIGKILL)
+    assert rc == -signal.SIGKILL
+    assert [p.name for p in (tmp_path / "tmp").iterdir() if p.name.startswith("rayinit-")]
+    proc = start_run(tmp_path, tiny_model, out)
+    err = proc.communicate(timeout=600)[1]
+    assert proc.returncode == 0, err
+    assert "the work folder of a run that was killed" in err
+    assert (out / "transforms.json").is_file()
+    no_leftovers(tmp_path)
