@@ -35,9 +35,14 @@ transforms.json (nerfstudio), sparse/0 (COLMAP binary; --text adds .txt), points
 cameras.png and cameras.html (plots). Poses: world-to-camera OpenCV in the files of COLMAP and
 report.json, camera-to-world OpenGL in transforms.json; K in pixels of the upright originals.
 
-Input rules: unreadable and duplicate files are skipped with a warning while >= 2 good images
+Input rules: unreadable files (corrupt, no permission, broken symlinks), images under 16 px on the
+shorter side or of one colour, and duplicates are skipped with a warning while >= 2 good images
 remain; EXIF orientation is applied; any mix of sizes, grayscale and RGBA is fine; images larger
-than 1600 px are processed downscaled (poses still in original pixels).
+than 1600 px are processed downscaled (poses still in original pixels). OUT_DIR may not be, hold or
+lie inside IMAGES_DIR, nor be the current folder; it must be writable (checked first).
+
+Exit codes: 0 done, 1 the run failed (not the input), 2 bad input, 130 Ctrl-C, 143 SIGTERM; every
+way out removes the work folder and any partial output (see ``rayinit.io.atomic``).
 """
 
 from __future__ import annotations
@@ -45,7 +50,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import tempfile
 import time
 from importlib import metadata
 from pathlib import Path
@@ -54,6 +58,8 @@ import numpy as np
 
 from rayinit import __version__, align, export, images, refine, sfm
 from rayinit.io import check_writable
+from rayinit.io.atomic import remove_leftovers, remove_stale_work_folders, work_folder
+from rayinit.io.colmap import check_text_names
 
 log = logging.getLogger("rayinit")
 
@@ -147,10 +153,21 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
         if sfm_strategy not in sfm.STRATEGY_NAMES:
             raise ValueError(f"--sfm must be one of {', '.join(sfm.STRATEGY_NAMES)}, got {sfm_strategy!r}")
         conf["sfm"]["strategy"] = sfm_strategy
-    src, dst = Path(images_dir).resolve(), Path(out_dir).resolve()
-    if src == dst or dst in src.parents:
-        raise ValueError(f"OUT_DIR {out_dir} is the image folder or holds it: choose another output folder")
+    src, dst, cwd = Path(images_dir).resolve(), Path(out_dir).resolve(), Path.cwd().resolve()
+    if src == dst or dst in src.parents or src in dst.parents:
+        raise ValueError(f"OUT_DIR {out_dir} is the image folder, holds it or lies inside it: choose another "
+                         "output folder")
+    if dst == cwd or dst in cwd.parents:
+        raise ValueError(f"OUT_DIR {out_dir} is the current folder or holds it: choose another output folder")
+    for line in remove_leftovers(dst) + remove_stale_work_folders():
+        log.warning("%s", line)
     check_writable(out_dir, overwrite)
+    if text:
+        check_text_names(p.name for p in images.list_images(images_dir))
+    if mode != "sfm":
+        from rayinit.models import check_device
+
+        check_device(device)
     timings: dict[str, float] = {}
     t_run = time.perf_counter()
     report: dict = {"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),
@@ -158,7 +175,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                                 "bboxes": str(bboxes) if bboxes else None,
                                 "masks": str(masks) if masks else None, "model": str(model),
                                 "method": method, "samples": samples, "device": device, "seed": seed}}
-    with tempfile.TemporaryDirectory(prefix="rayinit-") as tmp:
+    with work_folder() as tmp:
         work = Path(tmp)
         t0 = time.perf_counter()
         image_set = images.main(conf["images"], images_dir, work / "images", bboxes=bboxes, masks=masks)
@@ -309,7 +326,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "(default 1)")
     parser.add_argument("--device", default="cpu", help="torch device for the model (default cpu)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--text", action="store_true", help="also write the COLMAP model as text")
+    parser.add_argument("--text", action="store_true", help="also write the COLMAP model as text (refused "
+                        "when a file name has spaces: that format cannot hold them)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR")
     parser.add_argument("--fast", action="store_true", help="smaller processing copies (800 px) and fewer "
                         "features: faster, less accurate")
