@@ -43,8 +43,9 @@ def check(ok: bool, what: str) -> None:
         failures.append(what)
 
 
-def compare(label: str, outputs, report: dict) -> dict:
-    """Cameras of nerfstudio DataparserOutputs against report.json: max differences."""
+def compare(label: str, outputs, report: dict, checks: bool = True) -> dict:
+    """Cameras of nerfstudio DataparserOutputs against report.json: max differences (checked unless not
+    ``checks``)."""
     records = {r["name"]: r for r in report["images"]}
     names = [Path(p).name for p in outputs.image_filenames]
     ref = [records[n] for n in names]
@@ -74,6 +75,8 @@ def compare(label: str, outputs, report: dict) -> dict:
           f"relative rotations {result['max_relative_rotation_deg']:.2e} deg, "
           f"intrinsics {result['max_intrinsics_px']:.2e} px, distortion {result['max_distortion']:.1e}, "
           f"centres {result['max_centre_error_rel']:.1e} of the rig size")
+    if not checks:
+        return result
     check(result["max_relative_rotation_deg"] < MAX_ROTATION_DEG, f"{label}: relative rotations < 1e-4 deg")
     check(result["max_intrinsics_px"] < MAX_INTRINSICS_PX, f"{label}: intrinsics < 1e-3 px")
     check(result["max_distortion"] < 1e-6 and result["sizes_equal"], f"{label}: distortion and sizes")
@@ -170,7 +173,33 @@ def main(fox: Path, work: Path) -> dict:
         default_colmap = f"fails: {type(err).__name__}: {str(err).splitlines()[0]}"
     numbers["colmap_default_path"] = default_colmap
     print(f"colmap with its default colmap_path=colmap/sparse/0: {default_colmap}")
+    numbers["layout_probe"] = layout_probe(out, work, report)
     return numbers
+
+
+def layout_probe(out: Path, work: Path, report: dict) -> dict:
+    """Would a copy of the model in colmap/sparse/0 (the colmap parser's default path) be a free win? It is
+    not: nerfstudio-data then assumes ns-process-data's world transform and its dataparser_transform goes
+    wrong, unless transforms.json also says "applied_transform" (identity)."""
+    print("layout probe: the output folder plus a copy of sparse/0 in colmap/sparse/0:")
+    probe = work / "probe"
+    shutil.copytree(out, probe)
+    shutil.copytree(out / "sparse" / "0", probe / "colmap" / "sparse" / "0")
+    colmap = ColmapDataParserConfig(data=probe, eval_mode="all", downscale_factor=1).setup()
+    result = {"colmap_default": compare("  colmap, default colmap_path", colmap.get_dataparser_outputs(),
+                                        report)}
+    ns = NerfstudioDataParserConfig(data=probe, eval_mode="all").setup().get_dataparser_outputs()
+    without = compare("  nerfstudio-data, no applied_transform", ns, report, checks=False)
+    result["nerfstudio_data_without_applied_transform"] = without
+    wrong = without["max_centre_error_rel"]
+    check(wrong > 1e-3, f"  then nerfstudio-data's dataparser_transform is wrong (centres {wrong:.2f} off)")
+    meta = json.loads((probe / "transforms.json").read_text())
+    meta["applied_transform"] = np.eye(4)[:3].tolist()
+    (probe / "transforms.json").write_text(json.dumps(meta))
+    ns = NerfstudioDataParserConfig(data=probe, eval_mode="all").setup().get_dataparser_outputs()
+    result["nerfstudio_data_with_applied_transform"] = compare(
+        "  nerfstudio-data, identity applied_transform", ns, report)
+    return result
 
 
 if __name__ == "__main__":
