@@ -22,7 +22,9 @@ import numpy as np
 import torch
 from nerfstudio.data.dataparsers.colmap_dataparser import ColmapDataParserConfig
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+from nerfstudio.data.datasets.base_dataset import InputDataset
 from nerfstudio.data.utils.dataparsers_utils import get_train_eval_split_fraction
+from PIL import Image
 
 from rayinit import run
 from rayinit.integrations.nerfstudio import RayinitDataParserConfig
@@ -153,6 +155,19 @@ def main(fox: Path, work: Path) -> dict:
               "an unsupported guess is left out, kept with keep_unsupported")
     finally:
         run.main = real_main
+
+    print("rayinit-data with masks (a new run: masks are in the key), read by nerfstudio's InputDataset:")
+    masks = work / "masks"
+    masks.mkdir()
+    mask = np.zeros((report["images"][0]["height"], report["images"][0]["width"]), np.uint8)
+    mask[100:-100, 50:-50] = 255
+    for name in FOX8:
+        Image.fromarray(mask).save(masks / f"{Path(name).stem}.png")
+    parser, masked, _ = plugin(photos, eval_mode="all", masks=masks)
+    item = InputDataset(masked)[0]
+    check(parser.resolved.how == "ran" and parser.resolved.out_dir != out
+          and masked.mask_filenames == [masks / f"{Path(n).stem}.png" for n in FOX8]
+          and np.array_equal(item["mask"][..., 0].numpy(), mask > 0), "masks reach nerfstudio's dataset")
 
     print("nerfstudio's own parsers on the output folder:")
     ns = NerfstudioDataParserConfig(data=out, eval_mode="all", load_3D_points=True).setup()
