@@ -43,6 +43,7 @@ import torch
 
 from rayinit.conventions import to_opengl_c2w
 from rayinit.integrations import cached_run
+from rayinit.run import summary_table
 
 
 @dataclass
@@ -120,13 +121,11 @@ class RayinitDataParser(DataParser):
                 "ran": f"rayinit run {config.data} -> {resolved.out_dir} in {seconds:.1f} s"}
         CONSOLE.print(f"[bold green]rayinit:[/bold green] {said[resolved.how]}")
         loaded = cached_run.load(resolved.out_dir, config.keep_unsupported)
-        from rayinit.run import summary_table
-
         CONSOLE.print(summary_table(loaded.report), markup=False, highlight=False)
         if loaded.left_out:
             CONSOLE.print(f"[bold yellow]rayinit: left out {len(loaded.left_out)} image(s) whose pose is an "
                           f"unsupported learned guess: {', '.join(loaded.left_out)} (keep them with "
-                          "--pipeline.datamanager.dataparser.keep-unsupported True)")
+                          "rayinit-data --keep-unsupported True)")
         sources = Counter(r["source"] for r in loaded.records)
         points = 0 if loaded.scene.points is None else len(loaded.scene.points)
         CONSOLE.print(f"rayinit: {len(loaded.scene)} images for nerfstudio ("
