@@ -9,7 +9,9 @@ import ast
 import importlib.util
 import inspect
 import json
+import os
 import shutil
+import subprocess
 import tomllib
 from dataclasses import asdict, fields, replace
 from pathlib import Path
@@ -312,3 +314,17 @@ def test_real_run_then_cache_on_fox(tmp_path, shared_data, monkeypatch):
     assert [p.name for p in loaded.scene.images] == FOX4 and loaded.left_out == []
     report = json.loads((first.out_dir / "report.json").read_text())
     np.testing.assert_allclose(loaded.scene.cameras.K, [r["K"] for r in report["images"]], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_check_nerfstudio_script(shared_data):
+    """scripts/check_nerfstudio.sh against the real nerfstudio, where its venv exists (the script makes it:
+    ~8 GB, so the test suite does not)."""
+    venv = Path(os.environ.get("RAYINIT_NS_VENV", Path.home() / ".cache" / "rayinit-nerfstudio-venv"))
+    if not (venv / "bin" / "ns-train").exists():
+        pytest.skip(f"no nerfstudio venv at {venv}: run bash scripts/check_nerfstudio.sh once")
+    env = {**os.environ, "RAYINIT_NS_VENV": str(venv), "RAYINIT_FOX": str(shared_data / "fox")}
+    result = subprocess.run(["bash", str(ROOT / "scripts" / "check_nerfstudio.sh")], cwd=ROOT, env=env,
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert "all nerfstudio checks passed" in result.stdout
