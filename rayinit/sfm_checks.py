@@ -32,9 +32,7 @@ validation scenes the benchmark reports.
 
 from __future__ import annotations
 
-from collections import Counter
 from dataclasses import dataclass, field
-from itertools import combinations
 
 import numpy as np
 import pycolmap
@@ -42,6 +40,7 @@ import pycolmap
 from rayinit.align import NONE, Solution, solution_from_reconstruction
 from rayinit.images import ImageSet
 from rayinit.metrics import rotation_angle_deg
+from rayinit.refine import linked_components
 
 confs = {
     "default": {"max_reprojection_px": 2.0, "min_in_front": 0.99, "min_tri_angle_deg": 2.0,
@@ -127,28 +126,12 @@ def image_stats(rec: pycolmap.Reconstruction, image_set: ImageSet) -> dict[int, 
 
 def _group_ranks(rec: pycolmap.Reconstruction, min_shared: int) -> dict[int, int]:
     """Image id -> rank of its group among the groups of registered images linked by pairs that share
-    >= ``min_shared`` 3-D points (0: the largest group; ties: more observations first)."""
-    shared: Counter = Counter()
-    for point in rec.points3D.values():
-        ids = sorted({el.image_id for el in point.track.elements})
-        shared.update(combinations(ids, 2))
-    posed = [im.image_id for im in rec.images.values() if im.has_pose]
-    parent = {i: i for i in posed}
-
-    def root(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for (a, b), count in shared.items():
-        if count >= min_shared and a in parent and b in parent:
-            parent[root(a)] = root(b)
-    members: dict[int, list[int]] = {}
-    for i in posed:
-        members.setdefault(root(i), []).append(i)
+    >= ``min_shared`` 3-D points (``refine.linked_components``; 0: the largest group; ties: more
+    observations first)."""
+    posed = {im.image_id for im in rec.images.values() if im.has_pose}
+    groups = [g & posed for g in linked_components(rec, min_shared) if g & posed]
     weight = {i: rec.images[i].num_points3D for i in posed}
-    order = sorted(members.values(), key=lambda g: (len(g), sum(weight[i] for i in g)), reverse=True)
+    order = sorted(groups, key=lambda g: (len(g), sum(weight[i] for i in g)), reverse=True)
     return {i: rank for rank, group in enumerate(order) for i in group}
 
 
