@@ -309,7 +309,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("-o", "--output", metavar="OUT_DIR", required=True, help="output folder (created)")
     parser.add_argument("--mode", choices=MODES, default="auto", help="auto (default): SfM, learned "
                         "fallback for what SfM misses; rays: learned prediction only; sfm: SfM only")
-    parser.add_argument("--sfm", choices=sfm.STRATEGY_NAMES, default="auto", dest="sfm_strategy",
+    parser.add_argument("--sfm", choices=sfm.STRATEGY_NAMES, default="auto",
                         help="SfM mapping strategy (default auto: the checked choice; see above)")
     parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                         help="bundle-adjust predicted poses on the matches (default: on)")
@@ -339,7 +339,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     setup_logging(args.quiet)
     try:
-        report = main(args.images, args.output, mode=args.mode, sfm_strategy=args.sfm_strategy,
+        report = main(args.images, args.output, mode=args.mode, sfm_strategy=args.sfm,
                       refine_poses=args.refine, bboxes=args.bboxes,
                       masks=args.masks, model=args.model, method=args.method, samples=args.samples,
                       device=args.device, seed=args.seed, text=args.text, overwrite=args.overwrite,

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -27,6 +28,7 @@ from nerfstudio.data.utils.dataparsers_utils import get_train_eval_split_fractio
 from PIL import Image
 
 from rayinit import run
+from rayinit.integrations import cached_run
 from rayinit.integrations.nerfstudio import RayinitDataParserConfig
 from rayinit.io import read_ply
 from rayinit.metrics import relative_rotation_errors
@@ -105,6 +107,7 @@ def plugin(data: Path, **options):
 
 
 def main(fox: Path, work: Path) -> dict:
+    os.environ["XDG_CACHE_HOME"] = str(work / "cache")  # the plugin's default cache, inside the check's temp
     photos = work / "photos"
     photos.mkdir()
     for name in FOX8:
@@ -114,7 +117,7 @@ def main(fox: Path, work: Path) -> dict:
     print("rayinit-data on a photo folder (runs rayinit once):")
     parser, first, seconds = plugin(photos, eval_mode="all")
     out = parser.resolved.out_dir
-    check(parser.resolved.how == "ran" and out.parent == photos / ".rayinit", f"ran into {out}")
+    check(parser.resolved.how == "ran" and out.parent == cached_run.default_cache_dir(), f"ran into {out}")
     report = json.loads((out / "report.json").read_text())
     numbers["plugin_first_call_s"] = seconds
     numbers["rayinit-data"] = compare("rayinit-data", first, report)

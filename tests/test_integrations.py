@@ -33,8 +33,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PLUGIN = ROOT / "rayinit" / "integrations" / "nerfstudio.py"
 FOX4 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg"]
 # a value other than the default for every option
-OTHER = {"mode": "rays", "refine": False, "bboxes": Path("boxes.json"), "masks": Path("masks"),
-         "model": "other", "method": "regression", "samples": 3, "device": "cuda", "seed": 7, "fast": True}
+OTHER = {"mode": "rays", "sfm": "global", "refine": False, "bboxes": Path("boxes.json"),
+         "masks": Path("masks"), "model": "other", "method": "regression", "samples": 3, "device": "cuda",
+         "seed": 7, "fast": True}
 
 
 def photo_folder(root: Path, n: int = 3, seed: int = 0) -> Path:
@@ -71,9 +72,9 @@ def test_run_options_map_to_rayinit_run():
     """Every option reaches rayinit.run.main under its parameter name; the defaults are the command line's."""
     options = RunOptions.from_config(SimpleNamespace(**OTHER, unrelated=1))
     kwargs = options.main_kwargs()
-    assert kwargs == {"mode": "rays", "refine_poses": False, "bboxes": Path("boxes.json"),
-                      "masks": Path("masks"), "model": "other", "method": "regression", "samples": 3,
-                      "device": "cuda", "seed": 7, "conf": "fast"}
+    assert kwargs == {"mode": "rays", "sfm_strategy": "global", "refine_poses": False,
+                      "bboxes": Path("boxes.json"), "masks": Path("masks"), "model": "other",
+                      "method": "regression", "samples": 3, "device": "cuda", "seed": 7, "conf": "fast"}
     assert set(kwargs) <= set(inspect.signature(run.main).parameters)
     assert RunOptions().main_kwargs()["conf"] == "default"
     with pytest.raises(AttributeError):
@@ -143,8 +144,8 @@ def test_cache_key_follows_images_and_options_only(tmp_path):
     (moved / "img0.png").touch()
     (moved / "notes.txt").write_text("x")
     (moved / ".hidden.png").write_bytes(b"x")
-    (moved / cached_run.CACHE_FOLDER / key).mkdir(parents=True)
-    (moved / cached_run.CACHE_FOLDER / key / "report.json").write_text("{}")
+    (moved / ".rayinit" / key).mkdir(parents=True)
+    (moved / ".rayinit" / key / "report.json").write_text("{}")
     assert cached_run.cache_key(moved, RunOptions()) == key
     # any image byte, an added image, a renamed image
     data = bytearray((moved / "img1.png").read_bytes())
@@ -191,8 +192,10 @@ def test_cache_key_follows_every_option_and_the_files_they_name(tmp_path):
 
 
 @pytest.fixture
-def fake_run(monkeypatch):
-    """rayinit.run.main replaced by a recorder that writes a minimal output folder."""
+def fake_run(monkeypatch, tmp_path):
+    """rayinit.run.main replaced by a recorder that writes a minimal output folder; the default cache
+    under tmp_path."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     calls = []
 
     def main(images_dir, out_dir, **kwargs):
@@ -207,8 +210,10 @@ def fake_run(monkeypatch):
 def test_resolve_runs_once_per_key(tmp_path, fake_run):
     photos = photo_folder(tmp_path / "photos")
     options = RunOptions(seed=3)
+    cache = tmp_path / "xdg" / "rayinit" / "runs"
+    assert cached_run.default_cache_dir() == cache
     first = cached_run.resolve(photos, options)
-    assert first.how == "ran" and first.out_dir == photos / ".rayinit" / cached_run.cache_key(photos, options)
+    assert first.how == "ran" and first.out_dir == cache / cached_run.cache_key(photos, options)
     assert fake_run == [(photos, first.out_dir, options.main_kwargs())]
     again = cached_run.resolve(photos, options)
     assert (again.how, again.out_dir, len(fake_run)) == ("cached", first.out_dir, 1)
@@ -220,11 +225,17 @@ def test_resolve_runs_once_per_key(tmp_path, fake_run):
     assert elsewhere.how == "ran" and elsewhere.out_dir.parent == tmp_path / "cache"
     with pytest.raises(FileNotFoundError, match="not a folder"):
         cached_run.resolve(photos / "img0.png", options)
+    assert sorted(p.name for p in photos.iterdir()) == ["img0.png", "img1.png", "img2.png"]  # nothing written
+
+
+def test_the_sfm_strategy_reaches_rayinit_run():
+    assert RunOptions(sfm="global").main_kwargs()["sfm_strategy"] == "global"
+    assert RunOptions().main_kwargs()["sfm_strategy"] == "auto"
 
 
 def test_a_half_written_cache_folder_is_not_used(tmp_path, fake_run):
     photos = photo_folder(tmp_path / "photos")
-    out = photos / ".rayinit" / cached_run.cache_key(photos, RunOptions())
+    out = cached_run.default_cache_dir() / cached_run.cache_key(photos, RunOptions())
     out.mkdir(parents=True)
     (out / "transforms.json").write_text("{}")  # no report.json: not a finished run
     assert not cached_run.is_output(out)

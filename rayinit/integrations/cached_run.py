@@ -4,11 +4,12 @@ Nothing here imports nerfstudio (``rayinit.integrations.nerfstudio`` wraps it), 
 default suite.
 
 - ``resolve(data, options)``: a rayinit output folder (``report.json`` + ``transforms.json``) is used as
-  it is; a photo folder is posed once by ``rayinit.run.main`` into ``DATA/.rayinit/KEY`` (or
-  ``CACHE_DIR/KEY``), ``KEY`` a digest of the images' bytes, the options, the bytes of the bbox file
-  and of the masks, the model's files (name, size, modification time) and the rayinit version. A later
-  call with the same key loads that folder; any change gives a new key and a new run (old folders stay
-  until deleted).
+  it is; a photo folder is posed once by ``rayinit.run.main`` into ``CACHE_DIR/KEY`` (default
+  ``default_cache_dir()``: ``$XDG_CACHE_HOME/rayinit/runs``, else ``~/.cache/rayinit/runs``; never
+  inside the photo folder, which ``rayinit run`` refuses as an output), ``KEY`` a digest of the images'
+  bytes, the options, the bytes of the bbox file and of the masks, the model's files (name, size,
+  modification time) and the rayinit version. A later call with the same key loads that folder; any
+  change gives a new key and a new run (old folders stay until deleted).
 - ``load(out_dir, keep_unsupported)``: the posed images of an output folder (cameras world-to-camera,
   OpenCV axes, K in pixels of the images in ``OUT/images``, as ``rayinit.io.read_transforms`` gives
   them), with images whose pose is an unsupported learned guess left out unless kept.
@@ -34,7 +35,6 @@ from rayinit.images import _find_mask, list_images
 from rayinit.io import read_transforms
 from rayinit.scene import Scene
 
-CACHE_FOLDER = ".rayinit"
 KEY_LENGTH = 16
 # EXIF orientation -> the PIL transposition that makes a stored image upright (as ImageOps.exif_transpose)
 _T = Image.Transpose
@@ -47,6 +47,7 @@ class RunOptions:
     """The options of ``rayinit run`` a plugin exposes (same names and defaults as the command line)."""
 
     mode: str = "auto"
+    sfm: str = "auto"
     refine: bool = True
     bboxes: Path | None = None
     masks: Path | None = None
@@ -66,6 +67,7 @@ class RunOptions:
         """Keyword arguments of ``rayinit.run.main`` for these options."""
         kwargs = asdict(self)
         kwargs["refine_poses"] = kwargs.pop("refine")
+        kwargs["sfm_strategy"] = kwargs.pop("sfm")
         kwargs["conf"] = "fast" if kwargs.pop("fast") else "default"
         return kwargs
 
@@ -115,6 +117,13 @@ class Resolved:
     how: str
 
 
+def default_cache_dir() -> Path:
+    """Where cached runs go unless a plugin says otherwise: ``$XDG_CACHE_HOME/rayinit/runs`` (else
+    ``~/.cache/rayinit/runs``); the key names the images, so one folder serves every photo folder."""
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "rayinit" / "runs"
+
+
 def resolve(data: str | os.PathLike, options: RunOptions,
             cache_dir: str | os.PathLike | None = None) -> Resolved:
     """The rayinit output for ``data`` (an output folder or a photo folder), running rayinit only when no
@@ -126,7 +135,7 @@ def resolve(data: str | os.PathLike, options: RunOptions,
         raise FileNotFoundError(f"{data} is not a folder: pass a folder of photos or a rayinit output folder")
     if is_output(data):
         return Resolved(data, "output")
-    out = Path(cache_dir if cache_dir is not None else data / CACHE_FOLDER) / cache_key(data, options)
+    out = Path(cache_dir if cache_dir is not None else default_cache_dir()) / cache_key(data, options)
     if is_output(out):
         return Resolved(out, "cached")
     run.setup_logging()

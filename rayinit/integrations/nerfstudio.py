@@ -52,13 +52,15 @@ class RayinitDataParserConfig(DataParserConfig):
 
     _target: type = field(default_factory=lambda: RayinitDataParser)
     data: Path = Path()
-    """A folder of photos (rayinit runs once, cached in DATA/.rayinit/KEY) or a rayinit output folder."""
+    """A folder of photos (rayinit runs once, cached in CACHE_DIR/KEY) or a rayinit output folder."""
     keep_unsupported: bool = False
     """Also train on images whose pose is an unsupported learned guess (left out by default)."""
     cache_dir: Path | None = None
-    """Folder for the cached runs (default: DATA/.rayinit)."""
+    """Folder for the cached runs (default: $XDG_CACHE_HOME/rayinit/runs, else ~/.cache/rayinit/runs)."""
     mode: Literal["auto", "rays", "sfm"] = "auto"
     """rayinit run --mode: auto (SfM, learned fallback), rays (learned only), sfm (SfM only)."""
+    sfm: Literal["auto", "incremental", "incremental_fewview", "global", "global_fewview"] = "auto"
+    """rayinit run --sfm: the SfM mapping strategy (auto: the checked choice among them)."""
     refine: bool = True
     """rayinit run --refine: bundle-adjust predicted poses on the matches."""
     bboxes: Path | None = None
