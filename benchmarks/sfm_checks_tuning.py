@@ -111,6 +111,18 @@ def _score(draw: list[dict], strategy: str | None, kept: list[int]) -> tuple[int
     return good, len(R), int(wrong)
 
 
+def scene_kinds(index: Path) -> dict[str, str]:
+    """Scene -> coarse kind (object 360, partial arc, forward-facing, scene, synthetic) from INDEX.md."""
+    kinds = {}
+    for line in index.read_text().splitlines():
+        cells = [c.strip() for c in line.split("|")]
+        if len(cells) > 3 and cells[1] not in ("scene", "---"):
+            kind = cells[2]
+            kinds[cells[1]] = next((k for k in ("object 360", "forward-facing", "synthetic", "scene")
+                                    if k in kind), "partial arc")
+    return kinds
+
+
 def summary(out: Path) -> None:
     rows = [json.loads(line) for line in out.read_text().splitlines()]
     draws: dict = {}
@@ -122,7 +134,12 @@ def summary(out: Path) -> None:
     variants |= {f"min_observations={v}": {"min_observations": v} for v in (15, 60, 100)}
     variants |= {f"max_disagreement_deg={v}": {"max_disagreement_deg": v} for v in (2.0, 10.0, 1e9)}
     variants |= {f"small_model={k}, min {v}": {"small_model": k, "min_small_model_observations": v}
-                 for k, v in ((2, 60), (3, 30), (3, 100), (4, 60))}
+                 for k, v in ((0, 0), (2, 60), (3, 30), (3, 100), (4, 60))}
+    variants |= {"small rule for every strategy": {"small_model_strategies": tuple(sfm.strategies)}}
+    variants |= {"min_obs 15, no small rule": {"min_observations": 15, "small_model": 0},
+                 "min_obs 20, no small rule": {"min_observations": 20, "small_model": 0},
+                 "min_obs 15, small 3 min 30": {"min_observations": 15, "small_model": 3,
+                                                "min_small_model_observations": 30}}
     variants |= {f"disagreement={v}": {"disagreement": v} for v in ("both", "later")}
     variants |= {f"min_wide_points={v}": {"min_wide_points": v} for v in (0, 30)}
     variants |= {f"max_nearest_angle_deg={v}": {"max_nearest_angle_deg": v} for v in (30.0, 45.0, 90.0, 1e9)}
@@ -131,13 +148,17 @@ def summary(out: Path) -> None:
                  "incremental + fewview": {"order": ("incremental", "incremental_fewview")},
                  "global first": {"order": ("global", "global_fewview", "incremental",
                                             "incremental_fewview")}}
-    print(f"{'variant':<34} {'rot@15':>7} {'all posed':>9} {'posed':>6} {'wrong':>6} {'wrong %':>7}")
+    kinds = scene_kinds(load_split("train_real").root / "INDEX.md")
+    names = sorted(set(kinds.values()))
+    print(f"{'variant':<34} {'rot@15':>7} {'all posed':>9} {'posed':>6} {'wrong':>6} {'wrong %':>7}  "
+          + "  ".join(f"{k[:12]:>12}" for k in names) + "   (rot@15 by kind)")
     for label, change in variants.items():
         good = pairs = all_posed = posed = wrong = 0
+        by_kind = {k: [0, 0] for k in names}
         change = {"unchecked": True} if change is None else dict(change)
         order = change.pop("order", sfm.AUTO_ORDER)
         min_obs = change.pop("min_observations", sfm.confs["default"]["min_observations"])
-        for (_, n, _), draw in draws.items():
+        for (scene, n, _), draw in draws.items():
             if change.get("unchecked"):
                 chosen = "incremental"
                 kept = [r["image"] for r in draw if r["strategy"] == chosen and r["image"] is not None]
@@ -145,9 +166,12 @@ def summary(out: Path) -> None:
                 chosen, kept = _simulate({**base, **change}, draw, n, min_obs, order)
             g, p, w = _score(draw, chosen, kept)
             good, pairs, posed, wrong = good + g, pairs + n * (n - 1) // 2, posed + p, wrong + w
+            by_kind[kinds[scene]][0] += g
+            by_kind[kinds[scene]][1] += n * (n - 1) // 2
             all_posed += p == n
         print(f"{label:<34} {100 * good / pairs:7.1f} {100 * all_posed / len(draws):9.1f} {posed:6d} "
-              f"{wrong:6d} {100 * wrong / max(posed, 1):7.1f}")
+              f"{wrong:6d} {100 * wrong / max(posed, 1):7.1f}  "
+              + "  ".join(f"{100 * g / max(t, 1):12.1f}" for g, t in by_kind.values()))
 
 
 if __name__ == "__main__":

@@ -15,8 +15,10 @@ a candidate is checked on its own evidence (``image_stats``, ``decide``):
   ``min_shared_points`` 3-D points (a global mapper can place two unlinked groups relative to each
   other on rotations alone, and get that wrong);
 
-A model of at most ``small_model`` passing images rests on one or a few two-view geometries: each of
-its images must see at least ``min_small_model_observations`` points. Where two candidates pose the
+A model of at most ``small_model`` passing images rests on one or a few two-view geometries: where a
+permissive mapper built it (``small_model_strategies``: the few-view and global ones, which start and
+register from fewer inliers than COLMAP's defaults), each of its images must see at least
+``min_small_model_observations`` points. Where two candidates pose the
 same images, they must agree (``agreement``): an image whose relative rotations to the other shared
 images differ between the two models by more than ``max_disagreement_deg`` (median over the shared
 images) fails ``agreement`` in both (``disagreement="both"``: either model may be the wrong one;
@@ -46,7 +48,9 @@ confs = {
     "default": {"max_reprojection_px": 2.0, "min_in_front": 0.99, "min_tri_angle_deg": 2.0,
                 "min_wide_points": 10, "max_nearest_angle_deg": 60.0,
                 "max_disagreement_deg": 5.0, "disagreement": "both",
-                "small_model": 3, "min_small_model_observations": 60, "min_shared_points": 15},
+                "small_model": 3, "min_small_model_observations": 60,
+                "small_model_strategies": ("incremental_fewview", "global", "global_fewview"),
+                "min_shared_points": 15},
 }
 TRI_ANGLES = (1, 2, 4, 8)  # degrees: image_stats counts points triangulated at least this wide
 LINKS = (5, 15, 50)  # shared 3-D points: image_stats groups images linked by at least this many
@@ -189,7 +193,7 @@ def decide(conf: dict, evidence: list[tuple[str, dict[int, dict], dict[int, np.n
                         disagreements.setdefault(name, {})[i] = round(err, 2)
     for name, stats, _ in evidence:  # a model of two or three images rests on few geometries: more points
         kept = [i for i, c in checks[name].items() if all(c.values())]
-        if 0 < len(kept) <= conf["small_model"] and \
+        if name in conf["small_model_strategies"] and 0 < len(kept) <= conf["small_model"] and \
                 min(stats[i]["observations"] for i in kept) < conf["min_small_model_observations"]:
             for i in kept:
                 checks[name][i]["observations"] = False
