@@ -12,7 +12,8 @@ Modes:
 SfM strategies (--sfm): incremental (COLMAP's incremental mapper, its default thresholds),
 incremental_fewview (the same with thresholds for few views), global (GLOMAP: rotation averaging +
 global positioning), global_fewview; every image a strategy registers is checked (points seen,
-reprojection error, cheirality, triangulation angles). auto (default) runs incremental first and the
+reprojection error, cheirality, triangulation angles, linked to the largest group of images); images
+that fail go to the learned fallback like unregistered ones. auto (default) runs incremental first and the
 others, in that order, only while images are left out or fail the checks; where two strategies pose
 the same images their relative rotations must agree; it keeps the model with the most images that pass
 every check, and only those images (rayinit.sfm_checks states the rule). report.json says, per image,
