@@ -228,14 +228,12 @@ def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path
         seconds = time.perf_counter() - t0
         timings[f"mapping_{name}"] = seconds
         candidates.append(sfm_checks.Candidate(name, rec, n_models, seconds))
-        if conf["strategy"] == "auto":
+        if conf["verify"]:
             choice = sfm_checks.choose(conf["checks"], candidates, image_set, conf["min_observations"])
-            if choice.complete:
-                break
-    if conf["verify"]:
-        choice = sfm_checks.choose(conf["checks"], candidates, image_set, conf["min_observations"])
-    else:
-        choice = sfm_checks.unchecked(candidates[-1], image_set)
+        else:
+            choice = sfm_checks.unchecked(candidates[-1], image_set)
+        if choice.complete:  # auto tries the next strategy only while images are left out
+            break
     timings["mapping"] = sum(c.seconds for c in candidates)
     result = SfMResult(database, choice.reconstruction, choice.solution, choice.n_models, timings,
                        strategy=choice.strategy, report=choice.report)

@@ -54,7 +54,6 @@ confs = {
 }
 TRI_ANGLES = (1, 2, 4, 8)  # degrees: image_stats counts points triangulated at least this wide
 LINKS = (5, 15, 50)  # shared 3-D points: image_stats groups images linked by at least this many
-CHECKS = ("observations", "reprojection", "cheirality", "triangulation", "linked", "agreement")
 
 
 @dataclass
@@ -143,6 +142,8 @@ def _passes(conf: dict, s: dict, min_observations: int) -> dict[str, bool]:
     key = f"points_over_{conf['min_tri_angle_deg']:g}deg"
     if key not in s:
         raise ValueError(f"min_tri_angle_deg must be one of {TRI_ANGLES}, got {conf['min_tri_angle_deg']}")
+    if conf["min_shared_points"] not in LINKS:
+        raise ValueError(f"min_shared_points must be one of {LINKS}, got {conf['min_shared_points']}")
     return {"observations": s["observations"] >= min_observations,
             "reprojection": bool(s["reprojection_px"] <= conf["max_reprojection_px"]),
             "cheirality": s["in_front"] >= conf["min_in_front"],
