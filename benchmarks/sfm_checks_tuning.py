@@ -24,18 +24,14 @@ import numpy as np
 from rayinit import benchmark, images, sfm, sfm_checks
 from rayinit.data.splits import load_split
 from rayinit.io import read_scene
-from rayinit.metrics import rotation_angle_deg
+from rayinit.metrics import per_image_rotation_errors, rotation_angle_deg
 
 
-def image_errors(rec, image_set, gt_R: np.ndarray) -> dict[int, float]:
+def image_errors(rot: dict[int, np.ndarray], gt_R: np.ndarray) -> dict[int, float]:
     """Median relative-rotation error (deg) of each posed image to the other posed images."""
-    rot = {image_set.index(im.name): im.cam_from_world().rotation.matrix() for im in rec.images.values()
-           if im.has_pose}
-    out = {}
-    for i in rot:
-        errs = [rotation_angle_deg((rot[i] @ rot[j].T) @ (gt_R[i] @ gt_R[j].T).T) for j in rot if j != i]
-        out[i] = float(np.median(errs)) if errs else float("nan")
-    return out
+    ids = sorted(rot)
+    errors = per_image_rotation_errors(np.array([rot[i] for i in ids]), gt_R[ids])
+    return dict(zip(ids, errors.tolist(), strict=True))
 
 
 def collect(out: Path, n_views: list[int], draws: int, seed: int) -> None:
@@ -67,9 +63,8 @@ def collect(out: Path, n_views: list[int], draws: int, seed: int) -> None:
                                 rows.append({"strategy": name, "image": None})
                                 continue
                             stats = sfm_checks.image_stats(rec, image_set)
-                            errors = image_errors(rec, image_set, gt_R)
-                            rot = {image_set.index(im.name): im.cam_from_world().rotation.matrix()
-                                   for im in rec.images.values() if im.has_pose}
+                            rot = sfm_checks.rotations(rec, image_set)
+                            errors = image_errors(rot, gt_R)
                             rows += [{"strategy": name, "image": i, "error_deg": errors[i], **s,
                                       "R": rot[i].round(6).tolist(), "R_true": gt_R[i].round(6).tolist()}
                                      for i, s in stats.items()]

@@ -18,14 +18,14 @@ a candidate is checked on its own evidence (``image_stats``, ``decide``):
 A model of at most ``small_model`` passing images rests on one or a few two-view geometries: where a
 permissive mapper built it (``small_model_strategies``: the few-view and global ones, which start and
 register from fewer inliers than COLMAP's defaults), each of its images must see at least
-``min_small_model_observations`` points. Where two candidates pose the
-same images, they must agree (``agreement``): an image whose relative rotations to the other shared
-images differ between the two models by more than ``max_disagreement_deg`` (median over the shared
-images) fails ``agreement`` in both (``disagreement="both"``: either model may be the wrong one;
-``"later"`` fails it only in the candidate later in ``sfm.AUTO_ORDER``). The choice is the candidate
-with the most images passing every check (ties: the earlier one); only its passing images keep their
-poses, every other image goes to the learned fallback. ``report`` records, per image, which strategy
-posed it and the outcome of each check, and per candidate how many images it registered and passed.
+``min_small_model_observations`` points. Where two candidates pose the same images, they must agree
+(``agreement``): an image whose relative rotations to the other shared images differ between the two
+models by more than ``max_disagreement_deg`` (median over the shared images) fails ``agreement`` in both
+(``disagreement="both"``: either model may be the wrong one; ``"later"`` fails it only in the candidate
+later in ``sfm.AUTO_ORDER``). The choice is the candidate with the most images passing every check
+(ties: the earlier one); only its passing images keep their poses, every other image goes to the learned
+fallback. ``report`` records, per image, which strategy posed it and the outcome of each check, and per
+candidate how many images it registered and passed.
 
 The thresholds were set on sparse draws of the training scenes of ``configs/splits/train_real.json``
 (``benchmarks/sfm_checks_tuning.py`` replays the rule on every strategy's evidence), never on the
@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pycolmap
 
-from rayinit.align import NONE, Solution, solution_from_reconstruction
+from rayinit.align import NONE, Solution, reconstruction_stats, solution_from_reconstruction
 from rayinit.images import ImageSet
 from rayinit.metrics import rotation_angle_deg
 from rayinit.refine import linked_components
@@ -102,22 +102,19 @@ def image_stats(rec: pycolmap.Reconstruction, image_set: ImageSet) -> dict[int, 
         for k, image_id in enumerate(ids):
             nearest[pid, image_id] = float(angles[k].min()) if len(ids) > 1 else 0.0
     groups = {k: _group_ranks(rec, k) for k in LINKS}
+    _, reprojection = reconstruction_stats(rec, image_set)
     out = {}
     for im in rec.images.values():
         if not im.has_pose or im.name not in names:
             continue
         pose = im.cam_from_world().matrix()
         ids = [p.point3D_id for p in im.points2D if p.has_point3D()]
-        xy = np.array([p.xy for p in im.points2D if p.has_point3D()]).reshape(-1, 2)
         X = np.array([rec.points3D[i].xyz for i in ids]).reshape(-1, 3)
-        Xc = X @ pose[:, :3].T + pose[:, 3]
-        front = Xc[:, 2] > 1e-9
-        errors = [np.linalg.norm(np.asarray(proj) - xy[k]) for k, pid in enumerate(ids)
-                  if front[k] and (proj := im.project_point(rec.points3D[pid].xyz)) is not None]
+        front = (X @ pose[2, :3] + pose[2, 3]) > 1e-9
         angles = np.array([angle_of[i] for i in ids])
         out[names[im.name]] = {
             "observations": len(ids),
-            "reprojection_px": float(np.mean(errors)) if errors else float("nan"),
+            "reprojection_px": float(reprojection[names[im.name]]),
             "in_front": float(front.mean()) if len(ids) else 0.0,
             **{f"points_over_{a}deg": int((angles >= a).sum()) for a in TRI_ANGLES},
             "median_nearest_angle_deg": float(np.median([nearest[i, im.image_id] for i in ids]))
@@ -152,7 +149,8 @@ def _passes(conf: dict, s: dict, min_observations: int) -> dict[str, bool]:
             "linked": s[f"group_rank_{conf['min_shared_points']}"] == 0}
 
 
-def _poses(rec: pycolmap.Reconstruction, image_set: ImageSet) -> dict[int, np.ndarray]:
+def rotations(rec: pycolmap.Reconstruction, image_set: ImageSet) -> dict[int, np.ndarray]:
+    """Image index in ``image_set`` -> world-to-camera rotation of every registered image of ``rec``."""
     names = {name: i for i, name in enumerate(image_set.work_names)}
     return {names[im.name]: im.cam_from_world().rotation.matrix() for im in rec.images.values()
             if im.has_pose and im.name in names}
@@ -213,7 +211,7 @@ def choose(conf: dict, candidates: list[Candidate], image_set: ImageSet, min_obs
             continue
         if not cand.stats:
             cand.stats = image_stats(cand.reconstruction, image_set)
-        evidence.append((cand.strategy, cand.stats, _poses(cand.reconstruction, image_set)))
+        evidence.append((cand.strategy, cand.stats, rotations(cand.reconstruction, image_set)))
     chosen, checks, disagreements = decide(conf, evidence, min_observations)
     rec, sol = None, Solution.empty(n)
     if chosen is not None:
