@@ -135,7 +135,9 @@ def summary(out: Path) -> None:
                  "min_obs 20, no small rule": {"min_observations": 20, "small_model": 0},
                  "min_obs 15, small 3 min 30": {"min_observations": 15, "small_model": 3,
                                                 "min_small_model_observations": 30}}
-    variants |= {f"disagreement={v}": {"disagreement": v} for v in ("both", "later")}
+    variants |= {f"disagreement={v}": {"disagreement": v} for v in ("both", "later", "vote")}
+    variants |= {f"vote, max_disagreement_deg={v}": {"disagreement": "vote", "max_disagreement_deg": v}
+                 for v in (10.0,)}
     variants |= {f"min_wide_points={v}": {"min_wide_points": v} for v in (0, 30)}
     variants |= {f"max_nearest_angle_deg={v}": {"max_nearest_angle_deg": v} for v in (30.0, 45.0, 90.0, 1e9)}
     variants |= {f"min_shared_points={v}": {"min_shared_points": v} for v in sfm_checks.LINKS}

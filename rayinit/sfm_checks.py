@@ -19,10 +19,12 @@ A model of at most ``small_model`` passing images rests on one or a few two-view
 permissive mapper built it (``small_model_strategies``: the few-view and global ones, which start and
 register from fewer inliers than COLMAP's defaults), each of its images must see at least
 ``min_small_model_observations`` points. Where two candidates pose the same images, they must agree
-(``agreement``): an image whose relative rotations to the other shared images differ between the two
-models by more than ``max_disagreement_deg`` (median over the shared images) fails ``agreement`` in both
-(``disagreement="both"``: either model may be the wrong one; ``"later"`` fails it only in the candidate
-later in ``sfm.AUTO_ORDER``). The choice is the candidate with the most images passing every check
+(``agreement``): two models disagree on an image whose relative rotations to the other shared images
+differ between them by more than ``max_disagreement_deg`` (median over the shared images). With
+``disagreement="vote"`` (the default) an image keeps its pose in a candidate only where at most as many
+other candidates disagree with it as agree (two candidates that disagree both lose the image, a third
+that agrees with one of them decides); ``"both"`` fails it in every candidate of a disagreement, in
+pair order, and ``"later"`` only in the candidate later in ``sfm.AUTO_ORDER``. The choice is the candidate with the most images passing every check
 (ties: the earlier one); only its passing images keep their poses, every other image goes to the learned
 fallback. ``report`` records, per image, which strategy posed it and the outcome of each check, and per
 candidate how many images it registered and passed.
@@ -47,7 +49,7 @@ from rayinit.refine import linked_components
 confs = {
     "default": {"max_reprojection_px": 2.0, "min_in_front": 0.99, "min_tri_angle_deg": 2.0,
                 "min_wide_points": 10, "max_nearest_angle_deg": 60.0,
-                "max_disagreement_deg": 5.0, "disagreement": "both",
+                "max_disagreement_deg": 10.0, "disagreement": "vote",
                 "small_model": 3, "min_small_model_observations": 60,
                 "small_model_strategies": ("incremental_fewview", "global", "global_fewview"),
                 "min_shared_points": 15},
@@ -181,15 +183,25 @@ def decide(conf: dict, evidence: list[tuple[str, dict[int, dict], dict[int, np.n
     rotations = {name: rot for name, _, rot in evidence}
     names = [name for name, _, _ in evidence]
     disagreements: dict[str, dict[int, float]] = {}
+    vote = conf["disagreement"] == "vote"
+    ok = {name: {i: R for i, R in rotations[name].items() if all(checks[name][i].values())} for name in names}
+    tally = {name: {} for name in names}  # vote: strategy -> image -> [agreeing, disagreeing] candidates
     for a, first in enumerate(names):
         for second in names[a + 1:]:
-            ok_a = {i: R for i, R in rotations[first].items() if all(checks[first][i].values())}
-            ok_b = {i: R for i, R in rotations[second].items() if all(checks[second][i].values())}
-            for i, err in agreement(ok_a, ok_b).items():
-                if err > conf["max_disagreement_deg"]:
-                    for name in (first, second) if conf["disagreement"] == "both" else (second,):
-                        checks[name][i]["agreement"] = False
+            if not vote:  # pairs in order: an image that lost an earlier comparison takes no part
+                ok = {name: {i: R for i, R in rotations[name].items() if all(checks[name][i].values())}
+                      for name in (first, second)}
+            for i, err in agreement(ok[first], ok[second]).items():
+                bad = err > conf["max_disagreement_deg"]
+                for name in (first, second):
+                    tally[name].setdefault(i, [0, 0])[bad] += 1
+                if bad:
+                    for name in (second,) if conf["disagreement"] == "later" else (first, second):
                         disagreements.setdefault(name, {})[i] = round(err, 2)
+                        checks[name][i]["agreement"] = vote
+    for name in names if vote else ():
+        for i, (agree, disagree) in tally[name].items():
+            checks[name][i]["agreement"] = disagree <= agree
     for name, stats, _ in evidence:  # a model of two or three images rests on few geometries: more points
         kept = [i for i, c in checks[name].items() if all(c.values())]
         if name in conf["small_model_strategies"] and 0 < len(kept) <= conf["small_model"] and \

@@ -137,6 +137,15 @@ def test_disagreeing_models_lose_the_images_they_disagree_on():
     assert disagreements["global"][2] == pytest.approx(30.0, abs=0.5)
     same = [evidence[0], ("global", evidence[1][1], {i: R @ world for i, R in rots.items()})]
     assert sfm_checks.decide(sfm_checks.confs["default"], same, 30)[2] == {}
+    # a third candidate that agrees with the first decides the vote; "both" fails the image in the two
+    # candidates of the first disagreement (pair order), and the third is left unopposed
+    third = evidence + [("global_fewview", evidence[0][1], {i: R @ world.T for i, R in rots.items()})]
+    _, checks, _ = sfm_checks.decide(sfm_checks.confs["default"], third, 30)
+    assert checks["incremental"][2]["agreement"] and checks["global_fewview"][2]["agreement"]
+    assert not checks["global"][2]["agreement"]
+    _, checks, _ = sfm_checks.decide({**sfm_checks.confs["default"], "disagreement": "both"}, third, 30)
+    assert [checks[name][2]["agreement"] for name in ("incremental", "global", "global_fewview")] == \
+        [False, False, True]
 
 
 def test_one_thread_is_deterministic(tmp_path):
