@@ -47,7 +47,7 @@ DEFAULT_CONF: dict = {
     "model": "cpu",  # a configs/model name, a JSON path (relative to the repo or the config) or a dict
     "mode": None,  # optional override of the model config's mode
     "data": {
-        "source": "synthetic",  # "synthetic" (rendered on the fly) | "folder" | "co3d" | "mix"
+        "source": "synthetic",  # "synthetic" (rendered on the fly) | "fixed" | "folder" | "co3d" | "mix"
         "root": None,  # folder(s) of scenes ("folder"), the CO3D root ("co3d"), or the split's root ("mix")
         "n_views": [2, 8],
         "seed": 0,
@@ -62,6 +62,8 @@ DEFAULT_CONF: dict = {
         "real_split": "train_real",  # mix: the split (configs/splits) whose train scenes are the real ones
         "real_ratio": 0.5,  # mix: probability that a sample is real (else synthetic)
         "wide_prob": 0.5,  # mix: probability that a real sample's views are wide-baseline ones
+        "scenes": 16,  # fixed: the synthetic scenes of seeds seed .. seed + scenes - 1 (as rayinit.evaluate)
+        "views": 8,  # fixed: views rendered per scene; each sample is a random ordered subset of them
     },
     "batch_size": 4,  # scenes per step per process
     "steps": 1000,  # length of the lr schedule (and default stopping step)
@@ -80,7 +82,7 @@ DEFAULT_CONF: dict = {
     "find_unused_parameters": False,
     "_comment": "",  # free text, ignored
 }
-_SOURCES = ("synthetic", "folder", "co3d", "mix")
+_SOURCES = ("synthetic", "fixed", "folder", "co3d", "mix")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -134,6 +136,8 @@ def load_config(config: str | os.PathLike | dict) -> dict:
     if not 1 <= lo <= hi <= model_conf["transformer"]["max_images"]:
         top = model_conf["transformer"]["max_images"]
         raise ValueError(f"data.n_views {nv} must lie in 1..max_images={top}")
+    if data["source"] == "fixed" and not 1 <= hi <= data["views"]:
+        raise ValueError(f"data.n_views {nv} must lie in 1..data.views={data['views']} (source 'fixed')")
     for key in ("real_ratio", "wide_prob"):
         if isinstance(data[key], bool) or not isinstance(data[key], int | float) or not 0 <= data[key] <= 1:
             raise ValueError(f"data.{key} must be a number in [0, 1], got {data[key]!r}")
@@ -170,7 +174,8 @@ class StepBatches(torch.utils.data.Dataset):
         nv = self.data["n_views"]
         self.n_views = (nv, nv) if isinstance(nv, int) else tuple(nv)
         source = self.data["source"]
-        self.finite = None if source in ("synthetic", "mix") else self._finite_dataset()
+        self.finite = None if source in ("synthetic", "mix", "fixed") else self._finite_dataset()
+        self.fixed: list[dict] | None = None  # source "fixed": the scenes, rendered on first use
         self.real = self._real_dataset() if source == "mix" else None
         self._synthetic: dict[int, torch.utils.data.Dataset] = {}
 
@@ -249,8 +254,30 @@ class StepBatches(torch.utils.data.Dataset):
         sample.pop("scene_seed")  # real samples have none: keep the keys equal for collation
         return sample
 
+    def _fixed_sample(self, position: int, n: int) -> dict:
+        """Source "fixed": a random scene of the fixed set and a random ordered subset of n of its views
+        (the learnability check: the validation block with the same seed, scenes and views scores the
+        very scenes trained on)."""
+        from rayinit.data.crops import CropConfig
+        from rayinit.data.scene_dataset import make_sample
+
+        d = self.data
+        if self.fixed is None:
+            self.fixed = val_lib.load_scenes({"scenes": d["scenes"], "seed": d["seed"], "views": d["views"],
+                                              "render_size": d["render_size"], "n_views": [2]})
+        rng = np.random.default_rng([d["seed"], position, 19])
+        scene = self.fixed[int(rng.integers(len(self.fixed)))]
+        ids = rng.permutation(len(scene["images"]))[:n].tolist()
+        return make_sample([scene["images"][i] for i in ids], scene["cameras"].subset(ids), scene["name"],
+                           bboxes=[scene["boxes"][i] for i in ids], crop=CropConfig(size=self.crop.size),
+                           grid=self.grid, rng=rng if d["augment"] else None, view_ids=ids)
+
     def __getitem__(self, step: int) -> dict:
         from rayinit.data.collate import pad_collate
+
+        if self.data["source"] == "fixed":
+            n = self.step_views(step)
+            return pad_collate([self._fixed_sample(p, n) for p in self.indices(step)])
 
         if self.real is not None:
             n = self.step_views(step)
