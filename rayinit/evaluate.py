@@ -29,6 +29,7 @@ import torch
 
 DEFAULT_CONF: dict = {
     "root": None,  # None: render in memory; else a folder of scene folders (rayinit synth output)
+    "split": None,  # a split file (configs/splits name or path): its validation scenes instead of root
     "write_missing": True,  # write ``root`` with rayinit synth if it does not exist
     "scenes": 10,
     "seed": 0,
@@ -41,6 +42,7 @@ DEFAULT_CONF: dict = {
     "stop_t": None,  # None: the model config's
     "sample_seed": 0,
     "robust": True,
+    "intrinsics": "centred",  # rays -> cameras: "centred" (principal point at the image centre) | "free"
 }
 
 
@@ -53,6 +55,8 @@ def resolve_conf(conf: dict | None) -> dict:
         out[key] = copy.deepcopy(value)
     if out["method"] not in ("auto", "diffusion", "regression"):
         raise ValueError(f"validation method must be auto, diffusion or regression, got {out['method']!r}")
+    if out["intrinsics"] not in ("centred", "free"):
+        raise ValueError(f"validation intrinsics must be centred or free, got {out['intrinsics']!r}")
     if max(out["n_views"]) > out["views"] or min(out["n_views"]) < 2:
         raise ValueError(f"validation n_views {out['n_views']} must lie in 2..views={out['views']}")
     return out
@@ -67,6 +71,10 @@ def metric_keys(conf: dict | None = None) -> list[str]:
 def load_scenes(conf: dict | None = None) -> list[dict]:
     """The split's scenes: [{"name", "images" (list of (H, W, 3) uint8), "cameras", "boxes"}]."""
     conf = resolve_conf(conf)
+    if conf["split"] is not None:
+        from rayinit.data.splits import load_split
+
+        return _folder_scenes(load_split(conf["split"]).validation[: conf["scenes"]], conf)
     if conf["root"] is None:
         from rayinit.data.synthetic import synthesize
 
@@ -84,11 +92,17 @@ def load_scenes(conf: dict | None = None) -> list[dict]:
         from rayinit import synth
 
         synth.main(root, conf["scenes"], conf["views"], conf["seed"], size=conf["render_size"])
-    from rayinit.data.scene_dataset import find_scenes, load_views, masks_beside, read_bboxes
+    from rayinit.data.scene_dataset import find_scenes
+
+    return _folder_scenes(find_scenes(root)[: conf["scenes"]], conf)
+
+
+def _folder_scenes(folders: list[Path], conf: dict) -> list[dict]:
+    from rayinit.data.scene_dataset import load_views, masks_beside, read_bboxes
     from rayinit.io import read_scene
 
     scenes = []
-    for folder in find_scenes(root)[: conf["scenes"]]:
+    for folder in folders:
         scene = read_scene(folder)
         if len(scene) < max(conf["n_views"]):
             continue
@@ -99,7 +113,7 @@ def load_scenes(conf: dict | None = None) -> list[dict]:
         scenes.append({"name": folder.name, "images": images, "cameras": cams, "boxes": boxes,
                        "masks": masks})
     if not scenes:
-        raise ValueError(f"{root}: no scene with >= {max(conf['n_views'])} views")
+        raise ValueError(f"{', '.join(map(str, folders))}: no scene with >= {max(conf['n_views'])} views")
     return scenes
 
 
@@ -135,7 +149,9 @@ def predict(model, sample: dict, conf: dict, device: torch.device | str,
     rays = model.sample(ndc, images=images, method=method, steps=conf["steps"], stop_t=conf["stop_t"],
                         generator=generator)
     rays = model.to_internal_rays(rays.float())
-    pred = rays_to_prediction(rays[0], sample["crop_boxes"], model.grid, robust=conf["robust"])
+    sizes = sample["image_sizes"] if conf["intrinsics"] == "centred" else None
+    pred = rays_to_prediction(rays[0], sample["crop_boxes"], model.grid, robust=conf["robust"],
+                              image_sizes=sizes)
     return pred["R"], pred["t"]
 
 

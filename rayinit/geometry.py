@@ -17,6 +17,7 @@ Degenerate input raises ValueError with a message naming the problem.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -32,6 +33,7 @@ __all__ = [
     "ndc_coordinates",
     "normalize_scene",
     "rays_to_cameras",
+    "rays_to_cameras_centred",
     "rays_to_cameras_fixed_K",
     "rays_to_cameras_robust",
 ]
@@ -415,6 +417,81 @@ def rays_to_cameras_robust(
         c = _fit_centers(d, m, w_c)
         H, H_inv = _fit_homography(u, d, w_h)
     R, K = _camera_from_homography(H_inv, zero_skew)
+    return R, -(R @ c[..., None])[..., 0], K
+
+
+def _procrustes(d: Tensor, a: Tensor, w: Tensor) -> Tensor:
+    """Weighted Kabsch: the rotation Q (..., 3, 3), det +1, minimising sum_p w_p |d_p - Q a_p|^2."""
+    U, _, Vh = torch.linalg.svd(torch.einsum("...p,...pi,...pj->...ij", w, d, a))
+    D = torch.ones(U.shape[:-1], dtype=U.dtype, device=U.device)
+    D[..., 2] = torch.sign(torch.linalg.det(U @ Vh))
+    return U @ (D[..., :, None] * Vh)
+
+
+def rays_to_cameras_centred(
+    rays: Tensor,
+    crop_boxes: Tensor,
+    image_sizes: Tensor,
+    grid: int = 16,
+    weights: Tensor | None = None,
+    *,
+    iters: int = 3,
+    focal_range: tuple[float, float] = (0.2, 8.0),
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Rays -> world-to-camera (X_cam = R X + t, OpenCV) R, t and pinhole K with the principal point at
+    the image centre (W/2, H/2 in pixels, ``image_sizes`` (N, 2) as (W, H)), square pixels, no skew.
+
+    Why: on the small crops the model sees, a free 3x3 homography (``rays_to_cameras``) trades rotation
+    against principal point and focal length, so ray noise of 0.05 (about 3 deg per ray) turns into
+    ~20 deg of rotation error; with the principal point fixed it stays ~1.5 deg (``tests/test_geometry``).
+    The focal length of each image is found by a coarse-to-fine search over f / max(W, H) in
+    ``focal_range`` (log-spaced), each candidate's rotation by weighted Procrustes between the predicted
+    directions and normalize(K^-1 u); ``iters`` IRLS rounds (Cauchy, per-camera MAD scale) then
+    down-weight outlier rays in both the rotation and the centre fit. ``weights`` (N, P) >= 0 multiply
+    these. The centre is the least-squares point of the rays, t = -R c.
+    """
+    d, m, crop_boxes = _split_rays(rays, crop_boxes, grid)
+    n = d.shape[0]
+    _require_shape("image_sizes", image_sizes, (n, 2))
+    if not 0 < focal_range[0] < focal_range[1]:
+        raise ValueError(f"focal_range must be 0 < lo < hi, got {focal_range}")
+    w0 = _check_weights(weights, d)
+    valid = w0 > 0
+    size = image_sizes.to(d)
+    u = _homogeneous_cells(crop_boxes, grid)
+    xy = u[..., :2] - size[:, None, :] / 2
+    longest = size.amax(dim=1)
+    eps = _eps(d)
+
+    def fit(scales: Tensor, w: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        f = scales * longest[:, None]  # (N, F)
+        a = torch.cat([xy[:, None] / f[..., None, None], torch.ones_like(xy[:, None, :, :1]).expand(
+            -1, f.shape[1], -1, -1)], dim=-1)
+        a = torch.nn.functional.normalize(a, dim=-1)
+        Q = _procrustes(d[:, None].expand(-1, f.shape[1], -1, -1), a, w[:, None].expand(-1, f.shape[1], -1))
+        r = (d[:, None] - a @ Q.transpose(-1, -2)).norm(dim=-1)  # (N, F, P)
+        return f, Q, r
+
+    w_h, w_c = w0, w0
+    lo, hi = math.log(focal_range[0]), math.log(focal_range[1])
+    for _ in range(iters + 1):
+        scales = torch.exp(torch.linspace(lo, hi, 48, dtype=d.dtype, device=d.device)).expand(n, -1)
+        for _ in range(6):  # coarse to fine: 48 candidates, then 17 around the best (8x finer), 5 times
+            _, _, r = fit(scales, w_h)
+            best = scales[torch.arange(n), ((r**2) * w_h[:, None]).sum(-1).argmin(dim=1)]
+            step = (scales[:, 1] / scales[:, 0]).log()
+            scales = best[:, None] * torch.exp(torch.linspace(-1, 1, 17, dtype=d.dtype, device=d.device)
+                                               * step[:, None])
+        f, Q, r = fit(best[:, None], w_h)
+        c = _fit_centers(d, m, w_c)
+        r_c = (torch.linalg.cross(c[:, None, :].expand_as(d), d, dim=-1) - m).norm(dim=-1)
+        w_h = w0 * _robust_weights(r[:, 0], valid, torch.full_like(longest, eps), "cauchy", 2.385)
+        w_c = w0 * _robust_weights(r_c, valid, eps * (1 + c.norm(dim=-1)), "cauchy", 2.385)
+    R = Q[:, 0].transpose(1, 2)
+    K = torch.zeros(n, 3, 3, dtype=d.dtype, device=d.device)
+    K[:, 0, 0] = K[:, 1, 1] = f[:, 0]
+    K[:, :2, 2] = size / 2
+    K[:, 2, 2] = 1
     return R, -(R @ c[..., None])[..., 0], K
 
 

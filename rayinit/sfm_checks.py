@@ -24,7 +24,8 @@ differ between them by more than ``max_disagreement_deg`` (median over the share
 ``disagreement="vote"`` (the default) an image keeps its pose in a candidate only where at most as many
 other candidates disagree with it as agree (two candidates that disagree both lose the image, a third
 that agrees with one of them decides); ``"both"`` fails it in every candidate of a disagreement, in
-pair order, and ``"later"`` only in the candidate later in ``sfm.AUTO_ORDER``. The choice is the candidate with the most images passing every check
+pair order, and ``"later"`` only in the candidate later in ``sfm.AUTO_ORDER``. The choice is the candidate
+with the most images passing every check
 (ties: the earlier one); only its passing images keep their poses, every other image goes to the learned
 fallback. ``report`` records, per image, which strategy posed it and the outcome of each check, and per
 candidate how many images it registered and passed.

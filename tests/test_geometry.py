@@ -16,6 +16,7 @@ from rayinit.geometry import (
     ndc_coordinates,
     normalize_scene,
     rays_to_cameras,
+    rays_to_cameras_centred,
     rays_to_cameras_fixed_K,
     rays_to_cameras_robust,
 )
@@ -243,6 +244,43 @@ def test_robust_clearly_better_with_20pct_outliers():
     (rp, cp, fp), (rr, cr, fr) = errs["plain"], errs["robust"]
     assert rr < 1.0 and cr < 0.01 and fr < 0.01, errs
     assert rr < 0.1 * rp and cr < 0.1 * cp and fr < 0.1 * fp, errs
+
+
+def _centred(K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """K with fy = fx (within the default focal_range) and the principal point at the centre of a
+    640 x 480 image, and the sizes."""
+    K = K.clone()
+    K[:, 0, 0] = K[:, 0, 0].clamp(160, 4000)
+    K[:, 1, 1], K[:, 0, 2], K[:, 1, 2] = K[:, 0, 0], 320, 240
+    return K, torch.tensor([[640, 480]]).expand(K.shape[0], 2)
+
+
+def test_centred_exact_on_clean_rays():
+    R, t, K, boxes = random_cameras(32, seed=21)
+    K, sizes = _centred(K)
+    R2, t2, K2 = rays_to_cameras_centred(cameras_to_rays(R, t, K, boxes), boxes, sizes)
+    assert_cameras_close(R, t, K, R2, t2, K2, rot_deg=1e-3, rel=1e-4, pp_px=1e-9)
+
+
+def test_centred_much_less_sensitive_to_ray_noise_than_a_free_homography():
+    """Ray noise of 0.05 on a sparse look-at scene: the free DLT + RQ trades rotation against the
+    principal point (tens of degrees), the centred fit stays within a few degrees."""
+    R, t, K, boxes, rays = _normalised_scene_rays(16, seed=22)
+    K, sizes = _centred(K)
+    rays = cameras_to_rays(R, t, K, boxes)
+    noisy = rays + 0.05 * torch.randn(rays.shape, generator=torch.Generator().manual_seed(23), dtype=F64)
+    free = rotation_error_deg(rays_to_cameras_robust(noisy, boxes)[0], R).median().item()
+    centred = rotation_error_deg(rays_to_cameras_centred(noisy, boxes, sizes)[0], R).median().item()
+    assert centred < 3.0 and centred < 0.25 * free, (centred, free)
+
+
+def test_centred_rejects_bad_sizes_and_range():
+    R, t, K, boxes = random_cameras(4, seed=24)
+    rays = cameras_to_rays(R, t, K, boxes)
+    with pytest.raises(ValueError, match="image_sizes"):
+        rays_to_cameras_centred(rays, boxes, torch.tensor([[640, 480]]))
+    with pytest.raises(ValueError, match="focal_range"):
+        rays_to_cameras_centred(rays, boxes, torch.tensor([[640, 480]] * 4), focal_range=(2.0, 1.0))
 
 
 def test_robust_zero_weights_remove_outliers_exactly():

@@ -455,7 +455,9 @@ def test_predict_cameras_api(tmp_path, monkeypatch):
     cams = {"R": scene["R"], "t": scene["t"], "K": K, "boxes": inputs["crop_boxes"]}
     loaded = load_model(tmp_path / "m")
     stub_rays(loaded, cams, monkeypatch)
-    preds = predict_cameras(images, boxes, model=loaded, samples=2, steps=3, seed=0)
+    centred = predict_cameras(images, boxes, model=loaded, samples=1, steps=3, seed=0)[0]
+    assert np.allclose(centred["K"][:, :2, 2], inputs["image_sizes"].numpy() / 2)
+    preds = predict_cameras(images, boxes, model=loaded, samples=2, steps=3, seed=0, intrinsics="free")
     assert len(preds) == 2 and preds[0]["score"] <= preds[1]["score"]
     p = preds[0]
     assert p["R"].shape == (3, 3, 3) and p["t"].shape == (3, 3) and p["K"].shape == (3, 3, 3)

@@ -558,26 +558,33 @@ def prepare_inputs(images, boxes=None, image_size: int = 224, grid: int = 16) ->
             "ndc": geometry.ndc_coordinates(crop_boxes_t, sizes_t, grid)}
 
 
-def rays_to_prediction(rays: Tensor, crop_boxes: Tensor, grid: int, robust: bool = True) -> dict:
+def rays_to_prediction(rays: Tensor, crop_boxes: Tensor, grid: int, robust: bool = True,
+                       image_sizes: Tensor | None = None) -> dict:
     """Internal-frame rays (N, g*g, 6) -> {"R", "t", "K", "score"} (float64 numpy).
 
-    Cameras by ``geometry.rays_to_cameras_robust`` (IRLS) or ``rays_to_cameras``; K is in pixels of the
-    original images since the crop boxes are. Score: the mean norm of the difference between the
-    (unit-direction, projected) rays and the rays of the recovered pinhole cameras, i.e. how well one
-    pinhole camera per image explains the predicted bundle; lower is better.
+    With ``image_sizes`` (N, 2) as (W, H): ``geometry.rays_to_cameras_centred`` (principal point at the
+    image centre, focal by search; IRLS with ``robust``), far less sensitive to ray noise than a free
+    homography. Without: ``geometry.rays_to_cameras_robust`` (IRLS) or ``rays_to_cameras`` (the paper's
+    DLT + RQ). K is in pixels of the original images since the crop boxes are. Score: the mean norm of
+    the difference between the (unit-direction, projected) rays and the rays of the recovered pinhole
+    cameras, i.e. how well one pinhole camera per image explains the predicted bundle; lower is better.
     """
     from rayinit import geometry
 
     rays, boxes = project_rays(rays.double().cpu()), crop_boxes.double().cpu()
-    fit = geometry.rays_to_cameras_robust if robust else geometry.rays_to_cameras
-    R, t, K = fit(rays, boxes, grid)
+    if image_sizes is not None:
+        R, t, K = geometry.rays_to_cameras_centred(rays, boxes, torch.as_tensor(image_sizes).cpu(), grid,
+                                                   iters=3 if robust else 0)
+    else:
+        fit = geometry.rays_to_cameras_robust if robust else geometry.rays_to_cameras
+        R, t, K = fit(rays, boxes, grid)
     score = (geometry.cameras_to_rays(R, t, K, boxes, grid) - rays).norm(dim=-1).mean()
     return {"R": R.numpy(), "t": t.numpy(), "K": K.numpy(), "score": float(score), "rays": rays.numpy()}
 
 
 def predict_cameras(images, boxes=None, model: str | Path | RayModel = "default", method: str = "diffusion",
                     samples: int = 1, device: str | torch.device = "cpu", seed: int = 0,
-                    steps: int | None = None, robust: bool = True) -> list[dict]:
+                    steps: int | None = None, robust: bool = True, intrinsics: str = "centred") -> list[dict]:
     """Cameras for N >= 2 images of one object: a list of predictions, best (lowest score) first.
 
     Each: "R" (N, 3, 3), "t" (N, 3) world-to-camera OpenCV in the model's normalised world (camera 0
@@ -585,7 +592,9 @@ def predict_cameras(images, boxes=None, model: str | Path | RayModel = "default"
     ``rays_to_prediction``; NaN for the R+T baseline); "rays"; "crop_boxes"; "image_sizes".
     ``method`` "diffusion" (DDPM to t = 29, or DDIM with ``steps``) or "regression" (one step; always
     used by ray-regression models); ``samples`` x_T draws from ``seed``, batched. A sample whose rays
-    admit no camera (degenerate) is dropped with a warning; RuntimeError if all are.
+    admit no camera (degenerate) is dropped with a warning; RuntimeError if all are. ``intrinsics``
+    "centred" puts each principal point at its image centre (the robust default, see
+    ``rays_to_prediction``), "free" fits the paper's full homography.
     """
     import warnings
 
@@ -596,6 +605,8 @@ def predict_cameras(images, boxes=None, model: str | Path | RayModel = "default"
         raise ValueError(f"samples must be a positive int, got {samples!r}")
     if steps is not None and (not isinstance(steps, int) or steps < 1):
         raise ValueError(f"steps must be None or a positive int, got {steps!r}")
+    if intrinsics not in ("centred", "free"):
+        raise ValueError(f"intrinsics must be 'centred' or 'free', got {intrinsics!r}")
     inputs = prepare_inputs(images, boxes, net.config["image_size"], net.grid)
     extra = {"crop_boxes": inputs["crop_boxes"].numpy(), "image_sizes": inputs["image_sizes"].numpy()}
     generator = torch.Generator().manual_seed(int(seed))
@@ -613,7 +624,9 @@ def predict_cameras(images, boxes=None, model: str | Path | RayModel = "default"
     preds, errors = [], []
     for k in range(samples):
         try:
-            preds.append({**rays_to_prediction(rays[k], inputs["crop_boxes"], net.grid, robust), **extra})
+            sizes = inputs["image_sizes"] if intrinsics == "centred" else None
+            preds.append({**rays_to_prediction(rays[k], inputs["crop_boxes"], net.grid, robust, sizes),
+                          **extra})
         except ValueError as err:
             errors.append(f"sample {k}: {err}")
     if errors:
