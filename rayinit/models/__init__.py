@@ -20,8 +20,10 @@ from rayinit.models.raymodel import (
     resolve_config,
     save_model,
 )
+from rayinit.models.sift import DenseSift
 
 __all__ = [
+    "DenseSift",
     "DinoV2",
     "NoiseScheduler",
     "RayDiT",

@@ -4,19 +4,22 @@
   names; weights come from a local file in one of three layouts (see ``load_dinov2_state_dict``),
   never from the network. Output: ``x_norm_patchtokens`` (16 x 16 at 224).
 - ``SmallCNN``: a small residual CNN trained from scratch (CPU training), pooled to g x g.
+- ``DenseSift`` (rayinit/models/sift.py): hand-crafted, no parameters: dense multi-scale RootSIFT and
+  cell colour statistics.
 
-Both expose ``feature_dim``, ``grid`` and ``frozen``.
+All expose ``feature_dim``, ``grid`` and ``frozen``.
 """
 
 from __future__ import annotations
 
-import hashlib
-from collections import OrderedDict
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from rayinit.models.feature_cache import FeatureCache
+from rayinit.models.sift import DenseSift
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -168,7 +171,7 @@ class DinoV2(nn.Module):
     ``input_norm``: "imagenet" converts the [-1, 1] crops to ImageNet mean/std (what DINOv2 was trained
     on); "none" feeds the [-1, 1] crops as they are, which is what the reference RayDiffusion code does
     (its transformer was trained on those features, so reference checkpoints need "none").
-    Features are memoised per image (content hash) in an LRU of ``cache_size`` entries.
+    Features are memoised per image (content hash) in an LRU of ``cache_size`` entries (``FeatureCache``).
     """
 
     frozen = True
@@ -184,8 +187,7 @@ class DinoV2(nn.Module):
         self.feature_dim, self.grid, self.input_norm = 384, image_size // 14, input_norm
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-        self.cache_size = cache_size
-        self._cache: OrderedDict[bytes, Tensor] = OrderedDict()
+        self.cache = FeatureCache(cache_size)
         if weights is not None:
             self.load_weights(weights)
         self.requires_grad_(False)
@@ -204,7 +206,7 @@ class DinoV2(nn.Module):
             raise ValueError(f"{source}: DINOv2 ViT-S/14 weights do not match: missing keys "
                              f"{sorted(missing)}, unexpected keys {sorted(unexpected)}")
         self.requires_grad_(False)
-        self._cache.clear()
+        self.cache.clear()
 
     def train(self, mode: bool = True) -> DinoV2:
         super().train(mode)
@@ -221,22 +223,7 @@ class DinoV2(nn.Module):
 
     @torch.no_grad()
     def forward(self, images: Tensor) -> Tensor:
-        if self.cache_size <= 0:
-            return self._compute(images)
-        keys = [hashlib.blake2b(im.detach().cpu().contiguous().numpy().tobytes(), digest_size=16).digest()
-                for im in images]
-        todo = [i for i, k in enumerate(keys) if k not in self._cache]
-        if todo:
-            fresh = self._compute(images[todo])
-            for i, f in zip(todo, fresh, strict=True):
-                self._cache[keys[i]] = f
-                while len(self._cache) > self.cache_size:
-                    self._cache.popitem(last=False)
-        out = []
-        for k in keys:
-            self._cache.move_to_end(k)
-            out.append(self._cache[k])
-        return torch.stack(out).to(images.device)
+        return self.cache(images, self._compute)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -283,11 +270,13 @@ class SmallCNN(nn.Module):
 
 
 def build_backbone(cfg: dict) -> nn.Module:
-    """Backbone from a model config's ``backbone`` section: {"name": "dinov2" | "cnn", ...}."""
+    """Backbone from a model config's ``backbone`` section: {"name": "dinov2" | "cnn" | "sift", ...}."""
     name = cfg.get("name")
     if name == "dinov2":
         return DinoV2(cfg.get("weights"), cfg.get("image_size", 224), cfg.get("input_norm", "imagenet"),
                       cfg.get("cache_size", 64))
     if name == "cnn":
         return SmallCNN(cfg.get("feature_dim", 256), cfg["grid"], tuple(cfg.get("channels", (32, 64, 128))))
-    raise ValueError(f"unknown backbone {name!r} (expected 'dinov2' or 'cnn')")
+    if name == "sift":
+        return DenseSift(cfg["grid"], cfg.get("scales", (1, 2, 4)), cfg.get("cache_size", 0))
+    raise ValueError(f"unknown backbone {name!r} (expected 'dinov2', 'cnn' or 'sift')")

@@ -49,7 +49,8 @@ DEFAULT_CONFIG: dict = {
 _CHOICES = {"mode": ("diffusion", "regression", "rt"), "prediction": ("x0", "eps"),
             "ray_frame": ("internal", "pytorch3d")}
 _BACKBONE_KEYS = {"cnn": {"name", "feature_dim", "channels", "grid"},
-                  "dinov2": {"name", "weights", "input_norm", "cache_size", "image_size"}}
+                  "dinov2": {"name", "weights", "input_norm", "cache_size", "image_size"},
+                  "sift": {"name", "scales", "cache_size", "grid"}}
 
 
 def resolve_config(config: dict | str | Path) -> dict:
@@ -88,7 +89,7 @@ def resolve_config(config: dict | str | Path) -> dict:
         raise ValueError(f"model config backbone name {bb.get('name')!r}: expected one of {names}")
     if set(bb) - known:
         raise ValueError(f"unknown entries {sorted(set(bb) - known)} in model config 'backbone'")
-    if bb.get("name") == "cnn":
+    if bb.get("name") in ("cnn", "sift"):
         bb["grid"] = out["grid"]
     elif bb.get("name") == "dinov2":
         bb["image_size"] = out["image_size"]
