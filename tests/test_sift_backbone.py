@@ -116,6 +116,8 @@ def test_config_entries_checked():
     for bad in ([], [0, 1], "124", [1, float("nan")]):
         with pytest.raises(ValueError, match="scales"):
             RayModel(sift_config(scales=bad))
+    with pytest.raises(ValueError, match="cache_size"):
+        RayModel(sift_config(cache_size="all"))
     assert build_backbone({"name": "sift", "grid": 8}).scales == (1.0, 2.0, 4.0)
     with pytest.raises(ValueError, match="'sift'"):
         build_backbone({"name": "surf", "grid": 8})

@@ -22,6 +22,8 @@ class FeatureCache:
     once while it stays among the ``size`` most recently used; ``size`` <= 0 memoises nothing."""
 
     def __init__(self, size: int) -> None:
+        if not isinstance(size, int) or isinstance(size, bool):
+            raise ValueError(f"cache_size must be an int, got {size!r}")
         self.size = size
         self._store: OrderedDict[bytes, Tensor] = OrderedDict()
 

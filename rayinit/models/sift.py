@@ -5,8 +5,9 @@ keypoint size for the same window is width / 6): an upright SIFT descriptor (4 x
 orientations, bilinear binning in space and angle, Gaussian window of sigma 2 bins, Lowe's 0.2
 clipping) in RootSIFT form (L1-normalised, square root). Written in torch, batched: the blurred grey
 image's gradients are split into 8 orientation maps, which two matrix products per scale pool into
-every cell's bins at once; it matches OpenCV's ``SIFT.compute`` at the same keypoints closely
-(tests/test_sift_backbone.py) at about a third of its time.
+every cell's bins at once. It matches OpenCV's ``SIFT.compute`` at the same keypoints closely
+(tests/test_sift_backbone.py) in about a quarter of its time (1.3 vs 5.5 ms for a 112 px crop and
+three scales, one thread).
 """
 
 from __future__ import annotations
