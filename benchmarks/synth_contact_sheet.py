@@ -1,6 +1,8 @@
 """Contact sheet of synthetic scenes: one row per scene (seed), one column per view, mask outline and bbox.
 
     .venv/bin/python benchmarks/synth_contact_sheet.py [-o docs/images/synthetic_contact_sheet.png]
+    .venv/bin/python benchmarks/synth_contact_sheet.py --style capture --scenes 6 --views 4 --cell 224 \
+        -o docs/images/capture_contact_sheet.png
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rayinit.data.synthetic import synthesize  # noqa: E402
+from rayinit.data.synthetic import STYLES, synthesize  # noqa: E402
 
 PHOTOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "train_real"
 
@@ -44,15 +46,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seeds", type=int, nargs="+", help="explicit seeds, one row each (overrides --seed)")
     p.add_argument("--cell", type=int, default=128, help="pixels per view on the sheet")
     p.add_argument("--outline", action="store_true", help="draw mask contours and boxes")
+    p.add_argument("--style", choices=STYLES, default="floating", help="scene style")
     p.add_argument("--photos", action="store_true",
                    help="use shared/data/train_real photos (the committed sheet is procedural only)")
     args = p.parse_args(argv)
     photo_dir = f"{PHOTOS}/*/images" if args.photos and PHOTOS.is_dir() else None
     rows = []
     for seed in args.seeds or range(args.seed, args.seed + args.scenes):
-        views = synthesize(seed, args.views, photo_dir=photo_dir)
+        views = synthesize(seed, args.views, photo_dir=photo_dir, style=args.style)
+        room = f", {views.meta['ground']}, {views.meta['walls']} walls, props {views.meta['props']}" * (
+            args.style == "capture")
         print(f"seed {seed}: {views.meta['rig']}, symmetric={views.meta['symmetric']}, "
-              f"{views.meta['background']} bg, {'; '.join(views.meta['parts'])}")
+              f"{views.meta['background']} bg{room}, {'; '.join(views.meta['parts'])}")
         rows.append(tile(views, args.cell, args.outline))
     save_sheet(rows, Path(args.output))
 

@@ -1,6 +1,7 @@
 """Throughput of the synthetic renderer: scene build time vs per-view render time, views/s end to end.
 
     .venv/bin/python benchmarks/synth_throughput.py [--scenes 30 --views 8 --size 224 --photos --workers 2]
+        [--style capture]
 
 Wall-clock numbers depend on what else runs on the machine; the CPU time per view (process time, all
 threads) is the steadier figure. ``--workers W`` also times W single-threaded processes (how a data loader
@@ -20,7 +21,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rayinit.data.synthetic import build_scene, mask_boxes, sample_rig, surface_points, synthesize  # noqa: E402
+from rayinit.data import STYLES  # noqa: E402
+from rayinit.data.synthetic import (  # noqa: E402
+    build_capture_scene,
+    build_scene,
+    mask_boxes,
+    sample_rig,
+    surface_points,
+    synthesize,
+)
 
 PHOTOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "train_real"
 
@@ -33,17 +42,24 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--photos", action="store_true", help="use shared/data/train_real photos when present")
     p.add_argument("--workers", type=int, default=0, help="also time this many single-threaded processes")
+    p.add_argument("--style", choices=STYLES, default="floating",
+                   help="scene style (capture: the scene build includes the rig and the room)")
     args = p.parse_args(argv)
     photo_dir = f"{PHOTOS}/*/images" if args.photos and PHOTOS.is_dir() else None
-    synthesize(args.seed, 2, args.size, photo_dir=photo_dir)  # warm up imports and caches
+    style = args.style
+    synthesize(args.seed, 2, args.size, photo_dir=photo_dir, style=style)  # warm up imports and caches
     build, rig, render, extra, total = [], [], [], [], []
     for k in range(args.scenes):
         seed = args.seed + k
         t0 = time.perf_counter()
-        scene = build_scene(seed, photo_dir)
-        t1 = time.perf_counter()
-        cams, _ = sample_rig(np.random.default_rng([seed, 1]), scene.hull_points, args.views, args.size)
-        t2 = time.perf_counter()
+        if style == "capture":
+            scene, cams, _ = build_capture_scene(seed, args.views, args.size, photo_dir=photo_dir)
+            t1 = t2 = time.perf_counter()
+        else:
+            scene = build_scene(seed, photo_dir)
+            t1 = time.perf_counter()
+            cams, _ = sample_rig(np.random.default_rng([seed, 1]), scene.hull_points, args.views, args.size)
+            t2 = time.perf_counter()
         _, masks, _ = scene.render(cams)
         t3 = time.perf_counter()
         mask_boxes(masks)
@@ -56,14 +72,14 @@ def main(argv: list[str] | None = None) -> None:
         total.append(t4 - t0)
     t0, c0 = time.perf_counter(), time.process_time()
     for k in range(args.scenes):
-        synthesize(args.seed + k, args.views, args.size, photo_dir=photo_dir)
+        synthesize(args.seed + k, args.views, args.size, photo_dir=photo_dir, style=style)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
 
     def ms(x: list[float]) -> str:
         return f"median {1e3 * np.median(x):6.1f} ms, mean {1e3 * np.mean(x):6.1f} ms"
 
     print(f"{args.scenes} scenes x {args.views} views at {args.size}x{args.size}, "
-          f"photos: {photo_dir is not None}")
+          f"photos: {photo_dir is not None}, style: {style}")
     print(f"  scene build (mesh, textures, BVH): {ms(build)}")
     print(f"  rig sampling:                      {ms(rig)}")
     print(f"  render per view:                   {ms(render)}  -> {1 / np.mean(render):.0f} views/s "
@@ -74,10 +90,10 @@ def main(argv: list[str] | None = None) -> None:
           f"({1e3 * wall / args.scenes:.0f} ms per scene, {1e3 * cpu / n_views:.1f} CPU-ms per view)")
     if args.workers:
         os.environ["OMP_NUM_THREADS"] = os.environ["OPENBLAS_NUM_THREADS"] = "1"
-        jobs = [(args.seed + 10_000 * (w + 1), args.scenes, args.views, args.size, photo_dir)
+        jobs = [(args.seed + 10_000 * (w + 1), args.scenes, args.views, args.size, photo_dir, style)
                 for w in range(args.workers)]
         with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-            pool.map(_work, [(s, 1, 2, args.size, photo_dir) for s, *_ in jobs])  # warm up
+            pool.map(_work, [(s, 1, 2, args.size, photo_dir, style) for s, *_ in jobs])  # warm up
             t0 = time.perf_counter()
             pool.map(_work, jobs)
             wall = time.perf_counter() - t0
@@ -86,9 +102,9 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _work(job: tuple) -> None:
-    seed, scenes, views, size, photo_dir = job
+    seed, scenes, views, size, photo_dir, style = job
     for k in range(scenes):
-        synthesize(seed + k, views, size, photo_dir=photo_dir)
+        synthesize(seed + k, views, size, photo_dir=photo_dir, style=style)
 
 
 if __name__ == "__main__":

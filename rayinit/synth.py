@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from rayinit.data import STYLES
 from rayinit.data.synthetic import RIGS, SyntheticViews, synthesize
 from rayinit.data.textures import list_photos
 from rayinit.io.atomic import atomic_output
@@ -21,8 +22,10 @@ from rayinit.scene import Scene
 
 DESCRIPTION = """\
 Render K random scenes of N views each: a random object (deformed, composed primitives), procedural or
-photo textures, a background, one light, and an object-centric camera rig. Scene k uses seed S + k and
-is written to DIR/scene_<S + k, 6 digits>; the same seed gives byte-identical files.
+photo textures, a background, one light, and an object-centric camera rig; with --style capture the
+object rests upright on a table or floor in a room, with props, mostly seen from a hand-held arc.
+Scene k uses seed S + k and is written to DIR/scene_<S + k, 6 digits>; the same seed gives
+byte-identical files.
 
 Layout of each scene folder:
   images/000.png ...    RGB renders (SIZE x SIZE)
@@ -49,6 +52,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         help="seed of the first scene (default 0)")
     parser.add_argument("--size", type=int, default=224, help="image side in pixels (default 224)")
     parser.add_argument("--rig", choices=RIGS, default=None, help="camera rig (default: random per scene)")
+    parser.add_argument("--style", choices=STYLES, default="floating",
+                        help="scene style: the object alone in front of a distant background (floating, "
+                        "default) or on a table / floor in a room (capture)")
     parser.add_argument("--photo-dir", metavar="DIR|GLOB", default=None,
                         help="optional photos for textures and backgrounds (folder or glob, e.g. "
                         "'shared/data/train_real/*/images')")
@@ -59,12 +65,13 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     main(args.output, args.scenes, args.views, args.seed, size=args.size, overwrite=args.overwrite,
-         rig=args.rig, photo_dir=args.photo_dir)
+         rig=args.rig, photo_dir=args.photo_dir, style=args.style)
     return 0
 
 
 def main(out_dir: str | os.PathLike, scenes: int, views: int, seed: int, size: int = 224,
-         overwrite: bool = False, rig: str | None = None, photo_dir=None) -> list[Path]:
+         overwrite: bool = False, rig: str | None = None, photo_dir=None,
+         style: str = "floating") -> list[Path]:
     """Write ``scenes`` scenes of ``views`` views (seeds ``seed`` ...) under ``out_dir``, atomically.
 
     Raises FileExistsError if ``out_dir`` exists (and is not empty) and not ``overwrite``; returns the
@@ -82,7 +89,7 @@ def main(out_dir: str | os.PathLike, scenes: int, views: int, seed: int, size: i
         tmp.mkdir(parents=True)
         bar = tqdm(names, desc="synth", unit="scene", file=sys.stderr, disable=scenes < 2)
         for k, name in enumerate(bar):
-            views_k = synthesize(seed + k, views, size, rig=rig, photo_dir=photo_dir)
+            views_k = synthesize(seed + k, views, size, rig=rig, photo_dir=photo_dir, style=style)
             write_scene(views_k, tmp / name)
     print(f"wrote {scenes} scene{'s' * (scenes > 1)} x {views} views ({size} px) to {out_dir}")
     return [out_dir / name for name in names]

@@ -4,11 +4,15 @@
 with open3d's ``RaycastingScene`` (embree), shades with Lambert + hemispheric ambient + optional Blinn-Phong
 highlight and cast shadows, and fills the background from a direction-dependent environment, so every view
 agrees with its camera (internal convention, ``rayinit.conventions``) to float32 precision.
+
+Two scene styles: "floating" (the object alone in an environment at infinity, any orientation) and
+"capture" (``rayinit.data.capture``: the object upright on a table or floor in a room, with props,
+cast shadows on them, mostly seen from a hand-held arc). Both are ray-cast as one triangle scene.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -17,6 +21,8 @@ from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from rayinit.conventions import intrinsics_matrix, world_to_camera_from_centers
+from rayinit.data import STYLES
+from rayinit.data.capture import Surroundings, furnish, upright
 from rayinit.data.shapes import ObjectMesh, random_object, sample_surface
 from rayinit.data.textures import (
     Environment,
@@ -30,7 +36,12 @@ from rayinit.data.textures import (
 )
 from rayinit.scene import Cameras
 
-RIGS = ("turntable", "hemisphere", "sphere")
+RIGS = ("turntable", "hemisphere", "sphere", "handheld")
+FLOATING_RIGS = (("turntable", "hemisphere", "sphere"), (0.4, 0.35, 0.25))  # rig=None: (rigs, odds)
+CAPTURE_RIGS = (("handheld", "turntable", "hemisphere"), (0.7, 0.15, 0.15))
+HANDHELD_ARC_DEG = (30.0, 120.0)
+CAPTURE_MIN_ELEVATION_DEG = 8.0  # capture: cameras at least this far above the object centre's horizon
+CAPTURE_MIN_LIGHT_DEG = 25.0  # capture: the key light at least this high
 SYMMETRIC_FRACTION = 0.12
 FOV_RANGE_DEG = (30.0, 70.0)
 WORLD_UP = np.array([0.0, 0.0, 1.0])
@@ -43,8 +54,9 @@ class SyntheticViews:
     ``images`` (N, H, W, 3) uint8, ``masks`` (N, H, W) bool, ``boxes`` (N, 4) float [x0, y0, x1, y1] in
     pixel-edge coordinates (mask columns 3..7 -> x0 = 3, x1 = 8; NaN for an empty mask), ``cameras``
     (internal convention), ``meta`` (JSON-serialisable: seed, rig, object, parts, symmetric, ...),
-    ``depths`` (N, H, W) float32 camera z (0 on the background), ``points`` (M, 3) world surface samples
-    with ``point_colors`` (M, 3) uint8 albedo.
+    ``depths`` (N, H, W) float32 camera z of the first surface hit (the object, or in the "capture" style
+    also the ground and room; 0 where none), ``points`` (M, 3) world surface samples of the object with
+    ``point_colors`` (M, 3) uint8 albedo.
     """
 
     images: np.ndarray
@@ -95,24 +107,55 @@ def random_light(rng: np.random.Generator) -> Light:
                  shininess=rng.uniform(8, 64), shadows=bool(rng.random() < 0.8))
 
 
+def make_raycaster(vertices: np.ndarray, faces: np.ndarray) -> o3d.t.geometry.RaycastingScene:
+    """The ray-casting scene of one triangle mesh: vertices (V, 3), faces (F, 3); hits report the index
+    of the face (``primitive_ids``)."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
+                        o3d.core.Tensor(faces.astype(np.uint32)))
+    return scene
+
+
+def hull_points(vertices: np.ndarray) -> np.ndarray:
+    """Vertices (H, 3) of the convex hull of ``vertices`` (V, 3)."""
+    return vertices[ConvexHull(vertices).vertices]
+
+
 @dataclass
 class SynthScene:
-    """A built scene: mesh, one material per part, environment, light and the ray-casting scene (reused
-    across all views of the scene). Per-point work is channel-first (3, M), see ``rayinit.data.textures``."""
+    """A built scene: the object's mesh, one material per part, environment, light, optional
+    ``surroundings`` (ground, room, props: the "capture" style) and the ray-casting scene of all their
+    triangles, object faces first (reused across all views of the scene). Per-point work is
+    channel-first (3, M), see ``rayinit.data.textures``."""
 
     mesh: ObjectMesh
     materials: list[Material]
     environment: Environment
     light: Light
-    raycaster: o3d.t.geometry.RaycastingScene = field(repr=False)
+    surroundings: Surroundings | None = None
+    raycaster: o3d.t.geometry.RaycastingScene = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        m = self.mesh
-        self._faces = np.ascontiguousarray(m.faces.T.astype(np.int32))
-        self._normals = np.ascontiguousarray(m.normals.T.astype(np.float32))
-        self._tex = np.ascontiguousarray(m.tex.T.astype(np.float32))
-        self._tex_normals = np.ascontiguousarray(m.tex_normals.T.astype(np.float32))
-        self._hull = np.ascontiguousarray(m.vertices[ConvexHull(m.vertices).vertices].T)
+        meshes, self._materials, self._n_object = [self.mesh], list(self.materials), len(self.mesh.faces)
+        if self.surroundings is not None:
+            meshes.append(self.surroundings.mesh)
+            self._materials += self.surroundings.materials
+            self._occluders = self._n_object + self.surroundings.occluder_faces
+        starts = np.cumsum([0, *(len(m.vertices) for m in meshes[:-1])])
+        first_part = np.cumsum([0, *(len(m.parts) for m in meshes[:-1])])
+        faces = np.concatenate([m.faces + s for m, s in zip(meshes, starts, strict=True)])
+        self._faces = np.ascontiguousarray(faces.T.astype(np.int32))
+        self._face_part = np.concatenate([m.face_part + p for m, p in zip(meshes, first_part, strict=True)])
+        for name in ("normals", "tex", "tex_normals"):
+            attr = np.concatenate([getattr(m, name) for m in meshes])
+            setattr(self, f"_{name}", np.ascontiguousarray(attr.T.astype(np.float32)))
+        self._vertices = np.concatenate([m.vertices for m in meshes])
+        self._hull = np.ascontiguousarray(hull_points(self.mesh.vertices).T)
+        self.raycaster = make_raycaster(self._vertices, faces)
+
+    def triangles(self) -> tuple[np.ndarray, np.ndarray]:
+        """All triangles of the scene: vertices (V, 3), faces (F, 3), the object's first."""
+        return self._vertices, self._faces.T
 
     @property
     def hull_points(self) -> np.ndarray:
@@ -121,29 +164,33 @@ class SynthScene:
 
     def describe(self) -> dict:
         parts = [f"{name} ({mat.name})" for name, mat in zip(self.mesh.parts, self.materials, strict=True)]
-        return {"object": self.mesh.describe(), "parts": parts, "symmetric": self.mesh.symmetric,
-                "symmetry_axis": None if self.mesh.axis is None else np.round(self.mesh.axis, 6).tolist(),
-                "background": self.environment.name, "light": self.light.describe(),
-                "n_faces": int(len(self.mesh.faces))}
+        out = {"object": self.mesh.describe(), "parts": parts, "symmetric": self.mesh.symmetric,
+               "symmetry_axis": None if self.mesh.axis is None else np.round(self.mesh.axis, 6).tolist(),
+               "background": self.environment.name, "light": self.light.describe(),
+               "n_faces": int(len(self.mesh.faces))}
+        if self.surroundings is not None:
+            out.update(background="room", **self.surroundings.description)
+        return out
 
     def albedo(self, faces: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """Albedo (3, M) float32 at surface points: face indices (M,), barycentrics (3, M) float32."""
         fv = self._faces[:, faces]
         tex = _interp(self._tex, fv, bary)
-        part = self.mesh.face_part[faces]
+        part = self._face_part[faces]
         out = np.empty((3, len(faces)), np.float32)
-        for k, mat in enumerate(self.materials):
-            sel = np.flatnonzero(part == k) if len(self.materials) > 1 else slice(None)
+        for k, mat in enumerate(self._materials):
+            sel = np.flatnonzero(part == k) if len(self._materials) > 1 else slice(None)
             tn = _interp(self._tex_normals, fv[:, sel], bary[:, sel]) if mat.needs_normal else None
             out[:, sel] = mat.albedo(tex[:, sel], tn)
         return out
 
     def render(self, cameras: Cameras) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Render world-to-camera OpenCV ``cameras`` (all the same size) -> images (N, H, W, 3) uint8,
-        masks (N, H, W) bool, depths (N, H, W) float32 (camera z, 0 off the object).
+        masks (N, H, W) bool (the object), depths (N, H, W) float32 (camera z of the first hit, else 0).
 
-        Object rays go through the pixel centres inside each view's projected bounding box of the mesh;
-        the background is evaluated at the centres of 2 x 2 pixel blocks and upsampled (a soft backdrop).
+        Without surroundings, rays go through the pixel centres inside each view's projected bounding box
+        of the mesh, and the background is evaluated at the centres of 2 x 2 pixel blocks and upsampled
+        (a soft backdrop); with them, through every pixel centre.
         """
         n = len(cameras)
         w, h = (int(v) for v in cameras.sizes[0])
@@ -171,7 +218,9 @@ class SynthScene:
             r = rays[hit]
             o, d = np.ascontiguousarray(r[:, :3].T), np.ascontiguousarray(r[:, 3:].T)
             images[ids[hit]] = self._shade(hit, o, d, t_hit[hit], hits).T
-            masks[ids[hit]] = True
+            on_object = hit if self.surroundings is None else hit[hits["primitive_ids"].numpy()[hit]
+                                                                   < self._n_object]
+            masks[ids[on_object]] = True
             depths[ids[hit]] = t_hit[hit]
         rgb = cv2.convertScaleAbs(images.reshape(n * h, w, 3), alpha=255.0)  # round and saturate to uint8
         return rgb.reshape(n, h, w, 3), masks.reshape(n, h, w), depths.reshape(n, h, w)
@@ -192,7 +241,10 @@ class SynthScene:
 
     def _window(self, cameras: Cameras, i: int, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
         """World-to-camera OpenCV cameras -> pixel rows and columns of the bounding box (+1 px) of the
-        projected mesh in view i (from the vertices of its convex hull: the same box)."""
+        projected mesh in view i (from the vertices of its convex hull: the same box); the whole image
+        when the scene has surroundings."""
+        if self.surroundings is not None:
+            return np.arange(h), np.arange(w)
         x = mat3(cameras.K[i] @ cameras.R[i], self._hull) + (cameras.K[i] @ cameras.t[i])[:, None]
         if (x[2] <= 1e-6).any():
             return np.arange(h), np.arange(w)
@@ -218,16 +270,25 @@ class SynthScene:
             shadow_rays = np.empty((len(lit), 6), np.float32)
             shadow_rays[:, :3] = (o[:, lit] + d[:, lit] * t[lit]).T + 2e-3 * geo
             shadow_rays[:, 3:] = ldir
-            occluded = self.raycaster.test_occlusions(o3d.core.Tensor(shadow_rays)).numpy()
-            ndl[lit[occluded.astype(bool)]] = 0.0
+            ndl[lit[self._occluded(shadow_rays)]] = 0.0
         fill = np.maximum(mat3(light.fill_direction, normal), 0.0)
         shade = light.ambient * (0.75 + 0.25 * normal[2]) + light.diffuse * ndl + light.fill * fill
         color = self.albedo(faces, bary) * shade * light.color[:, None]
         if light.specular:
             half = _unit_rows(ldir[:, None] - _unit_rows(d))
             spec = light.specular * np.maximum((normal * half).sum(axis=0), 0.0) ** light.shininess
+            if self.surroundings is not None:  # highlights on the object only
+                spec *= faces < self._n_object
             color += (spec * (ndl > 0)) * light.color[:, None]
         return color
+
+    def _occluded(self, rays: np.ndarray) -> np.ndarray:
+        """Whether shadow rays (M, 6) hit a shadow caster: any face, or with surroundings the object, table
+        and props (the first hit: the room encloses them all)."""
+        if self.surroundings is None:
+            return self.raycaster.test_occlusions(o3d.core.Tensor(rays)).numpy().astype(bool)
+        hits = self.raycaster.cast_rays(o3d.core.Tensor(rays))
+        return np.isfinite(hits["t_hit"].numpy()) & (hits["primitive_ids"].numpy() < self._occluders)
 
 
 def _interp(attr: np.ndarray, fv: np.ndarray, bary: np.ndarray) -> np.ndarray:
@@ -243,6 +304,12 @@ def _unit_rows(x: np.ndarray) -> np.ndarray:
 
 def build_scene(seed: int, photo_dir=None) -> SynthScene:
     """Build the random scene (object, materials, background, light) of ``seed``; deterministic."""
+    mesh, materials, environment, light, _ = _object_and_look(seed, photo_dir)
+    return SynthScene(mesh, materials, environment, light)
+
+
+def _object_and_look(seed: int, photo_dir) -> tuple[ObjectMesh, list[Material], Environment, Light, list]:
+    """The object, its materials, background and light of ``seed``, and the photos drawn for it."""
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
     rng = np.random.default_rng([seed, 0])
@@ -256,11 +323,28 @@ def build_scene(seed: int, photo_dir=None) -> SynthScene:
     else:
         materials = [random_material(rng, noise, photos, symmetric=symmetric) for _ in mesh.parts]
     environment = random_environment(rng, noise, photos)
-    light = random_light(rng)
-    raycaster = o3d.t.geometry.RaycastingScene()
-    raycaster.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                            o3d.core.Tensor(mesh.faces.astype(np.uint32)))
-    return SynthScene(mesh, materials, environment, light, raycaster)
+    return mesh, materials, environment, random_light(rng), photos
+
+
+def build_capture_scene(seed: int, n_views: int, size: int = 224, rig: str | None = None, photo_dir=None,
+                        max_arc_deg: float | None = None) -> tuple[SynthScene, Cameras, dict]:
+    """The "capture" scene of ``seed`` and its cameras: the object of ``build_scene`` upright on its
+    ground, cameras above that ground (``rig`` None: hand-held arc 70%, turntable or hemisphere), room and
+    props around them (``rayinit.data.capture.furnish``), the key light from above with shadows."""
+    mesh, materials, _, light, photos = _object_and_look(seed, photo_dir)
+    rng, rig_rng = np.random.default_rng([seed, 3]), np.random.default_rng([seed, 1])
+    mesh = upright(mesh, rng)
+    kind = str(rig_rng.choice(CAPTURE_RIGS[0], p=CAPTURE_RIGS[1])) if rig is None else rig
+    cameras, rig_info = sample_rig(rig_rng, hull_points(mesh.vertices), n_views, size, kind,
+                                   min_elevation_deg=CAPTURE_MIN_ELEVATION_DEG, max_arc_deg=max_arc_deg)
+    room = furnish(rng, mesh, cameras.centers, photos)
+    d = light.direction
+    elevation = max(np.arcsin(min(abs(d[2]), 1.0)), np.radians(CAPTURE_MIN_LIGHT_DEG))
+    horizontal = d[:2] / max(np.linalg.norm(d[:2]), 1e-12)
+    light = replace(light, direction=np.array([*(np.cos(elevation) * horizontal), np.sin(elevation)]),
+                    shadows=True)
+    grey = FlatEnvironment(np.full(3, 0.5, np.float32))  # never seen: the room is closed
+    return SynthScene(mesh, materials, grey, light, room), cameras, rig_info
 
 
 # ---------------------------------------------------------------- cameras
@@ -291,7 +375,12 @@ def fit_distance(points: np.ndarray, R: np.ndarray, target: np.ndarray, K: np.nd
 
 def _view_directions(rng: np.random.Generator, kind: str, n: int) -> np.ndarray:
     """Unit directions from the object to the cameras (n, 3) for a rig kind."""
-    if kind == "turntable":
+    if kind == "handheld":  # a partial arc, in order, elevation drifting a little
+        frac = np.clip((np.arange(n) + rng.uniform(-0.25, 0.25, n)) / max(n - 1, 1), 0.0, 1.0)
+        arc = np.radians(rng.uniform(*HANDHELD_ARC_DEG)) * rng.choice([-1, 1])
+        azimuth = rng.uniform(0, 2 * np.pi) + arc * frac
+        elevation = np.radians(rng.uniform(10, 50) + rng.uniform(-10, 10) * frac + rng.normal(0, 2, n))
+    elif kind == "turntable":
         elevation = np.radians(rng.uniform(-10, 50)) + np.radians(3) * rng.normal(size=n)
         step = 2 * np.pi / n
         azimuth = rng.uniform(0, 2 * np.pi) + step * (np.arange(n) + rng.uniform(-0.2, 0.2, n))
@@ -303,29 +392,56 @@ def _view_directions(rng: np.random.Generator, kind: str, n: int) -> np.ndarray:
         azimuth = rng.uniform(0, 2 * np.pi, n)
     else:
         raise ValueError(f"unknown rig {kind!r}; expected one of {RIGS}")
+    return _directions(elevation, azimuth)
+
+
+def _directions(elevation: np.ndarray, azimuth: np.ndarray) -> np.ndarray:
     return np.stack([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
                      np.sin(elevation)], axis=-1)
 
 
+def limit_arc(dirs: np.ndarray, max_arc_deg: float) -> np.ndarray:
+    """Unit directions (n, 3) pulled towards the first along great circles, all angles to it scaled by
+    one factor, so that none is more than ``max_arc_deg`` from it (unchanged if none is)."""
+    angle = np.arccos(np.clip(dirs @ dirs[0], -1.0, 1.0))
+    if angle.max() <= np.radians(max_arc_deg):
+        return dirs
+    axis = np.cross(dirs[0], dirs)
+    norm = np.linalg.norm(axis, axis=1, keepdims=True)
+    side = np.cross(dirs[0], [1.0, 0, 0] if abs(dirs[0, 0]) < 0.9 else [0, 1.0, 0])  # for opposite ones
+    axis = np.where(norm > 1e-9, axis / np.maximum(norm, 1e-12), side / np.linalg.norm(side))
+    scaled = angle * (np.radians(max_arc_deg) / angle.max())
+    return Rotation.from_rotvec(axis * scaled[:, None]).apply(dirs[0])
+
+
 def sample_rig(rng: np.random.Generator, points: np.ndarray, n_views: int, size: int = 224,
-               kind: str | None = None) -> tuple[Cameras, dict]:
+               kind: str | None = None, min_elevation_deg: float | None = None,
+               max_arc_deg: float | None = None) -> tuple[Cameras, dict]:
     """Random world-to-camera OpenCV cameras around an object (``points`` (M, 3) on it, centred at 0).
 
     Field of view 30-70 deg (shared by all views 60% of the time), principal point within 3% of the
     centre, look-at jitter, roll jitter and a per-view framing: the object spans 55-95% of the room to the
-    image edges (up to 115%, mostly in view, for 10% of the views). Returns the cameras and a description.
+    image edges (up to 115%, mostly in view, for 10% of the views). "handheld": 30-120 deg of azimuth,
+    no large rolls, more varied distances. ``min_elevation_deg``: view directions below that elevation are
+    mirrored and raised to it; ``max_arc_deg``: see ``limit_arc``. Returns the cameras and a description.
     """
-    kind = str(rng.choice(RIGS, p=[0.4, 0.35, 0.25])) if kind is None else kind
+    kind = str(rng.choice(FLOATING_RIGS[0], p=FLOATING_RIGS[1])) if kind is None else kind
     dirs = _view_directions(rng, kind, n_views)
+    if min_elevation_deg is not None:
+        elevation = np.maximum(np.abs(np.arcsin(np.clip(dirs[:, 2], -1, 1))), np.radians(min_elevation_deg))
+        dirs = _directions(elevation, np.arctan2(dirs[:, 1], dirs[:, 0]))
+    if max_arc_deg is not None:
+        dirs = limit_arc(dirs, max_arc_deg)
     shared = rng.random() < 0.6
     fov = np.radians(rng.uniform(*FOV_RANGE_DEG, 1 if shared else n_views))
     f = np.broadcast_to(size / 2 / np.tan(fov / 2), (n_views,))
     pp = rng.uniform(-0.03, 0.03, (1 if shared else n_views, 2)) * size + size / 2
     pp = np.broadcast_to(pp, (n_views, 2))
     K = intrinsics_matrix(f, f, pp[:, 0], pp[:, 1])
-    big_roll = (rng.random(n_views) < 0.1) * rng.uniform(-25, 25, n_views)
+    handheld = kind == "handheld"
+    big_roll = (rng.random(n_views) < (0.0 if handheld else 0.1)) * rng.uniform(-25, 25, n_views)
     rolls = np.radians(rng.normal(0, 4, n_views) + big_roll)
-    fill = np.clip(rng.uniform(0.55, 0.95) + rng.normal(0, 0.05, n_views), 0.45, 0.98)
+    fill = np.clip(rng.uniform(0.55, 0.95) + rng.normal(0, 0.1 if handheld else 0.05, n_views), 0.45, 0.98)
     fill = np.where(rng.random(n_views) < 0.1, rng.uniform(1.0, 1.15, n_views), fill)
     targets = rng.normal(0, 0.04, (n_views, 3))
     R, centers = np.empty((n_views, 3, 3)), np.empty((n_views, 3))
@@ -351,20 +467,30 @@ def mask_boxes(masks: np.ndarray) -> np.ndarray:
 
 
 def synthesize(seed: int, n_views: int, size: int = 224, rig: str | None = None, photo_dir=None,
-               n_points: int = 2048) -> SyntheticViews:
+               n_points: int = 2048, style: str = "floating",
+               max_arc_deg: float | None = None) -> SyntheticViews:
     """Render ``n_views`` views (``size`` x ``size``) of the random scene of ``seed``: same seed, same bytes.
 
-    ``rig``: one of RIGS or None (random); ``photo_dir``: optional folder / glob / list of photos for
-    textures and backgrounds (never required). The object (and its materials) depend on the seed only,
-    not on ``n_views``, ``size`` or ``rig``. Cameras are world-to-camera OpenCV (internal convention).
+    ``rig``: one of RIGS or None (random per style); ``photo_dir``: optional folder / glob / list of photos
+    for textures and backgrounds (never required); ``style``: one of STYLES (module docstring);
+    ``max_arc_deg``: at most this angle between the first view's direction from the object and any
+    other's (``limit_arc``). The object's shape and materials depend on the seed only, not on
+    ``n_views``, ``size``, ``rig`` or ``style`` (which sets it upright). Cameras are world-to-camera OpenCV
+    (internal convention).
     """
     if n_views < 1 or size < 8:
         raise ValueError(f"need n_views >= 1 and size >= 8, got {n_views}, {size}")
-    scene = build_scene(seed, photo_dir)
-    cameras, rig_info = sample_rig(np.random.default_rng([seed, 1]), scene.hull_points, n_views, size, rig)
+    if style not in STYLES:
+        raise ValueError(f"unknown scene style {style!r}; expected one of {STYLES}")
+    if style == "capture":
+        scene, cameras, rig_info = build_capture_scene(seed, n_views, size, rig, photo_dir, max_arc_deg)
+    else:
+        scene = build_scene(seed, photo_dir)
+        rng = np.random.default_rng([seed, 1])
+        cameras, rig_info = sample_rig(rng, scene.hull_points, n_views, size, rig, max_arc_deg=max_arc_deg)
     images, masks, depths = scene.render(cameras)
     points, colors = surface_points(scene, np.random.default_rng([seed, 2]), n_points)
-    meta = {"seed": int(seed), **rig_info, **scene.describe()}
+    meta = {"seed": int(seed), "style": style, **rig_info, **scene.describe()}
     return SyntheticViews(images, masks, mask_boxes(masks), cameras, meta, depths, points, colors)
 
 

@@ -83,7 +83,7 @@ def contrasting_color(rng: np.random.Generator, c: np.ndarray) -> np.ndarray:
     return (1.0 - c).astype(np.float32)
 
 
-def _ramp(v: np.ndarray, colors: np.ndarray) -> np.ndarray:
+def ramp(v: np.ndarray, colors: np.ndarray) -> np.ndarray:
     """Piecewise-linear colour ramp: v (M,) in [0, 1] over K colours (K, 3) -> (3, M)."""
     x = v * (len(colors) - 1)
     i = np.minimum(x.astype(np.int32), len(colors) - 2)
@@ -161,7 +161,7 @@ class Noise(Material):
         v = self.noise.fbm(p * self.freq, self.octaves)
         if self.levels:
             v = np.minimum(np.floor(v * self.levels), self.levels - 1) / max(self.levels - 1, 1)
-        return _ramp(v.astype(np.float32), self.colors)
+        return ramp(v.astype(np.float32), self.colors)
 
 
 class Marble(Material):
@@ -172,7 +172,7 @@ class Marble(Material):
 
     def albedo(self, p, n):
         s = mat3(self.direction, p) * self.freq + self.warp * self.noise.fbm(p * 2.0, 3)
-        return _ramp((0.5 + 0.5 * np.sin(s)).astype(np.float32), self.colors)
+        return ramp((0.5 + 0.5 * np.sin(s)).astype(np.float32), self.colors)
 
 
 class Photo(Material):
@@ -316,7 +316,7 @@ class GradientEnvironment(Environment):
 
     def __call__(self, d):
         v = np.clip(0.5 + 0.5 * np.tanh(self.sharpness * mat3(self.up, d)), 0.0, 1.0)
-        return _ramp(v.astype(np.float32), self.colors)
+        return ramp(v.astype(np.float32), self.colors)
 
 
 class PanoramaEnvironment(Environment):
@@ -382,7 +382,7 @@ def random_environment(rng: np.random.Generator, noise: ValueNoise,
         dirs = _sphere_grid(32, 64)
         v = noise.fbm(dirs * rng.uniform(1.5, 4.0), int(rng.integers(2, 5))).reshape(32, 64)
         colors = np.stack([random_color(rng, val=(0.1, 1.0)) for _ in range(3)])
-        pano = np.moveaxis(_ramp(v.reshape(-1), colors).reshape(3, 32, 64), 0, -1)
+        pano = np.moveaxis(ramp(v.reshape(-1), colors).reshape(3, 32, 64), 0, -1)
         # upsample x8 with the azimuth wrapped around (no seam at +-180 deg)
         wrapped = np.concatenate([pano[:, -2:], pano, pano[:, :2]], axis=1)
         big = cv2.resize(wrapped, (8 * wrapped.shape[1], 256), interpolation=cv2.INTER_CUBIC)[:, 16:-16]
