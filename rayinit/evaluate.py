@@ -1,6 +1,6 @@
 """Validation on a held-out split: rotation@15 and camera-centre@0.1 per number of images N.
 
-The split is a fixed set of scenes, each with ``views`` views: procedural scenes of seeds
+The split is a fixed set of scenes, each with ``views`` views: procedural scenes (of scene ``style``) of seeds
 ``seed .. seed + scenes - 1`` (``rayinit.data.synthetic.synthesize``, rendered in memory; the training
 scenes use 63-bit seeds, disjoint from these), or the scene folders under ``root`` (written once by
 ``rayinit synth`` with the same seeds when ``root`` is missing and ``write_missing``). For every N in
@@ -27,6 +27,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from rayinit.data import STYLES
+
 DEFAULT_CONF: dict = {
     "root": None,  # None: render in memory; else a folder of scene folders (rayinit synth output)
     "split": None,  # a split file (configs/splits name or path): its validation scenes instead of root
@@ -35,6 +37,7 @@ DEFAULT_CONF: dict = {
     "seed": 0,
     "views": 8,
     "render_size": 224,
+    "style": "floating",  # synthetic scenes: "floating" | "capture" (rayinit.data.synthetic)
     "n_views": [2, 3, 4, 5, 6, 7, 8],
     "draws": 1,
     "method": "auto",  # "auto" (the model's own: DDPM for diffusion) | "diffusion" | "regression"
@@ -57,6 +60,8 @@ def resolve_conf(conf: dict | None) -> dict:
         raise ValueError(f"validation method must be auto, diffusion or regression, got {out['method']!r}")
     if out["intrinsics"] not in ("centred", "free"):
         raise ValueError(f"validation intrinsics must be centred or free, got {out['intrinsics']!r}")
+    if out["style"] not in STYLES:
+        raise ValueError(f"validation style must be one of {STYLES}, got {out['style']!r}")
     if max(out["n_views"]) > out["views"] or min(out["n_views"]) < 2:
         raise ValueError(f"validation n_views {out['n_views']} must lie in 2..views={out['views']}")
     return out
@@ -80,7 +85,7 @@ def load_scenes(conf: dict | None = None) -> list[dict]:
 
         scenes = []
         for k in range(conf["scenes"]):
-            v = synthesize(conf["seed"] + k, conf["views"], size=conf["render_size"])
+            v = synthesize(conf["seed"] + k, conf["views"], size=conf["render_size"], style=conf["style"])
             boxes = [None if np.isnan(b).any() else b for b in v.boxes]
             scenes.append({"name": f"synth-{conf['seed'] + k}", "images": list(v.images),
                            "cameras": v.cameras, "boxes": boxes, "masks": None})
@@ -91,7 +96,8 @@ def load_scenes(conf: dict | None = None) -> list[dict]:
             raise FileNotFoundError(f"validation root not found: {root}")
         from rayinit import synth
 
-        synth.main(root, conf["scenes"], conf["views"], conf["seed"], size=conf["render_size"])
+        synth.main(root, conf["scenes"], conf["views"], conf["seed"], size=conf["render_size"],
+                   style=conf["style"])
     from rayinit.data.scene_dataset import find_scenes
 
     return _folder_scenes(find_scenes(root)[: conf["scenes"]], conf)

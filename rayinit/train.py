@@ -10,9 +10,11 @@ On-the-fly synthetic scenes draw one N per step (the same on every rank: equal w
 finite datasets (scene folders, CO3D) walk a seeded permutation per epoch (a stateless
 DistributedSampler) and pad mixed N. Source "mix" makes each sample real (a train scene of the split
 ``data.real_split``, with photometric and wide-baseline view augmentation) with probability
-``data.real_ratio``, else synthetic, all with the step's N. The diffusion noise generator is re-seeded
-per (seed, step, rank), so ``--resume`` continues exactly: model, optimizer, scheduler, scaler, step and
-RNG states are saved. ``init_from`` starts a fresh run from saved weights (fine-tuning; fresh optimizer).
+``data.real_ratio``, else synthetic, all with the step's N. ``data.style`` is the synthetic scene style;
+``data.curriculum`` keeps synthetic views close together early on (easier first). The diffusion noise
+generator is re-seeded per (seed, step, rank), so ``--resume`` continues exactly: model, optimizer,
+scheduler, scaler, step and RNG states are saved. ``init_from`` starts a fresh run from saved weights
+(fine-tuning; fresh optimizer).
 
 Outputs in ``--out`` (default ``runs/<config name>``): ``checkpoint.pt`` (atomic, every
 ``checkpoint_every`` steps and at the end), ``latest.safetensors`` + ``latest.json`` (``save_model``),
@@ -38,6 +40,7 @@ import torch
 
 from rayinit import evaluate as val_lib
 from rayinit.config_files import read_json_config
+from rayinit.data import STYLES
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG_DIR = REPO / "configs" / "train"
@@ -55,6 +58,10 @@ DEFAULT_CONF: dict = {
         "render_size": 224,  # synthetic
         "rig": None,  # synthetic
         "photo_dir": None,  # synthetic
+        "style": "floating",  # synthetic, mix, fixed: the scene style, "floating" | "capture"
+        # synthetic, mix: null, or {"max_arc_deg_start", "max_arc_deg_end", "steps"}: each scene's views at
+        # most that angle from its first view, widening linearly from start to end over the first steps
+        "curriculum": None,
         "categories": "seen",  # co3d
         "split": "train",  # co3d
         "subset": "fewview_dev",  # co3d
@@ -138,6 +145,9 @@ def load_config(config: str | os.PathLike | dict) -> dict:
         raise ValueError(f"data.n_views {nv} must lie in 1..max_images={top}")
     if data["source"] == "fixed" and not 1 <= hi <= data["views"]:
         raise ValueError(f"data.n_views {nv} must lie in 1..data.views={data['views']} (source 'fixed')")
+    if data["style"] not in STYLES:
+        raise ValueError(f"data.style must be one of {STYLES}, got {data['style']!r}")
+    _check_curriculum(data)
     for key in ("real_ratio", "wide_prob"):
         if isinstance(data[key], bool) or not isinstance(data[key], int | float) or not 0 <= data[key] <= 1:
             raise ValueError(f"data.{key} must be a number in [0, 1], got {data[key]!r}")
@@ -150,6 +160,22 @@ def load_config(config: str | os.PathLike | dict) -> dict:
         raise ValueError(f"amp must be 'bf16', 'fp16' or 'none', got {conf['amp']!r}")
     conf["val"] = val_lib.resolve_conf(conf["val"])
     return conf
+
+
+def _check_curriculum(data: dict) -> None:
+    cur, keys = data["curriculum"], ["max_arc_deg_end", "max_arc_deg_start", "steps"]
+    if cur is None:
+        return
+    if not isinstance(cur, dict) or sorted(cur) != keys:
+        raise ValueError(f"data.curriculum must be null or an object with exactly {keys}, got {cur!r}")
+    if data["source"] not in ("synthetic", "mix"):
+        raise ValueError(f"data.curriculum needs data.source 'synthetic' or 'mix', got {data['source']!r}")
+    for key in keys[:2]:
+        value = cur[key]
+        if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value <= 180:
+            raise ValueError(f"data.curriculum.{key} must be a number in (0, 180], got {value!r}")
+    if isinstance(cur["steps"], bool) or not isinstance(cur["steps"], int) or cur["steps"] < 1:
+        raise ValueError(f"data.curriculum.steps must be a positive int, got {cur['steps']!r}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -224,8 +250,17 @@ class StepBatches(torch.utils.data.Dataset):
         if n not in self._synthetic:
             d = self.data
             self._synthetic[n] = SyntheticDataset(2**62, n, d["seed"], d["augment"], self.crop, self.grid,
-                                                  d["render_size"], d["rig"], d["photo_dir"])
+                                                  d["render_size"], d["rig"], d["photo_dir"], d["style"])
         return self._synthetic[n]
+
+    def max_arc(self, step: int) -> float | None:
+        """``data.curriculum``: the largest angle (deg) from a synthetic sample's first view to its others
+        at ``step``; None without a curriculum."""
+        cur = self.data["curriculum"]
+        if cur is None:
+            return None
+        start, end = cur["max_arc_deg_start"], cur["max_arc_deg_end"]
+        return start + (end - start) * min(step / cur["steps"], 1.0)
 
     def indices(self, step: int) -> list[int]:
         base = (step * self.world + self.rank) * self.batch_size
@@ -247,10 +282,10 @@ class StepBatches(torch.utils.data.Dataset):
         scene = int(np.random.default_rng([self.data["seed"], epoch, 17]).permutation(S)[position % S])
         return self.real.sample(epoch * S + scene, n)
 
-    def _mixed_sample(self, position: int, n: int) -> dict:
+    def _mixed_sample(self, position: int, n: int, max_arc: float | None) -> dict:
         if self.is_real(position):
             return self._real_sample(position, n)
-        sample = self._synthetic_for(n)[position]
+        sample = self._synthetic_for(n).sample(position, max_arc)
         sample.pop("scene_seed")  # real samples have none: keep the keys equal for collation
         return sample
 
@@ -264,7 +299,8 @@ class StepBatches(torch.utils.data.Dataset):
         d = self.data
         if self.fixed is None:
             self.fixed = val_lib.load_scenes({"scenes": d["scenes"], "seed": d["seed"], "views": d["views"],
-                                              "render_size": d["render_size"], "n_views": [2]})
+                                              "render_size": d["render_size"], "n_views": [2],
+                                              "style": d["style"]})
         rng = np.random.default_rng([d["seed"], position, 19])
         scene = self.fixed[int(rng.integers(len(self.fixed)))]
         ids = rng.permutation(len(scene["images"]))[:n].tolist()
@@ -281,10 +317,10 @@ class StepBatches(torch.utils.data.Dataset):
 
         if self.real is not None:
             n = self.step_views(step)
-            return pad_collate([self._mixed_sample(p, n) for p in self.indices(step)])
+            return pad_collate([self._mixed_sample(p, n, self.max_arc(step)) for p in self.indices(step)])
         if self.finite is None:
             ds = self._synthetic_for(self.step_views(step))
-            return pad_collate([ds[i] for i in self.indices(step)])
+            return pad_collate([ds.sample(i, self.max_arc(step)) for i in self.indices(step)])
         L = len(self.finite)
         samples = []
         for p in self.indices(step):

@@ -87,6 +87,36 @@ def test_shipped_train_configs_resolve():
     assert modes["synthetic_cpu_regression"] == "regression"
     assert modes["synthetic_cpu_rt"] == "rt"
     assert modes["co3d_paper"] == "diffusion"
+    capture = train.load_config("capture_cpu")
+    assert capture["data"]["style"] == capture["val"]["style"] == "capture"
+
+
+def test_scene_style_and_curriculum():
+    conf = train.load_config(tiny(data={**TINY["data"], "style": "capture",
+                                        "curriculum": {"max_arc_deg_start": 10, "max_arc_deg_end": 90,
+                                                       "steps": 4}}))
+    batches = train.StepBatches(conf)
+    assert [batches.max_arc(s) for s in (0, 2, 4, 9)] == [10, 50, 90, 90]
+    ds = batches._synthetic_for(batches.step_views(0))
+    assert ds.style == "capture"
+    batch, expected = batches[0], [ds.sample(i, 10) for i in batches.indices(0)]
+    assert torch.equal(batch["images"], torch.stack([e["images"] for e in expected]))
+    assert not torch.equal(batch["R"], torch.stack([ds[i]["R"] for i in batches.indices(0)]))
+    scenes = val_lib.load_scenes({"scenes": 1, "views": 3, "n_views": [2, 3], "render_size": 32,
+                                  "style": "capture"})
+    from rayinit.data.synthetic import synthesize
+
+    assert np.array_equal(scenes[0]["images"][1], synthesize(0, 3, 32, style="capture").images[1])
+    bad = [({"style": "room"}, "data.style"), ({"curriculum": {"max_arc_deg_start": 10}}, "exactly"),
+           ({"curriculum": {"max_arc_deg_start": 0, "max_arc_deg_end": 90, "steps": 4}}, "in \\(0, 180\\]"),
+           ({"curriculum": {"max_arc_deg_start": 10, "max_arc_deg_end": 90, "steps": 0}}, "positive int"),
+           ({"source": "folder", "root": "x", "curriculum": {"max_arc_deg_start": 10, "max_arc_deg_end": 90,
+                                                            "steps": 4}}, "needs data.source")]
+    for data, match in bad:
+        with pytest.raises(ValueError, match=match):
+            train.load_config(tiny(data={**TINY["data"], **data}))
+    with pytest.raises(ValueError, match="validation style"):
+        train.load_config(tiny(val={**TINY["val"], "style": "room"}))
 
 
 DDP_SCRIPT = """
