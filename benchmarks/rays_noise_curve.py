@@ -1,7 +1,8 @@
-"""Accuracy of rays -> cameras (plain vs robust IRLS) against Gaussian noise on the rays.
+"""Accuracy of rays -> cameras (plain DLT, robust IRLS, centred principal point) against ray noise.
 
 Scenes: N cameras on a sphere (radius 2-4) looking near the origin, focal 1-2x a 224 px square crop
-(fx != fy) of a 640 x 480 image, normalised as in the paper (camera 0 R = I, |t_0| = 1). Noise
+(square pixels; ``--aspect-jitter a`` draws fy / fx in 1 +- a) of a 640 x 480 image, principal point at
+the image centre, normalised as in the paper (camera 0 R = I, |t_0| = 1). Noise
 N(0, sigma^2) is added to all six ray components (directions are renormalised by the solver);
 optionally a fraction of rays is replaced by random lines (outliers). Errors, median over all
 cameras: rotation (deg), centre distance / scene scale (centroid to farthest camera), |f - f_true| / f.
@@ -21,6 +22,7 @@ from rayinit.geometry import (
     cameras_to_rays,
     normalize_scene,
     rays_to_cameras,
+    rays_to_cameras_centred,
     rays_to_cameras_fixed_K,
     rays_to_cameras_robust,
 )
@@ -28,7 +30,7 @@ from rayinit.geometry import (
 F64 = torch.float64
 
 
-def make_scenes(scenes: int, n: int, gen: torch.Generator):
+def make_scenes(scenes: int, n: int, gen: torch.Generator, aspect_jitter: float = 0.0):
     """Stacked scenes: world-to-camera R, t (each scene normalised), K, boxes, scene ids."""
     Rs, ts = [], []
     for _ in range(scenes):
@@ -44,7 +46,7 @@ def make_scenes(scenes: int, n: int, gen: torch.Generator):
     m = scenes * n
     f = 224 * (1 + torch.rand(m, generator=gen, dtype=F64))
     K = torch.zeros(m, 3, 3, dtype=F64)
-    K[:, 0, 0], K[:, 1, 1] = f, f * (0.9 + 0.2 * torch.rand(m, generator=gen, dtype=F64))
+    K[:, 0, 0], K[:, 1, 1] = f, f * (1 + aspect_jitter * (2 * torch.rand(m, generator=gen, dtype=F64) - 1))
     K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = 320, 240, 1
     boxes = torch.tensor([[208.0, 128.0, 432.0, 352.0]], dtype=F64).expand(m, 4).contiguous()
     return torch.cat(Rs), torch.cat(ts), K, boxes, torch.arange(scenes).repeat_interleave(n)
@@ -82,24 +84,27 @@ def main() -> None:
     parser.add_argument("--cameras", type=int, default=8, help="cameras per scene (default 8)")
     parser.add_argument("--grid", type=int, default=16, help="rays per side (default 16)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--aspect-jitter", type=float, default=0.0, help="fy / fx drawn in 1 +- this")
     parser.add_argument("--plot", default=None, help="write a PNG plot to this path (needs matplotlib)")
     args = parser.parse_args()
     sigmas = [float(s) for s in args.sigmas.split(",")]
     fractions = [float(s) for s in args.outliers.split(",")]
 
     gen = torch.Generator().manual_seed(args.seed)
-    R, t, K, boxes, scene = make_scenes(args.scenes, args.cameras, gen)
+    R, t, K, boxes, scene = make_scenes(args.scenes, args.cameras, gen, args.aspect_jitter)
+    sizes = torch.tensor([[640, 480]]).expand(K.shape[0], 2)
     rays = cameras_to_rays(R, t, K, boxes, args.grid)
     c = camera_centers(R, t)
     scale = scene_scale(c, scene)
-    solvers = {"plain": rays_to_cameras, "robust": rays_to_cameras_robust}
+    solvers = {"plain": rays_to_cameras, "robust": rays_to_cameras_robust,
+               "centred": lambda r, b, g: rays_to_cameras_centred(r, b, sizes, g)}
     print(f"{args.scenes} scenes x {args.cameras} cameras x {args.grid**2} rays, float64, medians;")
     print("fixed_K: rotation with the true K given (rays_to_cameras_fixed_K), for reference")
     results: dict[tuple[float, str], list[tuple[float, float, float]]] = {}
     for frac in fractions:
         print(f"\noutlier fraction {frac:g}")
-        pr = f"{'plain':>9} {'robust':>9}"
-        print(f"{'sigma':>6} | {'rot deg':^29} | {'centre / scale':^19} | {'focal rel':^19}")
+        pr = f"{'plain':>9} {'robust':>9} {'centred':>9}"
+        print(f"{'sigma':>6} | {'rot deg':^39} | {'centre / scale':^29} | {'focal rel':^29}")
         print(f"{'':>6} | {pr} {'fixed_K':>9} | {pr} | {pr}")
         for sigma in sigmas:
             noisy = corrupt(rays, sigma, frac, gen)
@@ -118,8 +123,8 @@ def main() -> None:
             Rf, _ = rays_to_cameras_fixed_K(noisy, K, boxes, args.grid)
             rot_fixed = rotation_error_deg(Rf, R).median().item()
             results.setdefault((frac, "fixed_K"), []).append((rot_fixed, math.nan, math.nan))
-            p, r = row["plain"], row["robust"]
-            groups = ([p[0], r[0], rot_fixed], [p[1], r[1]], [p[2], r[2]])
+            p, r, q = row["plain"], row["robust"], row["centred"]
+            groups = ([p[0], r[0], q[0], rot_fixed], [p[1], r[1], q[1]], [p[2], r[2], q[2]])
             print(f"{sigma:6.3f} | " + " | ".join(" ".join(f"{v:9.4f}" for v in grp) for grp in groups))
 
     if args.plot:
@@ -130,7 +135,7 @@ def main() -> None:
 
         fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
         titles = ["rotation error (deg)", "centre error / scene scale", "focal error (relative)"]
-        styles = (("plain", "C0", "o"), ("robust", "C1", "s"), ("fixed_K", "C2", "^"))
+        styles = (("plain", "C0", "o"), ("robust", "C1", "s"), ("centred", "C3", "D"), ("fixed_K", "C2", "^"))
         for k, ax in enumerate(axes):
             for i, frac in enumerate(fractions):
                 for name, color, marker in styles:
