@@ -1,9 +1,10 @@
 """Procedural multi-view renders with exact cameras: random object, texture, background, light and rig.
 
 ``synthesize(seed, n_views)`` is the entry point. Rendering casts one ray per pixel centre (j + 0.5, i + 0.5)
-with open3d's ``RaycastingScene`` (embree), shades with Lambert + hemispheric ambient + optional Blinn-Phong
-highlight and cast shadows, and fills the background from a direction-dependent environment, so every view
-agrees with its camera (internal convention, ``rayinit.conventions``) to float32 precision.
+(``rayinit.data.raycast``: open3d's embree where it is installed, else torch), shades with Lambert +
+hemispheric ambient + optional Blinn-Phong highlight and cast shadows, and fills the background from a
+direction-dependent environment, so every view agrees with its camera (internal convention,
+``rayinit.conventions``) to float32 precision. "Same seed, same bytes" holds for one backend.
 
 Two scene styles: "floating" (the object alone in an environment at infinity, any orientation) and
 "capture" (``rayinit.data.capture``: the object upright on a table or floor in a room, with props,
@@ -16,13 +17,13 @@ from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
-import open3d as o3d
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from rayinit.conventions import intrinsics_matrix, world_to_camera_from_centers
 from rayinit.data import STYLES
 from rayinit.data.capture import Surroundings, furnish, upright
+from rayinit.data.raycast import Raycaster, make_raycaster
 from rayinit.data.shapes import ObjectMesh, random_object, sample_surface
 from rayinit.data.textures import (
     Environment,
@@ -107,15 +108,6 @@ def random_light(rng: np.random.Generator) -> Light:
                  shininess=rng.uniform(8, 64), shadows=bool(rng.random() < 0.8))
 
 
-def make_raycaster(vertices: np.ndarray, faces: np.ndarray) -> o3d.t.geometry.RaycastingScene:
-    """The ray-casting scene of one triangle mesh: vertices (V, 3), faces (F, 3); hits report the index
-    of the face (``primitive_ids``)."""
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
-                        o3d.core.Tensor(faces.astype(np.uint32)))
-    return scene
-
-
 def hull_points(vertices: np.ndarray) -> np.ndarray:
     """Vertices (H, 3) of the convex hull of ``vertices`` (V, 3)."""
     return vertices[ConvexHull(vertices).vertices]
@@ -133,7 +125,7 @@ class SynthScene:
     environment: Environment
     light: Light
     surroundings: Surroundings | None = None
-    raycaster: o3d.t.geometry.RaycastingScene = field(init=False, repr=False)
+    raycaster: Raycaster = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         meshes, self._materials, self._n_object = [self.mesh], list(self.materials), len(self.mesh.faces)
@@ -208,8 +200,8 @@ class SynthScene:
             origins.append(np.broadcast_to(cameras.centers[i].astype(np.float32), dirs[-1].shape))
         ids = np.concatenate([x.reshape(-1) for x in ids])
         rays = np.concatenate([np.concatenate(origins), np.concatenate(dirs)], axis=1)
-        hits = self.raycaster.cast_rays(o3d.core.Tensor(rays)) if len(rays) else {}
-        t_hit = hits["t_hit"].numpy() if len(rays) else np.zeros(0, np.float32)
+        hits = self.raycaster.cast_rays(rays)
+        t_hit = hits["t_hit"]
         hit = np.flatnonzero(np.isfinite(t_hit))
         images = self._background(cameras, w, h).reshape(-1, 3)
         masks = np.zeros(n * h * w, bool)
@@ -218,8 +210,7 @@ class SynthScene:
             r = rays[hit]
             o, d = np.ascontiguousarray(r[:, :3].T), np.ascontiguousarray(r[:, 3:].T)
             images[ids[hit]] = self._shade(hit, o, d, t_hit[hit], hits).T
-            on_object = hit if self.surroundings is None else hit[hits["primitive_ids"].numpy()[hit]
-                                                                   < self._n_object]
+            on_object = hit if self.surroundings is None else hit[hits["primitive_ids"][hit] < self._n_object]
             masks[ids[on_object]] = True
             depths[ids[hit]] = t_hit[hit]
         rgb = cv2.convertScaleAbs(images.reshape(n * h, w, 3), alpha=255.0)  # round and saturate to uint8
@@ -256,8 +247,8 @@ class SynthScene:
     def _shade(self, hit: np.ndarray, o: np.ndarray, d: np.ndarray, t: np.ndarray, hits: dict) -> np.ndarray:
         """Colours (3, M) of ray hits: origins o (3, M), directions d (3, M), ray parameters t (M,)."""
         light = self.light
-        faces = hits["primitive_ids"].numpy()[hit].astype(np.int64)
-        uv = np.ascontiguousarray(hits["primitive_uvs"].numpy()[hit].T)
+        faces = hits["primitive_ids"][hit].astype(np.int64)
+        uv = np.ascontiguousarray(hits["primitive_uvs"][hit].T)
         bary = np.stack([1.0 - uv[0] - uv[1], uv[0], uv[1]])
         normal = _unit_rows(_interp(self._normals, self._faces[:, faces], bary))
         normal *= -np.sign((normal * d).sum(axis=0) + 1e-12)  # two-sided: face the camera
@@ -265,7 +256,7 @@ class SynthScene:
         ndl = np.maximum(mat3(ldir, normal), 0.0)
         if light.shadows:
             lit = np.flatnonzero(ndl > 0)
-            geo = hits["primitive_normals"].numpy()[hit[lit]]
+            geo = hits["primitive_normals"][hit[lit]]
             geo *= np.sign(np.einsum("mj,j->m", geo, ldir) + 1e-12)[:, None]
             shadow_rays = np.empty((len(lit), 6), np.float32)
             shadow_rays[:, :3] = (o[:, lit] + d[:, lit] * t[lit]).T + 2e-3 * geo
@@ -286,9 +277,9 @@ class SynthScene:
         """Whether shadow rays (M, 6) hit a shadow caster: any face, or with surroundings the object, table
         and props (the first hit: the room encloses them all)."""
         if self.surroundings is None:
-            return self.raycaster.test_occlusions(o3d.core.Tensor(rays)).numpy().astype(bool)
-        hits = self.raycaster.cast_rays(o3d.core.Tensor(rays))
-        return np.isfinite(hits["t_hit"].numpy()) & (hits["primitive_ids"].numpy() < self._occluders)
+            return self.raycaster.test_occlusions(rays)
+        hits = self.raycaster.cast_rays(rays)
+        return np.isfinite(hits["t_hit"]) & (hits["primitive_ids"] < self._occluders)
 
 
 def _interp(attr: np.ndarray, fv: np.ndarray, bary: np.ndarray) -> np.ndarray:
