@@ -3,7 +3,7 @@
 import pytest
 
 from rayinit.cli import main
-from rayinit.models.raymodel import WEIGHTS_DIR
+from rayinit.models.loading import WEIGHTS_DIR
 
 
 def test_demo_end_to_end(tmp_path, capsys):

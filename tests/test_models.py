@@ -17,9 +17,9 @@ from rayinit.models import (
     count_parameters,
     load_dinov2_state_dict,
     load_model,
+    loading,
     predict_cameras,
     prepare_inputs,
-    raymodel,
     resolve_config,
     save_model,
 )
@@ -353,7 +353,7 @@ def test_checkpoint_errors(tmp_path):
 def test_missing_model_name_is_clear(monkeypatch, tmp_path):
     with pytest.raises(FileNotFoundError, match=r"no_such_model\.safetensors.*shipped models: default"):
         load_model("no_such_model")
-    monkeypatch.setattr(raymodel, "WEIGHTS_DIR", tmp_path)
+    monkeypatch.setattr(loading, "WEIGHTS_DIR", tmp_path)
     with pytest.raises(FileNotFoundError, match=r"default\.safetensors.*shipped models: none.*train"):
         load_model("default")
 

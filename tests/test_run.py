@@ -371,7 +371,7 @@ def test_partial_registration_places_the_rest_by_similarity(tmp_path, monkeypatc
 
 
 def default_model() -> Path:
-    from rayinit.models.raymodel import WEIGHTS_DIR
+    from rayinit.models.loading import WEIGHTS_DIR
 
     path = WEIGHTS_DIR / "default.safetensors"
     if not path.is_file():

@@ -8,13 +8,11 @@
 from rayinit.models.backbones import DinoV2, SmallCNN, load_dinov2_state_dict
 from rayinit.models.diffusion import NoiseScheduler, ddim_sample, ddpm_sample
 from rayinit.models.dit import RayDiT
+from rayinit.models.loading import check_device, load_model, predict_cameras
 from rayinit.models.raymodel import (
     RayModel,
     build_model,
-    check_device,
     count_parameters,
-    load_model,
-    predict_cameras,
     prepare_inputs,
     rays_to_prediction,
     resolve_config,

@@ -25,13 +25,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from rayinit.config_files import read_json_config
-from rayinit.jsonfile import read_json
 from rayinit.models.backbones import DinoV2, build_backbone
 from rayinit.models.diffusion import NoiseScheduler, ddim_sample, ddpm_sample, project_rays
 from rayinit.models.dit import RayDiT
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "model"
-WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 DINOV2_ENV = "RAYINIT_DINOV2_WEIGHTS"
 PYTORCH3D_TO_INTERNAL_WORLD = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))  # see reference.py
 
@@ -368,7 +366,8 @@ def build_model(config: dict | str | Path, dinov2_weights: str | Path | None = N
 # checkpoints
 
 
-def _strip_suffix(path: str | Path) -> Path:
+def strip_suffix(path: str | Path) -> Path:
+    """A model file's stem: ``x.safetensors`` or ``x.json`` -> ``x``; anything else as is."""
     path = Path(path)
     return path.with_suffix("") if path.suffix in (".safetensors", ".json") else path
 
@@ -377,7 +376,7 @@ def save_model(model: RayModel, path: str | Path, training: dict | None = None) 
     """Write ``path.safetensors`` (the full state dict) and ``path.json`` ({"config", "training"})."""
     from safetensors.torch import save_file
 
-    stem = _strip_suffix(path)
+    stem = strip_suffix(path)
     stem.parent.mkdir(parents=True, exist_ok=True)
     sd = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
     weights, meta = stem.with_name(stem.name + ".safetensors"), stem.with_name(stem.name + ".json")
@@ -411,75 +410,6 @@ def load_state_dict_strict(model: RayModel, sd: dict[str, Tensor], source: str) 
                 parts.append(f"{label}: {shown}")
         raise ValueError("; ".join(parts))
     model.load_state_dict(sd, strict=True)
-
-
-def _load_safetensors_model(weights: Path, device: str | torch.device) -> RayModel:
-    from safetensors.torch import load_file
-
-    meta = weights.with_suffix(".json")
-    if not weights.is_file():
-        raise FileNotFoundError(f"model weights not found: {weights}")
-    if not meta.is_file():
-        raise FileNotFoundError(f"model config not found: {meta} (written beside the weights by save_model)")
-    info = read_json(meta, "model config")
-    if not isinstance(info, dict) or not isinstance(info.get("config"), dict):
-        raise ValueError(f"{meta}: no 'config' entry; not a rayinit model file")
-    try:
-        model = RayModel(info["config"])
-    except (TypeError, KeyError, RuntimeError) as err:  # ValueError already names the entry
-        raise ValueError(f"{meta}: invalid model config ({type(err).__name__}: {err})") from None
-    try:
-        state = load_file(str(weights))
-    except Exception as err:  # safetensors raises SafetensorError (or OSError) for damaged files
-        raise ValueError(f"{weights}: not a readable .safetensors file ({err})") from None
-    load_state_dict_strict(model, state, str(weights))
-    model.training_info = info.get("training", {})
-    return model.to(device).eval()
-
-
-def check_device(device: str | torch.device) -> torch.device:
-    """``device`` as a torch.device that works here; ValueError (one line) for a malformed name or a
-    device this machine or this torch build lacks (e.g. cuda without a GPU)."""
-    try:
-        dev = torch.device(device)
-        torch.empty(0, device=dev)
-    except (RuntimeError, AssertionError, ValueError, TypeError) as err:
-        reason = str(err).strip().split(". ")[0][:160] or type(err).__name__
-        raise ValueError(f"device {str(device)!r} is not usable here ({reason})") from None
-    return dev
-
-
-def load_model(name_or_path: str | Path | RayModel = "default",
-               device: str | torch.device = "cpu") -> RayModel:
-    """A model for inference, in eval mode on ``device``, from:
-
-    - a RayModel (moved to ``device``);
-    - ``x.safetensors`` (or its stem ``x``) with its config ``x.json`` beside it (``save_model``);
-    - a reference RayDiffusion checkpoint: its model folder (``models/co3d_diffusion``, holding
-      ``checkpoints/*.pth`` and ``hydra/config.yaml``) or a ``.pth`` inside it (see reference.py);
-    - a name, resolved to ``rayinit/weights/<name>.safetensors`` (the shipped ``default``).
-    """
-    device = check_device(device)
-    if isinstance(name_or_path, RayModel):
-        return name_or_path.to(device).eval()
-    path = Path(name_or_path)
-    if path.suffix == ".pth" or path.is_dir():
-        from rayinit.models.reference import load_reference
-
-        return load_reference(path, device=device)
-    stem = _strip_suffix(path)
-    weights = stem.with_name(stem.name + ".safetensors")
-    if weights.is_file() or len(path.parts) > 1 or path.suffix:
-        return _load_safetensors_model(weights, device)
-    weights = WEIGHTS_DIR / f"{path.name}.safetensors"
-    if not weights.is_file():
-        shipped = ", ".join(sorted(p.stem for p in WEIGHTS_DIR.glob("*.safetensors"))) or "none"
-        raise FileNotFoundError(
-            f"no model named {path.name!r}: {weights} (+ .json) does not exist (shipped models: {shipped}). "
-            "Pass the path of a model file (.safetensors + .json) or of a reference RayDiffusion checkpoint "
-            "folder (models/co3d_diffusion), or train one (scripts/train_default.sh, rayinit train)"
-        )
-    return _load_safetensors_model(weights, device)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -581,57 +511,3 @@ def rays_to_prediction(rays: Tensor, crop_boxes: Tensor, grid: int, robust: bool
         R, t, K = fit(rays, boxes, grid)
     score = (geometry.cameras_to_rays(R, t, K, boxes, grid) - rays).norm(dim=-1).mean()
     return {"R": R.numpy(), "t": t.numpy(), "K": K.numpy(), "score": float(score), "rays": rays.numpy()}
-
-
-def predict_cameras(images, boxes=None, model: str | Path | RayModel = "default", method: str = "diffusion",
-                    samples: int = 1, device: str | torch.device = "cpu", seed: int = 0,
-                    steps: int | None = None, robust: bool = True, intrinsics: str = "centred") -> list[dict]:
-    """Cameras for N >= 2 images of one object: a list of predictions, best (lowest score) first.
-
-    Each: "R" (N, 3, 3), "t" (N, 3) world-to-camera OpenCV in the model's normalised world (camera 0
-    ~ R = I, |t_0| ~ 1); "K" (N, 3, 3) in pixels of each ORIGINAL image; "score" (see
-    ``rays_to_prediction``; NaN for the R+T baseline); "rays"; "crop_boxes"; "image_sizes".
-    ``method`` "diffusion" (DDPM to t = 29, or DDIM with ``steps``) or "regression" (one step; always
-    used by ray-regression models); ``samples`` x_T draws from ``seed``, batched. A sample whose rays
-    admit no camera (degenerate) is dropped with a warning; RuntimeError if all are. ``intrinsics``
-    "centred" puts each principal point at its image centre (the robust default, see
-    ``rays_to_prediction``), "free" fits the paper's full homography.
-    """
-    import warnings
-
-    net = load_model(model, device)
-    if method not in ("diffusion", "regression"):
-        raise ValueError(f"method must be 'diffusion' or 'regression', got {method!r}")
-    if not isinstance(samples, int) or samples < 1:
-        raise ValueError(f"samples must be a positive int, got {samples!r}")
-    if steps is not None and (not isinstance(steps, int) or steps < 1):
-        raise ValueError(f"steps must be None or a positive int, got {steps!r}")
-    if intrinsics not in ("centred", "free"):
-        raise ValueError(f"intrinsics must be 'centred' or 'free', got {intrinsics!r}")
-    inputs = prepare_inputs(images, boxes, net.config["image_size"], net.grid)
-    extra = {"crop_boxes": inputs["crop_boxes"].numpy(), "image_sizes": inputs["image_sizes"].numpy()}
-    generator = torch.Generator().manual_seed(int(seed))
-    crops = inputs["images"].to(device)
-    if net.mode == "rt":
-        ndc = inputs["ndc"].float()
-        R, t, K = net.predict_rt(ndc, inputs["crop_boxes"], images=crops, generator=generator)
-        cams = {k: v.double().cpu().numpy() for k, v in (("R", R), ("t", t), ("K", K))}
-        return [{**cams, "score": float("nan"), "rays": None, **extra}]
-    if net.mode == "regression":
-        method = "regression"
-    rays = net.sample(inputs["ndc"].float(), images=crops, samples=samples, method=method, steps=steps,
-                      generator=generator)
-    rays = net.to_internal_rays(rays.float())
-    preds, errors = [], []
-    for k in range(samples):
-        try:
-            sizes = inputs["image_sizes"] if intrinsics == "centred" else None
-            preds.append({**rays_to_prediction(rays[k], inputs["crop_boxes"], net.grid, robust, sizes),
-                          **extra})
-        except ValueError as err:
-            errors.append(f"sample {k}: {err}")
-    if errors:
-        warnings.warn("dropped degenerate samples: " + "; ".join(errors), RuntimeWarning, stacklevel=2)
-    if not preds:
-        raise RuntimeError("the model's rays admit no pinhole camera for any sample: " + "; ".join(errors))
-    return sorted(preds, key=lambda p: p["score"])

@@ -1,0 +1,147 @@
+"""Loading ray models for inference (own files, shipped names, reference checkpoints) and
+``predict_cameras``, which loads one and predicts.
+
+``load_model`` takes a RayModel, ``x.safetensors`` (or its stem) with ``x.json`` beside it (written by
+``rayinit.models.raymodel.save_model``), a reference RayDiffusion model folder or ``.pth``
+(``rayinit.models.reference``), or a shipped name under ``rayinit/weights``. This module sits above
+both ``raymodel`` and ``reference``; neither imports it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from rayinit.jsonfile import read_json
+from rayinit.models.raymodel import (
+    RayModel,
+    load_state_dict_strict,
+    prepare_inputs,
+    rays_to_prediction,
+    strip_suffix,
+)
+from rayinit.models.reference import load_reference
+
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+
+
+def _load_safetensors_model(weights: Path, device: str | torch.device) -> RayModel:
+    from safetensors.torch import load_file
+
+    meta = weights.with_suffix(".json")
+    if not weights.is_file():
+        raise FileNotFoundError(f"model weights not found: {weights}")
+    if not meta.is_file():
+        raise FileNotFoundError(f"model config not found: {meta} (written beside the weights by save_model)")
+    info = read_json(meta, "model config")
+    if not isinstance(info, dict) or not isinstance(info.get("config"), dict):
+        raise ValueError(f"{meta}: no 'config' entry; not a rayinit model file")
+    try:
+        model = RayModel(info["config"])
+    except (TypeError, KeyError, RuntimeError) as err:  # ValueError already names the entry
+        raise ValueError(f"{meta}: invalid model config ({type(err).__name__}: {err})") from None
+    try:
+        state = load_file(str(weights))
+    except Exception as err:  # safetensors raises SafetensorError (or OSError) for damaged files
+        raise ValueError(f"{weights}: not a readable .safetensors file ({err})") from None
+    load_state_dict_strict(model, state, str(weights))
+    model.training_info = info.get("training", {})
+    return model.to(device).eval()
+
+
+def check_device(device: str | torch.device) -> torch.device:
+    """``device`` as a torch.device that works here; ValueError (one line) for a malformed name or a
+    device this machine or this torch build lacks (e.g. cuda without a GPU)."""
+    try:
+        dev = torch.device(device)
+        torch.empty(0, device=dev)
+    except (RuntimeError, AssertionError, ValueError, TypeError) as err:
+        reason = str(err).strip().split(". ")[0][:160] or type(err).__name__
+        raise ValueError(f"device {str(device)!r} is not usable here ({reason})") from None
+    return dev
+
+
+def load_model(name_or_path: str | Path | RayModel = "default",
+               device: str | torch.device = "cpu") -> RayModel:
+    """A model for inference, in eval mode on ``device``, from:
+
+    - a RayModel (moved to ``device``);
+    - ``x.safetensors`` (or its stem ``x``) with its config ``x.json`` beside it (``save_model``);
+    - a reference RayDiffusion checkpoint: its model folder (``models/co3d_diffusion``, holding
+      ``checkpoints/*.pth`` and ``hydra/config.yaml``) or a ``.pth`` inside it (see reference.py);
+    - a name, resolved to ``rayinit/weights/<name>.safetensors`` (the shipped ``default``).
+    """
+    device = check_device(device)
+    if isinstance(name_or_path, RayModel):
+        return name_or_path.to(device).eval()
+    path = Path(name_or_path)
+    if path.suffix == ".pth" or path.is_dir():
+        return load_reference(path, device=device)
+    stem = strip_suffix(path)
+    weights = stem.with_name(stem.name + ".safetensors")
+    if weights.is_file() or len(path.parts) > 1 or path.suffix:
+        return _load_safetensors_model(weights, device)
+    weights = WEIGHTS_DIR / f"{path.name}.safetensors"
+    if not weights.is_file():
+        shipped = ", ".join(sorted(p.stem for p in WEIGHTS_DIR.glob("*.safetensors"))) or "none"
+        raise FileNotFoundError(
+            f"no model named {path.name!r}: {weights} (+ .json) does not exist (shipped models: {shipped}). "
+            "Pass the path of a model file (.safetensors + .json) or of a reference RayDiffusion checkpoint "
+            "folder (models/co3d_diffusion), or train one (scripts/train_default.sh, rayinit train)"
+        )
+    return _load_safetensors_model(weights, device)
+
+
+def predict_cameras(images, boxes=None, model: str | Path | RayModel = "default", method: str = "diffusion",
+                    samples: int = 1, device: str | torch.device = "cpu", seed: int = 0,
+                    steps: int | None = None, robust: bool = True, intrinsics: str = "centred") -> list[dict]:
+    """Cameras for N >= 2 images of one object: a list of predictions, best (lowest score) first.
+
+    Each: "R" (N, 3, 3), "t" (N, 3) world-to-camera OpenCV in the model's normalised world (camera 0
+    ~ R = I, |t_0| ~ 1); "K" (N, 3, 3) in pixels of each ORIGINAL image; "score" (see
+    ``rays_to_prediction``; NaN for the R+T baseline); "rays"; "crop_boxes"; "image_sizes".
+    ``method`` "diffusion" (DDPM to t = 29, or DDIM with ``steps``) or "regression" (one step; always
+    used by ray-regression models); ``samples`` x_T draws from ``seed``, batched. A sample whose rays
+    admit no camera (degenerate) is dropped with a warning; RuntimeError if all are. ``intrinsics``
+    "centred" puts each principal point at its image centre (the robust default, see
+    ``rays_to_prediction``), "free" fits the paper's full homography.
+    """
+    import warnings
+
+    net = load_model(model, device)
+    if method not in ("diffusion", "regression"):
+        raise ValueError(f"method must be 'diffusion' or 'regression', got {method!r}")
+    if not isinstance(samples, int) or samples < 1:
+        raise ValueError(f"samples must be a positive int, got {samples!r}")
+    if steps is not None and (not isinstance(steps, int) or steps < 1):
+        raise ValueError(f"steps must be None or a positive int, got {steps!r}")
+    if intrinsics not in ("centred", "free"):
+        raise ValueError(f"intrinsics must be 'centred' or 'free', got {intrinsics!r}")
+    inputs = prepare_inputs(images, boxes, net.config["image_size"], net.grid)
+    extra = {"crop_boxes": inputs["crop_boxes"].numpy(), "image_sizes": inputs["image_sizes"].numpy()}
+    generator = torch.Generator().manual_seed(int(seed))
+    crops = inputs["images"].to(device)
+    if net.mode == "rt":
+        ndc = inputs["ndc"].float()
+        R, t, K = net.predict_rt(ndc, inputs["crop_boxes"], images=crops, generator=generator)
+        cams = {k: v.double().cpu().numpy() for k, v in (("R", R), ("t", t), ("K", K))}
+        return [{**cams, "score": float("nan"), "rays": None, **extra}]
+    if net.mode == "regression":
+        method = "regression"
+    rays = net.sample(inputs["ndc"].float(), images=crops, samples=samples, method=method, steps=steps,
+                      generator=generator)
+    rays = net.to_internal_rays(rays.float())
+    preds, errors = [], []
+    for k in range(samples):
+        try:
+            sizes = inputs["image_sizes"] if intrinsics == "centred" else None
+            preds.append({**rays_to_prediction(rays[k], inputs["crop_boxes"], net.grid, robust, sizes),
+                          **extra})
+        except ValueError as err:
+            errors.append(f"sample {k}: {err}")
+    if errors:
+        warnings.warn("dropped degenerate samples: " + "; ".join(errors), RuntimeWarning, stacklevel=2)
+    if not preds:
+        raise RuntimeError("the model's rays admit no pinhole camera for any sample: " + "; ".join(errors))
+    return sorted(preds, key=lambda p: p["score"])
