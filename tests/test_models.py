@@ -281,6 +281,19 @@ def test_overfit_one_scene(mode):
 # R+T baseline
 
 
+def test_loss_targets_stay_float32_under_bf16_autocast(monkeypatch):
+    """Under autocast (bf16 training on CUDA) the rays, noise and loss stay float32: a network that
+    answers 0 gives exactly the mean squared ray, not that of rays rounded to bf16 (~1e-3 off)."""
+    model = RayModel(tiny_config())
+    batch = batch_of(make_scene(3, grid=4))
+    zeros = lambda x, t, valid=None: torch.zeros((*x.shape[:-1], 6), dtype=torch.bfloat16)  # noqa: E731
+    monkeypatch.setattr(model.ray_predictor, "forward", zeros)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss = model(batch)["loss"]
+    assert loss.dtype == torch.float32
+    assert torch.allclose(loss, batch["rays"].pow(2).mean(), rtol=1e-6)
+
+
 def test_rt_baseline_loss_and_cameras():
     torch.manual_seed(0)
     model = RayModel(tiny_config("rt"))

@@ -230,17 +230,18 @@ class RayModel(nn.Module):
         B = feats.shape[0]
         if self.mode == "rt":
             return self._rt_loss(self.rt_forward(feats, ndc, valid), batch, valid)
-        rays = batch["rays"].to(feats.dtype)
+        rays = batch["rays"].to(torch.promote_types(feats.dtype, torch.float32))  # fp32 under autocast
         low = self.T - 1 if self.mode == "regression" else 0
         t = torch.randint(low, self.T, (B,), generator=generator).to(feats.device)
         noise = torch.randn(rays.shape, generator=generator).to(rays)
         x_t = self.noise_scheduler.q_sample(rays, t, noise)
         pred = self.ray_predictor(self._trunk_input(feats, x_t, ndc), t, valid)
         target = noise if self.config["prediction"] == "eps" else rays
-        err = (pred - target) ** 2
+        err = (pred.to(rays.dtype) - target) ** 2
         return {"loss": _masked_mean(err, valid), "t": t}
 
     def _rt_loss(self, out: Tensor, batch: dict, valid: Tensor | None) -> dict[str, Tensor]:
+        out = out.to(torch.promote_types(out.dtype, torch.float32))  # fp32 under autocast
         R_gt, t_gt, K_gt = (batch[k].to(out.dtype) for k in ("R", "t", "K"))
         boxes = batch["crop_boxes"].to(out.dtype)
         f_gt = K_gt[..., 0, 0] / ((boxes[..., 2] - boxes[..., 0]) / 2)
