@@ -80,6 +80,7 @@ DEFAULT_CONF: dict = {
     "seed": 0,
     "threads": None,  # torch CPU threads (None: leave as is)
     "num_workers": 1,  # DataLoader workers rendering / loading batches ahead
+    "worker_start": None,  # how workers start: "fork" | "spawn" | "forkserver" (None: the platform's default)
     "log_every": 10,
     "checkpoint_every": 200,
     "val_every": 1000,  # 0: never (except with --val-at-end)
@@ -156,6 +157,9 @@ def load_config(config: str | os.PathLike | dict) -> dict:
     for key in ("batch_size", "steps", "log_every", "checkpoint_every"):
         if not isinstance(conf[key], int) or conf[key] < 1:
             raise ValueError(f"train config {key} must be a positive int, got {conf[key]!r}")
+    if conf["worker_start"] not in (None, "fork", "spawn", "forkserver"):
+        raise ValueError("worker_start must be null, 'fork', 'spawn' or 'forkserver', "
+                         f"got {conf['worker_start']!r}")
     if conf["amp"] not in ("bf16", "fp16", "none"):
         raise ValueError(f"amp must be 'bf16', 'fp16' or 'none', got {conf['amp']!r}")
     conf["val"] = val_lib.resolve_conf(conf["val"])
@@ -617,7 +621,8 @@ def main(conf: dict | str | os.PathLike, out: str | os.PathLike | None = None, r
     loader = torch.utils.data.DataLoader(
         batches, batch_size=None, sampler=range(step, end), num_workers=conf["num_workers"],
         pin_memory=dev.type == "cuda", prefetch_factor=2 if conf["num_workers"] else None,
-        worker_init_fn=_worker_init if conf["num_workers"] else None)
+        worker_init_fn=_worker_init if conf["num_workers"] else None,
+        multiprocessing_context=conf["worker_start"] if conf["num_workers"] else None)
     t_session = time.perf_counter()
     bar = tqdm(total=end, initial=step, desc=f"train {conf['name']}", unit="step",
                disable=rank != 0 or not progress, file=sys.stderr,

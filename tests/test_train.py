@@ -198,5 +198,7 @@ def test_bad_config_and_missing_data_root(tmp_path, capsys):
         train.load_config(tiny(learning_rate=1.0))
     with pytest.raises(ValueError, match="needs data.root"):
         train.load_config(tiny(data={"source": "folder", "n_views": 2}))
+    with pytest.raises(ValueError, match="worker_start"):
+        train.load_config(tiny(worker_start="thread"))
     with pytest.raises(FileNotFoundError, match="--resume"):
         train.main(tiny(), tmp_path / "fresh", resume=True, progress=False)
