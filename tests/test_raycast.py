@@ -104,16 +104,11 @@ def test_backend_choice(monkeypatch):
 
 def test_synthetic_renders_without_open3d():
     code = ("import sys\n"
-            "class Block:\n"
-            "    def find_spec(self, name, path=None, target=None):\n"
-            "        if name.split('.')[0] == 'open3d':\n"
-            "            raise ModuleNotFoundError('blocked: ' + name)\n"
-            "sys.meta_path.insert(0, Block())\n"
             "from rayinit.data import raycast, synthetic\n"
             "assert raycast.backend_name() == 'torch'\n"
-            "v = synthetic.synthesize(0, 2, size=32)\n"
-            "assert v.masks.any() and 'open3d' not in sys.modules\n")
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+            "assert synthetic.synthesize(0, 2, size=32).masks.any() and 'open3d' not in sys.modules\n")
+    env = {**os.environ, "PYTHONPATH": f"{REPO}:{REPO / 'tests' / 'blocked'}", "BLOCKED_IMPORTS": "open3d",
+           "OMP_NUM_THREADS": "1"}
     env.pop(raycast.BACKEND_ENV, None)
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=120, env=env)
 
