@@ -13,6 +13,7 @@ import importlib
 import signal
 import sys
 import threading
+from collections.abc import Iterable
 
 # sub-command name -> module exposing ``register(subparsers)``; the parser it adds sets ``func``
 COMMANDS = {
@@ -25,15 +26,16 @@ COMMANDS = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(commands: Iterable[str] = COMMANDS) -> argparse.ArgumentParser:
+    """The parser with the sub-commands ``commands`` (importing only their modules)."""
     parser = argparse.ArgumentParser(
         prog="rayinit",
         description="Sparse-view camera initialisation: SfM first, ray diffusion where SfM fails; "
         "writes nerfstudio transforms.json and COLMAP models.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in COMMANDS.values():
-        importlib.import_module(module).register(sub)
+    for name in commands:
+        importlib.import_module(COMMANDS[name]).register(sub)
     return parser
 
 
@@ -47,7 +49,10 @@ def _terminate(signum, frame) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    first = next((a for a in argv if not a.startswith("-")), None)
+    # one command: import its module alone (``rayinit train`` then needs neither pycolmap nor open3d)
+    args = build_parser([first] if first in COMMANDS else COMMANDS).parse_args(argv)
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if in_main else None
     try:

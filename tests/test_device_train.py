@@ -46,6 +46,14 @@ def test_dry_run_writes_the_returned_files(tmp_path):
     assert "device_train:" in (out / "log.txt").read_text()
 
 
+def test_rayinit_train_runs_without_them(tmp_path):
+    env = {**without_device_missing_packages(), "PYTHONPATH": f"{REPO}:{REPO / 'tests' / 'blocked'}"}
+    cmd = [sys.executable, "-m", "rayinit.cli", "train", "--config", "tiny_test", "--max-steps", "1",
+           "--out", str(tmp_path / "run"), "--no-progress"]
+    subprocess.run(cmd, cwd=REPO, env=env, check=True, timeout=120, capture_output=True)
+    assert (tmp_path / "run" / "latest.safetensors").is_file()
+
+
 def test_plan_steps_and_export_dtype():
     assert device_train.plan_steps(10, 0.5, 5.0, 105.0) == 10 + 194  # 3% margin
     assert device_train.plan_steps(10, 0.1, 5.0, 2.0) == 10
