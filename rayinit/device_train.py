@@ -3,9 +3,11 @@
 Made for the device tool's machines (one H100/H200, 16 cores, no network; torch, numpy, scipy, OpenCV,
 Pillow and safetensors but no open3d, pycolmap or trimesh): it renders its synthetic data there
 (DataLoader workers, ``rayinit.data.raycast``'s torch ray caster), trains with ``rayinit.train.main``
-and leaves in ``--out`` only files that come back (flat, each <= 16 MiB):
+and leaves in ``--out`` only files that come back (flat, at most 8, each <= 16 MiB):
 
-    model.safetensors + model.json   final weights (float32, or float16 where float32 exceeds 16 MiB)
+    model.json + model.safetensors   final weights: float32, or float16 where float32 exceeds 56 MiB;
+      or model-0000i-of-0000K...     split into shards <= 16 MiB where larger (``rayinit.models.shards``
+                                     joins them: python -m rayinit.models.shards OUT/model DST)
     metrics.csv                      rayinit.train's log: step, loss, lr, sec_per_step
     summary.json                     steps, samples/s, wall times, GPU, render probes, the train config
 
@@ -38,9 +40,10 @@ import torch
 
 from rayinit import train
 from rayinit.data.raycast import DEVICE_ENV, backend_name
-from rayinit.models import RayModel
+from rayinit.models import RayModel, shards
 
-MAX_FILE_BYTES = 16 * 2**20  # the device tool returns files up to 16 MiB
+MAX_FILE_MIB = 16.0  # the device tool returns files up to 16 MiB, 8 files and 64 MiB in all
+SHARDS_PER_BUDGET = 3.5  # weights up to 3.5 files' worth: at most 4 shards, room for the other files
 RESERVE_S = 20.0  # before the deadline: final checkpoint, export, summary, exit
 DRY_MODEL = {"image_size": 32, "grid": 2,
              "backbone": {"name": "cnn", "feature_dim": 16, "channels": [8, 8, 8]},
@@ -63,20 +66,22 @@ def device_config(config: str, dry_run: bool, workers: int, cuda: bool) -> dict:
     return train.load_config(conf)  # validates the changes
 
 
-def export_dtype(n_bytes: int) -> str:
-    """float32 if weights of ``n_bytes`` (float32) fit in one returned file, else float16 if they do."""
-    if n_bytes <= MAX_FILE_BYTES * 0.98:
+def export_dtype(n_bytes: int, max_file: int) -> str:
+    """float32 if weights of ``n_bytes`` (in float32) fit in ``SHARDS_PER_BUDGET`` files of ``max_file``
+    bytes, else float16 if they do; ValueError if not even that."""
+    room = SHARDS_PER_BUDGET * max_file
+    if n_bytes <= room:
         return "float32"
-    if n_bytes / 2 <= MAX_FILE_BYTES * 0.98:
+    if n_bytes / 2 <= room:
         return "float16"
-    raise ValueError(f"the model's weights take {n_bytes / 2**20:.1f} MiB in float32, over 2 x 16 MiB: a "
-                     "returned file holds at most 16 MiB; choose a smaller model")
+    raise ValueError(f"the model's weights take {n_bytes / 2**20:.1f} MiB in float32, more than twice the "
+                     f"{room / 2**20:.0f} MiB that can come back; choose a smaller model")
 
 
-def step_times(metrics: Path) -> list[float]:
-    """sec_per_step of each row of a metrics.csv written with log_every 1 (row k: time of step k)."""
+def read_metrics(metrics: Path) -> list[dict]:
+    """The training rows (those with a loss) of a metrics.csv written with log_every 1: row k is step k."""
     with open(metrics, newline="") as f:
-        return [float(r["sec_per_step"]) for r in csv.DictReader(f) if r.get("sec_per_step")]
+        return [r for r in csv.DictReader(f) if r.get("loss")]
 
 
 def plan_steps(done: int, sec_per_step: float, startup_s: float, left_s: float) -> int:
@@ -99,7 +104,7 @@ def probe(conf: dict, render: str, run_dir: Path, seconds: float, device: str) -
     t = time.time()
     res = train.main(render_env(render, conf), run_dir, max_minutes=seconds / 60, steps=10**6,
                      device=device, progress=False)
-    times = step_times(run_dir / "metrics.csv")
+    times = [float(r["sec_per_step"]) for r in read_metrics(run_dir / "metrics.csv")]
     steady = statistics.fmean(times[len(times) // 2:])
     return {"render_device": render, "steps": res["step"], "wall_s": round(time.time() - t, 2),
             "startup_s": round(times[0], 3), "sec_per_step": round(steady, 5),
@@ -137,8 +142,9 @@ def main(argv: list[str] | None = None) -> int:
         conf["worker_start"] = args.worker_start
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    max_file = int(args.max_file_mib * 2**20)
     n_bytes = sum(t.numel() * 4 for t in RayModel(conf["model"]).state_dict().values())
-    dtype = export_dtype(n_bytes)
+    dtype = export_dtype(n_bytes, max_file)
     renders = ["cuda", "cpu"] if args.render_device == "auto" and cuda else [
         "cpu" if args.render_device == "auto" else args.render_device]
     if "cuda" in renders and not torch.cuda.is_available():
@@ -159,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
                          max_minutes=max(left, 1.0) / 60, device=device, export=out / "model",
                          export_dtype=dtype, progress=False)
         shutil.copy(best["run_dir"] / "metrics.csv", out / "metrics.csv")
+        last = read_metrics(out / "metrics.csv")[-1]
+    weights = shards.split(out / "model", max_file)
     samples = res["step"] * conf["batch_size"]
     summary = {
         "config": conf["name"], "dry_run": args.dry_run, "device": device,
@@ -167,14 +175,14 @@ def main(argv: list[str] | None = None) -> int:
         "render_device": best["render_device"], "probes": [{k: v for k, v in p.items() if k != "run_dir"}
                                                             for p in probes],
         "steps": res["step"], "planned_steps": steps, "stopped_early": res["stopped_early"],
-        "loss": res["loss"], "samples": samples, "train_s": round(res["wall_s"], 1),
+        "loss": float(last["loss"]), "samples": samples, "train_s": round(res["wall_s"], 1),
         "samples_per_s": round(samples / max(res["wall_s"], 1e-9), 2),
         "wall_s": round(time.time() - t0, 1), "budget_s": budget_s,
-        "weights": {"file": "model.safetensors", "dtype": dtype,
-                    "bytes": (out / "model.safetensors").stat().st_size},
+        "weights": {"files": [p.name for p in weights], "dtype": dtype,
+                    "bytes": sum(p.stat().st_size for p in weights)},
         "train_config": conf}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    too_big = [p.name for p in out.iterdir() if p.is_file() and p.stat().st_size > MAX_FILE_BYTES]
+    too_big = [p.name for p in out.iterdir() if p.is_file() and p.stat().st_size > max_file]
     if too_big or len(list(out.iterdir())) > 8:
         print(f"device_train: warning: {out} holds more than 8 files or files over 16 MiB ({too_big})",
               file=sys.stderr)
@@ -200,6 +208,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--workers", type=int, default=None, help="DataLoader workers (default: cores - 1)")
     parser.add_argument("--worker-start", choices=("fork", "spawn", "forkserver"), default=None,
                         help="how workers start (default: spawn for CUDA rendering, else the platform's)")
+    parser.add_argument("--max-file-mib", type=float, default=MAX_FILE_MIB,
+                        help="largest file that comes back, MiB (default 16; weights are split to fit)")
     parser.add_argument("--dry-run", action="store_true", help="CPU, tiny model and size, a few steps")
     return parser.parse_args(argv)
 

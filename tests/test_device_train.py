@@ -12,7 +12,8 @@ import torch
 
 from rayinit import device_train
 from rayinit.data import raycast
-from rayinit.models import load_model
+from rayinit.models import RayModel, load_model, save_model
+from rayinit.models.shards import join, split
 
 REPO = Path(__file__).resolve().parents[1]
 MISSING_ON_DEVICE = "open3d,pycolmap,trimesh"
@@ -29,19 +30,26 @@ def test_dry_run_writes_the_returned_files(tmp_path):
     out = tmp_path / "OUT"
     env = {**without_device_missing_packages(), "OUT": str(out)}
     # spawned workers, as for rendering on CUDA: they must start and import without the blocked packages
-    subprocess.run(["bash", "scripts/device_train.sh", "--dry-run", "--worker-start", "spawn"], cwd=REPO,
-                   env=env, check=True, timeout=300, capture_output=True)
-    files = {p.name for p in out.iterdir()}
-    assert files == {"model.safetensors", "model.json", "metrics.csv", "summary.json", "log.txt"}
-    summary = json.loads((out / "summary.json").read_text())
+    # and files of at most 50 KiB, so that the weights (130 KB) come back in 3 shards
+    cmd = ["bash", "scripts/device_train.sh", "--dry-run", "--worker-start", "spawn",
+           "--max-file-mib", "0.05"]
+    subprocess.run(cmd, cwd=REPO, env=env, check=True, timeout=300, capture_output=True)
+    shards = [f"model-0000{i}-of-00003.safetensors" for i in (1, 2, 3)]
+    others = {"model.json", "metrics.csv", "summary.json", "log.txt"}
+    assert {p.name for p in out.iterdir()} == {*shards, *others}
+    assert all(p.stat().st_size <= 0.05 * 2**20 for p in out.iterdir())
+    summary = json.loads((out / "summary.json").read_text(), parse_constant=pytest.fail)  # no NaN
     assert summary["dry_run"] and summary["raycaster"] == "torch" and summary["render_device"] == "cpu"
     probe = summary["probes"][0]
     assert summary["steps"] == summary["planned_steps"] == probe["steps"] + device_train.DRY_STEPS
     assert summary["samples"] == 2 * summary["steps"] and summary["samples_per_s"] > 0
-    assert summary["wall_s"] <= summary["budget_s"] and summary["weights"]["dtype"] == "float32"
+    assert summary["wall_s"] <= summary["budget_s"]
+    assert summary["weights"]["dtype"] == "float32" and summary["weights"]["files"] == shards
     with open(out / "metrics.csv", newline="") as f:
-        assert [int(r["step"]) for r in csv.DictReader(f)] == list(range(1, summary["steps"] + 1))
-    model = load_model(out / "model")
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == list(range(1, summary["steps"] + 1))
+    assert summary["loss"] == float(rows[-1]["loss"])
+    model = load_model(join(out / "model", tmp_path / "joined" / "model"))
     assert model.config["name"] == "dry_run" and model.training_info["step"] == summary["steps"]
     assert "device_train:" in (out / "log.txt").read_text()
 
@@ -57,10 +65,26 @@ def test_rayinit_train_runs_without_them(tmp_path):
 def test_plan_steps_and_export_dtype():
     assert device_train.plan_steps(10, 0.5, 5.0, 105.0) == 10 + 194  # 3% margin
     assert device_train.plan_steps(10, 0.1, 5.0, 2.0) == 10
-    assert device_train.export_dtype(10 * 2**20) == "float32"
-    assert device_train.export_dtype(20 * 2**20) == "float16"
-    with pytest.raises(ValueError, match="16 MiB"):
-        device_train.export_dtype(40 * 2**20)
+    mib = 2**20
+    assert device_train.export_dtype(40 * mib, 16 * mib) == "float32"  # the cpu model: 39 MiB, 3 shards
+    assert device_train.export_dtype(100 * mib, 16 * mib) == "float16"
+    with pytest.raises(ValueError, match="56 MiB"):
+        device_train.export_dtype(120 * mib, 16 * mib)
+
+
+def test_shards_split_and_join(tmp_path):
+    model = RayModel({"name": "t", "grid": 2, "image_size": 32, "transformer": {"hidden": 32, "depth": 2,
+                      "heads": 2, "mlp_ratio": 2.0, "max_images": 8},
+                      "backbone": {"name": "cnn", "feature_dim": 16, "channels": [8, 8, 8]}})
+    weights, _ = save_model(model, tmp_path / "m")
+    assert split(tmp_path / "m", 1 << 30) == [weights]  # small enough: left as it is
+    parts = split(tmp_path / "m", 100_000)
+    assert len(parts) > 1 and not weights.exists() and all(p.stat().st_size <= 100_000 for p in parts)
+    loaded = load_model(join(tmp_path / "m", tmp_path / "back" / "m"))
+    for k, v in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v), k
+    with pytest.raises(ValueError, match="more than a shard"):
+        split(tmp_path / "back" / "m", 1000)
 
 
 def test_a_failed_probe_falls_back_to_the_other_render_device(tmp_path, monkeypatch):
