@@ -268,7 +268,7 @@ def test_reference_rays_give_internal_cameras(tmp_path, monkeypatch, regression)
         return rays.float().unsqueeze(0).expand_as(x_t).clone()
 
     monkeypatch.setattr(model, "denoise", fake)
-    pred = predict_cameras(images, boxes, model=model, steps=3)[0]
+    pred = predict_cameras(images, boxes, model=model, steps=3, intrinsics="free")[0]
     assert seen["t"] == ([99] if regression else [99, 64, 29])
     assert np.allclose(pred["R"], R.numpy(), atol=1e-4)
     assert np.allclose(pred["t"], t.numpy(), atol=1e-3)
