@@ -81,6 +81,10 @@ confs = {
     "real_val": {"synthetic": None, "scenes": [], "split": "train_real", "n_views": [3, 5, 8], "draws": 5,
                  "seed": 0, "methods": ["diffusion", "colmap", "auto", "constant"], "run_conf": "default",
                  "sfm_threads": None},
+    # the learned prior against the no-information answer: held-out synthetic split + real validation split
+    "prior": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 224}, "scenes": [],
+              "split": "train_real", "n_views": [3, 5, 8], "draws": 3, "seed": 0,
+              "methods": ["diffusion", "constant"], "run_conf": "default", "sfm_threads": None},
     # the SfM strategies on the real validation split (one SfM thread: reruns give the same numbers)
     "sfm_real_val": {"synthetic": None, "scenes": [], "split": "train_real", "n_views": [3, 5, 8],
                      "draws": 5, "seed": 0, "methods": SFM_METHODS, "run_conf": "default", "sfm_threads": 1},
@@ -533,7 +537,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "(validation scenes of configs/splits/train_real.json, N = 3, 5, 8), sfm_real_val "
                         "(the SfM strategies, checked auto and the pipeline against COLMAP alone on those "
                         "scenes, one SfM thread), sfm_other (the same on fox, ethiopian_head and 512-px "
-                        "synthetic scenes)")
+                        "synthetic scenes), prior (a learned model against the no-information answer on "
+                        "the synthetic and the real validation split; add models with --method)")
     parser.add_argument("--quick", action="store_true", help="same as --conf quick")
     parser.add_argument("--scenes", nargs="*", default=None, metavar="DIR",
                         help="scene folders with known cameras (replace the conf's real scenes)")
