@@ -448,7 +448,7 @@ def main(conf: str | dict, output: str | os.PathLike, cache: str | os.PathLike |
     """Run the benchmark into ``output`` (see the module docstring); returns ``benchmark_report.write``'s
     dict. ``conf``: a name in ``confs`` or a dict over "full"; ``changes`` override its entries.
     ``baseline``: the label of the method paired differences are taken against (default: COLMAP alone
-    when it is among the methods)."""
+    when it is among the methods, else the no-information answer)."""
     from tqdm import tqdm
 
     from rayinit import benchmark_report as report
@@ -517,8 +517,8 @@ def main(conf: str | dict, output: str | os.PathLike, cache: str | os.PathLike |
     wanted = {(s.name, n, d, m) for s in scenes for n in conf["n_views"] for d in range(conf["draws"])
               for m in labels}
     records = [r for r in records if (r["scene"], r["n"], r["draw"], r["method"]) in wanted]
-    if baseline is None and LABELS["colmap"] in labels:
-        baseline = LABELS["colmap"]
+    if baseline is None:  # COLMAP alone where it ran, else the no-information answer
+        baseline = next((LABELS[k] for k in ("colmap", "constant") if LABELS[k] in labels), None)
     if baseline is not None and baseline not in labels:
         raise ValueError(f"baseline {baseline!r} is not a method of this run ({', '.join(labels)})")
     return report.write(output, records, meta, labels, conf["n_views"], baseline)
