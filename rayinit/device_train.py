@@ -195,7 +195,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m rayinit.device_train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, help="where the returned files go (the device tool's $OUT)")
-    parser.add_argument("--config", default="synthetic_cpu",
+    parser.add_argument("--config", default="device_cnn_small",
                         help="train config (a name in configs/train or a JSON path)")
     parser.add_argument("--budget-minutes", type=float, default=None,
                         help="everything ends within this many minutes of --t0 (default 8.5; dry run 0.3)")
