@@ -31,8 +31,9 @@ def test_dry_run_writes_the_returned_files(tmp_path):
     env = {**without_device_missing_packages(), "OUT": str(out)}
     # spawned workers, as for rendering on CUDA: they must start and import without the blocked packages
     # and files of at most 50 KiB, so that the weights (130 KB) come back in 3 shards
+    # (a 2-minute budget: the dry run's fixed steps must not be cut short on a loaded machine)
     cmd = ["bash", "scripts/device_train.sh", "--dry-run", "--worker-start", "spawn",
-           "--max-file-mib", "0.05"]
+           "--max-file-mib", "0.05", "--budget-minutes", "2"]
     subprocess.run(cmd, cwd=REPO, env=env, check=True, timeout=300, capture_output=True)
     shards = [f"model-0000{i}-of-00003.safetensors" for i in (1, 2, 3)]
     others = {"model.json", "metrics.csv", "summary.json", "log.txt"}
