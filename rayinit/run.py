@@ -15,8 +15,9 @@ global positioning), global_fewview; every image a strategy registers is checked
 reprojection error, cheirality, triangulation angles, linked to the largest group of images); images
 that fail go to the learned fallback like unregistered ones. auto (default) runs incremental first and the
 others, in that order, only while images are left out or fail the checks; where two strategies pose
-the same images their relative rotations must agree; it keeps the model with the most images that pass
-every check, and only those images (rayinit.sfm_checks states the rule). report.json says, per image,
+the same images their relative rotations must agree (within 10 deg, by vote among them); it keeps the
+model with the most images that pass every check, and only those images (rayinit.sfm_checks states
+the rule). report.json says, per image,
 which strategy posed it and which checks it passed.
 
 Refinement (--refine, default on) runs where a prediction placed images: bundle adjustment of those
