@@ -103,6 +103,15 @@ def fit(rows: list[dict], key: str = "synthetic") -> tuple[float, float]:
     return float(a), float(b)
 
 
+def extrapolate(a: float, b: float, target: float) -> float:
+    """Scenes at which the line a + b log10(scenes) reaches ``target`` (inf: flat or falling, or
+    beyond 1e300)."""
+    if b <= 1e-3:  # under 0.1 pp per decade: no trend to extrapolate
+        return math.inf
+    exponent = (target - a) / b
+    return 10**exponent if exponent < 300 else math.inf
+
+
 def plot(files: list[Path], png: Path) -> None:
     import matplotlib
 
@@ -120,7 +129,7 @@ def plot(files: list[Path], png: Path) -> None:
             x = [r["scenes_seen"] for r in rows]
             ax.plot(x, [100 * r[key]["rot@15"] for r in rows], "o-", label=name)
         a, b = fit(rows)
-        need = {p: 10 ** ((p - a) / b) if b > 1e-6 else math.inf for p in (0.5, 0.8)}
+        need = {p: extrapolate(a, b, p) for p in (0.5, 0.8)}
         last = rows[-1]
         print(f"{name}: synthetic rot@15 = {a:.3f} + {b:.3f} log10(scenes); "
               f"last {last['synthetic']['rot@15']:.3f} "
