@@ -478,7 +478,10 @@ def start_run(tmp_path: Path, tiny_model: Path, out: Path, mode: str = "auto") -
     env = {**os.environ, "TMPDIR": str(tmp_path / "tmp"), "OMP_NUM_THREADS": "1"}
     argv = [sys.executable, "-m", "rayinit.cli", "run", str(d), "-o", str(out), "--model", str(tiny_model),
             "--fast", "--overwrite", "--mode", mode]
-    return subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    # SIGINT back to its default: a shell's background job (e.g. CI started with `&`) ignores it, and a
+    # Python started with SIGINT ignored installs no KeyboardInterrupt handler
+    return subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def interrupt_at(proc: subprocess.Popen, marker: str, sig: int) -> tuple[int, str]:
