@@ -10,7 +10,9 @@ On-the-fly synthetic scenes draw one N per step (the same on every rank: equal w
 finite datasets (scene folders, CO3D) walk a seeded permutation per epoch (a stateless
 DistributedSampler) and pad mixed N. Source "mix" makes each sample real (a train scene of the split
 ``data.real_split``, with photometric and wide-baseline view augmentation) with probability
-``data.real_ratio``, else synthetic, all with the step's N. ``data.style`` is the synthetic scene style;
+``data.real_ratio``, else synthetic, all with the step's N. Source "fixed" draws random ordered view
+subsets of a fixed set of ``data.scenes`` synthetic scenes (the learnability check: validate on the same
+seeds). ``data.style`` is the synthetic scene style;
 ``data.curriculum`` keeps synthetic views close together early on (easier first). The diffusion noise
 generator is re-seeded per (seed, step, rank), so ``--resume`` continues exactly: model, optimizer,
 scheduler, scaler, step and RNG states are saved. ``init_from`` starts a fresh run from saved weights
