@@ -185,13 +185,16 @@ def decide(conf: dict, evidence: list[tuple[str, dict[int, dict], dict[int, np.n
     names = [name for name, _, _ in evidence]
     disagreements: dict[str, dict[int, float]] = {}
     vote = conf["disagreement"] == "vote"
-    ok = {name: {i: R for i, R in rotations[name].items() if all(checks[name][i].values())} for name in names}
+
+    def passing_rotations(name: str) -> dict[int, np.ndarray]:
+        return {i: R for i, R in rotations[name].items() if all(checks[name][i].values())}
+
+    ok = {name: passing_rotations(name) for name in names}  # vote: every comparison on the same images
     tally = {name: {} for name in names}  # vote: strategy -> image -> [agreeing, disagreeing] candidates
     for a, first in enumerate(names):
         for second in names[a + 1:]:
             if not vote:  # pairs in order: an image that lost an earlier comparison takes no part
-                ok = {name: {i: R for i, R in rotations[name].items() if all(checks[name][i].values())}
-                      for name in (first, second)}
+                ok = {name: passing_rotations(name) for name in (first, second)}
             for i, err in agreement(ok[first], ok[second]).items():
                 bad = err > conf["max_disagreement_deg"]
                 for name in (first, second):
@@ -199,7 +202,8 @@ def decide(conf: dict, evidence: list[tuple[str, dict[int, dict], dict[int, np.n
                 if bad:
                     for name in (second,) if conf["disagreement"] == "later" else (first, second):
                         disagreements.setdefault(name, {})[i] = round(err, 2)
-                        checks[name][i]["agreement"] = vote
+                        if not vote:
+                            checks[name][i]["agreement"] = False
     for name in names if vote else ():
         for i, (agree, disagree) in tally[name].items():
             checks[name][i]["agreement"] = disagree <= agree
