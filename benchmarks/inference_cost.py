@@ -77,7 +77,8 @@ def measure(model_spec: str, n: int, budget: float, threads: int, repeat_below: 
                                     generator=gen)
                 rays = model.to_internal_rays(rays[0].float())
                 try:
-                    rays_to_prediction(rays, inputs["crop_boxes"], model.grid)
+                    rays_to_prediction(rays, inputs["crop_boxes"], model.grid,
+                                       image_sizes=inputs["image_sizes"])
                 except ValueError:
                     pass  # random weights may give rays that admit no camera: the time still counts
         return time.perf_counter() - t0

@@ -58,8 +58,10 @@ def resolve_conf(conf: dict | None) -> dict:
         out[key] = copy.deepcopy(value)
     if out["method"] not in ("auto", "diffusion", "regression"):
         raise ValueError(f"validation method must be auto, diffusion or regression, got {out['method']!r}")
-    if out["intrinsics"] not in ("centred", "free"):
-        raise ValueError(f"validation intrinsics must be centred or free, got {out['intrinsics']!r}")
+    from rayinit.models.raymodel import INTRINSICS
+
+    if out["intrinsics"] not in INTRINSICS:
+        raise ValueError(f"validation intrinsics must be one of {INTRINSICS}, got {out['intrinsics']!r}")
     if out["style"] not in STYLES:
         raise ValueError(f"validation style must be one of {STYLES}, got {out['style']!r}")
     if max(out["n_views"]) > out["views"] or min(out["n_views"]) < 2:
@@ -155,9 +157,8 @@ def predict(model, sample: dict, conf: dict, device: torch.device | str,
     rays = model.sample(ndc, images=images, method=method, steps=conf["steps"], stop_t=conf["stop_t"],
                         generator=generator)
     rays = model.to_internal_rays(rays.float())
-    sizes = sample["image_sizes"] if conf["intrinsics"] == "centred" else None
     pred = rays_to_prediction(rays[0], sample["crop_boxes"], model.grid, robust=conf["robust"],
-                              image_sizes=sizes)
+                              image_sizes=sample["image_sizes"], intrinsics=conf["intrinsics"])
     return pred["R"], pred["t"]
 
 

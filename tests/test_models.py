@@ -271,7 +271,7 @@ def test_overfit_one_scene(mode):
     rays = model.sample(batch["ndc"][0], images=batch["images"][0], method=method, steps=10,
                         generator=torch.Generator().manual_seed(0))[0]
     assert (rays.double() - scene["rays"]).norm(dim=-1).mean() < 0.05
-    pred = rays_to_prediction(rays, scene["crop_boxes"], 4)
+    pred = rays_to_prediction(rays, scene["crop_boxes"], 4, intrinsics="free")
     assert rotation_angles_deg(pred["R"], scene["R"].numpy()).max() < 5
     assert np.allclose(pred["K"][:, 0, 0], scene["K"][:, 0, 0].numpy(), rtol=0.08)
     assert pred["score"] < 0.05

@@ -15,6 +15,7 @@ import torch
 
 from rayinit.jsonfile import read_json
 from rayinit.models.raymodel import (
+    INTRINSICS,
     RayModel,
     load_state_dict_strict,
     prepare_inputs,
@@ -116,8 +117,8 @@ def predict_cameras(images, boxes=None, model: str | Path | RayModel = "default"
         raise ValueError(f"samples must be a positive int, got {samples!r}")
     if steps is not None and (not isinstance(steps, int) or steps < 1):
         raise ValueError(f"steps must be None or a positive int, got {steps!r}")
-    if intrinsics not in ("centred", "free"):
-        raise ValueError(f"intrinsics must be 'centred' or 'free', got {intrinsics!r}")
+    if intrinsics not in INTRINSICS:
+        raise ValueError(f"intrinsics must be one of {INTRINSICS}, got {intrinsics!r}")
     inputs = prepare_inputs(images, boxes, net.config["image_size"], net.grid)
     extra = {"crop_boxes": inputs["crop_boxes"].numpy(), "image_sizes": inputs["image_sizes"].numpy()}
     generator = torch.Generator().manual_seed(int(seed))
@@ -135,9 +136,8 @@ def predict_cameras(images, boxes=None, model: str | Path | RayModel = "default"
     preds, errors = [], []
     for k in range(samples):
         try:
-            sizes = inputs["image_sizes"] if intrinsics == "centred" else None
-            preds.append({**rays_to_prediction(rays[k], inputs["crop_boxes"], net.grid, robust, sizes),
-                          **extra})
+            preds.append({**rays_to_prediction(rays[k], inputs["crop_boxes"], net.grid, robust,
+                                               inputs["image_sizes"], intrinsics), **extra})
         except ValueError as err:
             errors.append(f"sample {k}: {err}")
     if errors:

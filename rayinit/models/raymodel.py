@@ -490,21 +490,29 @@ def prepare_inputs(images, boxes=None, image_size: int = 224, grid: int = 16) ->
             "ndc": geometry.ndc_coordinates(crop_boxes_t, sizes_t, grid)}
 
 
+INTRINSICS = ("centred", "free")  # rays -> cameras: principal point at the image centre, or a free homography
+
+
 def rays_to_prediction(rays: Tensor, crop_boxes: Tensor, grid: int, robust: bool = True,
-                       image_sizes: Tensor | None = None) -> dict:
+                       image_sizes: Tensor | None = None, intrinsics: str = "centred") -> dict:
     """Internal-frame rays (N, g*g, 6) -> {"R", "t", "K", "score"} (float64 numpy).
 
-    With ``image_sizes`` (N, 2) as (W, H): ``geometry.rays_to_cameras_centred`` (principal point at the
-    image centre, focal by search; IRLS with ``robust``), far less sensitive to ray noise than a free
-    homography. Without: ``geometry.rays_to_cameras_robust`` (IRLS) or ``rays_to_cameras`` (the paper's
-    DLT + RQ). K is in pixels of the original images since the crop boxes are. Score: the mean norm of
-    the difference between the (unit-direction, projected) rays and the rays of the recovered pinhole
-    cameras, i.e. how well one pinhole camera per image explains the predicted bundle; lower is better.
+    ``intrinsics`` "centred" (needs ``image_sizes`` (N, 2) as (W, H)): ``geometry.rays_to_cameras_centred``
+    (principal point at the image centre, focal by search; IRLS with ``robust``), far less sensitive to
+    ray noise than a free homography. "free": ``geometry.rays_to_cameras_robust`` (IRLS) or
+    ``rays_to_cameras`` (the paper's DLT + RQ). K is in pixels of the original images since the crop
+    boxes are. Score: the mean norm of the difference between the (unit-direction, projected) rays and
+    the rays of the recovered pinhole cameras, i.e. how well one pinhole camera per image explains the
+    predicted bundle; lower is better.
     """
+    if intrinsics not in INTRINSICS:
+        raise ValueError(f"intrinsics must be one of {INTRINSICS}, got {intrinsics!r}")
+    if intrinsics == "centred" and image_sizes is None:
+        raise ValueError("intrinsics 'centred' needs the image sizes (image_sizes)")
     from rayinit import geometry
 
     rays, boxes = project_rays(rays.double().cpu()), crop_boxes.double().cpu()
-    if image_sizes is not None:
+    if intrinsics == "centred":
         R, t, K = geometry.rays_to_cameras_centred(rays, boxes, torch.as_tensor(image_sizes).cpu(), grid,
                                                    iters=3 if robust else 0)
     else:
