@@ -299,7 +299,6 @@ class StepBatches(torch.utils.data.Dataset):
         """Source "fixed": a random scene of the fixed set and a random ordered subset of n of its views
         (the learnability check: the validation block with the same seed, scenes and views scores the
         very scenes trained on)."""
-        from rayinit.data.crops import CropConfig
         from rayinit.data.scene_dataset import make_sample
 
         d = self.data
@@ -311,7 +310,7 @@ class StepBatches(torch.utils.data.Dataset):
         scene = self.fixed[int(rng.integers(len(self.fixed)))]
         ids = rng.permutation(len(scene["images"]))[:n].tolist()
         return make_sample([scene["images"][i] for i in ids], scene["cameras"].subset(ids), scene["name"],
-                           bboxes=[scene["boxes"][i] for i in ids], crop=CropConfig(size=self.crop.size),
+                           bboxes=[scene["boxes"][i] for i in ids], crop=self.crop,
                            grid=self.grid, rng=rng if d["augment"] else None, view_ids=ids)
 
     def __getitem__(self, step: int) -> dict:
