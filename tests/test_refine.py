@@ -271,3 +271,24 @@ def test_refinement_on_train_real(tmp_path, scene):
           f"{np.sum(after > before + 2)} image(s) > 2 deg worse")
     assert anchored.sum() >= 1 and np.median(after[anchored]) < 1.0
     assert np.median(after) <= np.median(before)
+
+
+def test_guidance_matches_verified_and_putative(fox):
+    """Guidance matches: fox pairs come verified and agree with the true epipolar geometry; the noise image
+    has no verified pair, and a pair appears as putative only where it has no verified geometry."""
+    from rayinit.matches import guidance_matches
+
+    pairs = guidance_matches(fox["database"], fox["images"], max_per_pair=50)
+    sol = gt_solution(fox, 0.0, seed=0, sources=["sfm"] * 8)
+    fox_pairs = [p for p in pairs if p.j < 8]
+    assert len(fox_pairs) >= 20 and all(p.verified for p in fox_pairs)
+    assert all(p.i < p.j and 0 < len(p) <= 50 and p.points_i.shape == p.points_j.shape == (len(p), 2)
+               for p in pairs)
+    noise = len(fox["images"]) - 1
+    assert not any(p.verified for p in pairs if noise in (p.i, p.j))
+    for p in fox_pairs:
+        F = refine.fundamental_matrix(sol.K[p.i], sol.R[p.i], sol.t[p.i], sol.K[p.j], sol.R[p.j], sol.t[p.j])
+        assert np.median(refine.sampson_distances(F, p.points_i, p.points_j)) < 3.0
+    everything = guidance_matches(fox["database"], fox["images"], min_verified=10**6, min_putative=1)
+    assert everything and not any(p.verified for p in everything)
+    assert len(everything) >= len(fox_pairs)
