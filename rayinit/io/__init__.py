@@ -93,19 +93,28 @@ def write_scene(
 def write_ply(
     path: str | os.PathLike, points: np.ndarray, colors: np.ndarray | None = None, overwrite: bool = True
 ) -> Path:
-    """Write points (M, 3) and optional uint8 colours (M, 3) as a binary PLY (float64 xyz), atomically."""
-    import open3d as o3d
-
+    """Write points (M, 3) and optional uint8 colours (M, 3) as a binary little-endian PLY (float64 xyz),
+    atomically (numpy only: importing a mesh library would cost a run more than the file)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
     if colors is not None:
         colors = np.asarray(colors).reshape(-1, 3)
         if len(colors) != len(points):
             raise ValueError(f"{len(colors)} colours for {len(points)} points")
-        cloud.colors = o3d.utility.Vector3dVector(colors.astype(np.float64) / 255.0)
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    rows = np.empty(len(points), dtype=fields)
+    for k, axis in enumerate("xyz"):
+        rows[axis] = points[:, k]
+    if colors is not None:
+        for k, channel in enumerate(("red", "green", "blue")):
+            rows[channel] = np.clip(colors[:, k], 0, 255)
+    kinds = {"<f8": "double", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}",
+              *(f"property {kinds[kind]} {name}" for name, kind in fields), "end_header"]
     with atomic_output(path, overwrite=overwrite) as tmp:
-        if not o3d.io.write_point_cloud(str(tmp), cloud, write_ascii=False):
-            raise ValueError(f"{path}: open3d could not write the PLY")
+        with open(tmp, "wb") as f:
+            f.write(("\n".join(header) + "\n").encode("ascii"))
+            f.write(rows.tobytes())
     return Path(path)
 
 
