@@ -13,6 +13,8 @@ prediction made at the early-stop step ``stop_t`` (0-based; default 29 = the ref
 
 Before each update the x0 prediction is projected onto valid Pluecker rays (unit direction, moment
 orthogonal to it), as the reference does for x0 models. Only the initial x_T draws from the generator.
+An optional ``guide(x0, t) -> x0`` (e.g. match guidance, ``rayinit.guidance``) is applied to every
+projected x0 prediction; sampling continues from (and returns) the guided x0.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import torch
 from torch import Tensor, nn
 
 Denoiser = Callable[[Tensor, int], Tensor]
+Guide = Callable[[Tensor, int], Tensor]  # (projected x0 prediction, t) -> guided x0 of the same shape
 
 
 class NoiseScheduler(nn.Module):
@@ -67,13 +70,19 @@ def _check_stop(schedule: NoiseScheduler, stop_t: int) -> None:
         raise ValueError(f"stop_t must be in [0, {schedule.max_timesteps - 1}], got {stop_t}")
 
 
+def predict_x0(denoise: Denoiser, x: Tensor, t: int, guide: Guide | None = None) -> Tensor:
+    """The projected x0 prediction at step t, through ``guide`` when one is given."""
+    x0 = project_rays(denoise(x, t))
+    return x0 if guide is None else guide(x0, t)
+
+
 def ddpm_sample(denoise: Denoiser, x_T: Tensor, schedule: NoiseScheduler, stop_t: int = 29,
-                clip: float = 5.0) -> Tensor:
+                clip: float = 5.0, guide: Guide | None = None) -> Tensor:
     """Deterministic DDPM (posterior means, no noise) from x_T; returns the x0 prediction at stop_t."""
     _check_stop(schedule, stop_t)
     x = x_T
     for t in range(schedule.max_timesteps - 1, stop_t - 1, -1):
-        x0 = project_rays(denoise(x, t))
+        x0 = predict_x0(denoise, x, t, guide)
         if t == stop_t:
             return x0
         x = schedule.posterior_mean(x0, x, t).clamp(-clip, clip)
@@ -93,7 +102,7 @@ def ddim_timesteps(schedule: NoiseScheduler, steps: int, stop_t: int) -> list[in
 
 
 def ddim_sample(denoise: Denoiser, x_T: Tensor, schedule: NoiseScheduler, steps: int = 10, stop_t: int = 29,
-                clip: float = 5.0) -> Tensor:
+                clip: float = 5.0, guide: Guide | None = None) -> Tensor:
     """DDIM (eta = 0) over ``ddim_timesteps``; returns the x0 prediction at the last (stop_t) step.
 
     Between steps t > s: eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t),
@@ -102,7 +111,7 @@ def ddim_sample(denoise: Denoiser, x_T: Tensor, schedule: NoiseScheduler, steps:
     ts = ddim_timesteps(schedule, steps, stop_t)
     x = x_T
     for i, t in enumerate(ts):
-        x0 = project_rays(denoise(x, t))
+        x0 = predict_x0(denoise, x, t, guide)
         if i == len(ts) - 1:
             return x0
         s = ts[i + 1]

@@ -26,7 +26,7 @@ from torch import Tensor, nn
 
 from rayinit.config_files import read_json_config
 from rayinit.models.backbones import DinoV2, build_backbone
-from rayinit.models.diffusion import NoiseScheduler, ddim_sample, ddpm_sample, project_rays
+from rayinit.models.diffusion import Guide, NoiseScheduler, ddim_sample, ddpm_sample, predict_x0, project_rays
 from rayinit.models.dit import RayDiT
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "model"
@@ -257,15 +257,17 @@ class RayModel(nn.Module):
     @torch.no_grad()
     def sample(self, ndc: Tensor, images: Tensor | None = None, features: Tensor | None = None,
                samples: int = 1, method: str = "diffusion", steps: int | None = None,
-               stop_t: int | None = None,
-               generator: torch.Generator | None = None) -> Tensor:
+               stop_t: int | None = None, generator: torch.Generator | None = None,
+               guide: Guide | None = None) -> Tensor:
         """Rays (samples, N, g*g, 6) for ONE scene, in the model's ray frame (see ``to_internal_rays``).
 
         ndc (N, g*g, 2); images (N, 3, S, S) or features (N, g*g, C) (computed once here otherwise).
         method "diffusion": deterministic DDPM (``steps`` None) or DDIM with ``steps`` steps, returning
         the x0 prediction at ``stop_t`` (config default 29); "regression": one call at t = T-1.
         x_T ~ N(0, I) per sample from ``generator``; samples are batched. Any N >= 1 (mini-batches
-        above max_images, see ``denoise_minibatched``).
+        above max_images, see ``denoise_minibatched``). ``guide(x0, t) -> x0`` (model-frame rays
+        (samples, N, g*g, 6)), e.g. ``rayinit.guidance.RayGuide``, is applied to every x0 prediction and
+        sampling continues from its output (the regression step included).
         """
         if self.mode == "rt":
             raise ValueError("an 'rt' model predicts cameras directly: use predict_rt")
@@ -288,11 +290,11 @@ class RayModel(nn.Module):
             return self.denoise_minibatched(feats, x, ndc_b, t, generator)
 
         if method == "regression":
-            return project_rays(denoise(x_T, self.T - 1))
+            return predict_x0(denoise, x_T, self.T - 1, guide)
         stop = self.config["diffusion"]["stop_t"] if stop_t is None else stop_t
         if steps is None:
-            return ddpm_sample(denoise, x_T, self.noise_scheduler, stop)
-        return ddim_sample(denoise, x_T, self.noise_scheduler, steps, stop)
+            return ddpm_sample(denoise, x_T, self.noise_scheduler, stop, guide=guide)
+        return ddim_sample(denoise, x_T, self.noise_scheduler, steps, stop, guide=guide)
 
     @torch.no_grad()
     def predict_rt(self, ndc: Tensor, crop_boxes: Tensor, images: Tensor | None = None,
@@ -328,6 +330,11 @@ class RayModel(nn.Module):
         K[:, 0, 2], K[:, 1, 2] = (boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2
         K[:, 2, 2] = 1
         return R, out[:, 6:9], K
+
+    def from_internal_rays(self, rays: Tensor) -> Tensor:
+        """Rays in the internal world frame (..., 6) -> the model's frame (the inverse of
+        ``to_internal_rays``; diag(-1, -1, 1) is its own inverse)."""
+        return self.to_internal_rays(rays)
 
     def to_internal_rays(self, rays: Tensor) -> Tensor:
         """Rays in the model's frame (..., 6) -> the internal world frame (camera 0 ~ R = I, OpenCV).
