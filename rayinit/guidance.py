@@ -12,12 +12,15 @@ centres from their centroid, so the energy is invariant to a similarity of the w
 Cauchy loss. Each pair's matches are averaged (big pairs do not dominate) and pairs are averaged. A
 cheirality term penalises closest points of the two lines that lie behind either camera.
 
-Why the steps move cameras rather than rays: moving the rays of a p x p grid directly leaves the
-bundle non-rigid (only cells near matches get gradients) and the camera recovered afterwards is a
-compromise; moving R (so(3) increments) and centres and re-rendering the rays keeps every ray a
-pinhole ray and needs 6 parameters per image. On exact matches, N = 5 (the measurement in the module
-notes of ``tests/test_guidance.py``), the camera parameterisation with the annealed robust scale of
-``confs["default"]`` recovers the basin quoted in the final report of issue 12.
+Why the steps move cameras, not rays: moving R (so(3) increments, right-multiplied) and centres and
+re-rendering the rays keeps every ray a pinhole ray with 6 parameters per image, while moving a
+p x p ray grid directly only changes cells near matches and leaves a non-rigid bundle for the camera
+fit (this variant was not measured). Measured here (exact depth correspondences of rendered scenes,
+N = 5, 30 deg starts; see tests/test_guidance.py): fixing camera 0 as the gauge converges far slower
+than leaving the gauge free (the energy is similarity invariant), 0.6 vs 0.95-1.0 rot@15; a constant
+Adam rate stalls at a few degrees, so the rate decays geometrically; annealing the Cauchy scale from
+1.0 to 0.003 of the scene plus 5 restarts chosen by energy took N = 3 from 0.56 to 1.0 rot@15 (a
+start at 0.3 left one N = 8 camera in a local minimum).
 """
 
 from __future__ import annotations
@@ -37,8 +40,8 @@ Matches = Mapping[tuple[int, int], tuple[np.ndarray | Tensor, np.ndarray | Tenso
 
 confs: dict[str, dict] = {
     # a full refinement: annealed robust scale (coarse to fine), restarts chosen by energy
-    "default": {"steps": 150, "lr": 0.03, "lr_end": 0.03, "robust_scale": (0.3, 0.01),
-                "cheirality_weight": 1.0, "restarts": 4, "restart_deg": 20.0, "max_matches": 256,
+    "default": {"steps": 300, "lr": 0.05, "lr_end": 0.03, "robust_scale": (1.0, 0.003),
+                "cheirality_weight": 1.0, "restarts": 5, "restart_deg": 30.0, "max_matches": 256,
                 "fix_first": False},
     # inside the sampler, after every x0 prediction: a few cheap steps
     "sampler": {"steps": 10, "lr": 0.01, "lr_end": 0.3, "robust_scale": (0.05, 0.02),

@@ -138,11 +138,12 @@ def test_cheirality_catches_the_twisted_pair():
     assert float(flipped.cheirality) > 0.3 and float(flipped.total) > 0.3
 
 
+@pytest.mark.slow  # about 1 minute: refine_cameras with the default conf takes 2-12 s per call here
 @pytest.mark.parametrize("n", [3, 5, 8])
 def test_guidance_recovers_30_degree_starts_on_a_rendered_scene(n):
     accs = []
     for seed in range(2):
-        views = synthesize(seed, n, size=128)
+        views = synthesize(seed, n, size=128, max_arc_deg=90.0)  # views that share surface
         cams = views.cameras
         R, t, K = (torch.tensor(x) for x in (cams.R, cams.t, cams.K))
         matches = scene_matches(views, seed)
@@ -213,4 +214,5 @@ def test_predict_cameras_with_guidance_any_method(tiny_model):
         assert len(preds) == 2 and preds[0]["energy"] <= preds[1]["energy"]
         assert preds[0]["score"] == preds[0]["energy"] and preds[0]["energy_per_image"].shape == (3,)
         assert preds[0]["rays"].shape == plain[0]["rays"].shape
-        assert metrics.rotation_accuracy(preds[0]["R"], R_true) >= metrics.rotation_accuracy(plain[0]["R"], R_true)
+        acc_guided, acc_plain = (metrics.rotation_accuracy(p[0]["R"], R_true) for p in (preds, plain))
+        assert acc_guided >= acc_plain
