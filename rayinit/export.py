@@ -2,7 +2,8 @@
 
 OUT_DIR holds
 
-- ``images/``: copies of the posed input images, upright (files without EXIF rotation byte for byte,
+- ``images/``: copies of the written input images (posed; with ``write``, those it selects), upright
+  (files without EXIF rotation byte for byte,
   rotated ones re-encoded without the tag: JPEG quality 95, 4:4:4), at their original resolution.
   transforms.json and the COLMAP model refer to these, so OUT_DIR is a self-contained nerfstudio /
   COLMAP workspace that can be moved or shared, tools that ignore EXIF see the pixels the poses
@@ -12,10 +13,14 @@ OUT_DIR holds
 - ``sparse/0/``: COLMAP binary model (``--text``: also the .txt files), one camera per image, all
   keypoints of the processing copies scaled to the original pixels, tracks of the final points.
 - ``points3D.ply``: the sparse points with colours (only written when there are points).
-- ``report.json``: per image name, source, pose, intrinsics, reprojection error (original pixels),
+- ``report.json``: per image (every one, written or not) name, source, ``confidence`` (level and its
+  numbers, ``rayinit.confidence``), ``written``, pose, intrinsics, reprojection error (original pixels),
   observations; stage timings; versions; what was skipped and why.
 - ``cameras.png`` (matplotlib) and ``cameras.html`` (plotly, JavaScript embedded, works offline):
-  camera frustums coloured by source, the points, and the input thumbnails.
+  camera frustums of every posed image coloured by confidence (legend: count per level, how many
+  were left out), the points, and the input thumbnails.
+
+The points (``points3D.ply``, ``sparse/0``) are those seen by at least two written images.
 
 Poses everywhere are in one world: the SfM model's where SfM registered images, else the prediction's
 normalised world (camera 0 at the origin looking down +z, |t_0| = 1). Intrinsics are in pixels of the
@@ -37,6 +42,7 @@ import numpy as np
 import pycolmap
 from PIL import Image, ImageOps
 
+from rayinit import confidence
 from rayinit.align import Solution, colmap_camera
 from rayinit.images import ImageSet
 from rayinit.io import atomic_output, check_writable, write_transforms
@@ -45,7 +51,6 @@ from rayinit.scene import Cameras, Scene
 
 log = logging.getLogger("rayinit")
 
-SOURCE_COLORS = {"sfm": "#2ca02c", "rays+ba": "#1f77b4", "rays": "#ff7f0e", "none": "#7f7f7f"}
 SOURCE_LABELS = {"sfm": "SfM", "rays+ba": "rays + BA", "rays": "rays", "none": "no pose"}
 
 confs = {
@@ -130,16 +135,19 @@ def colmap_model(solution: Solution, image_set: ImageSet, index: np.ndarray) -> 
 # report
 
 
-def image_records(solution: Solution, image_set: ImageSet) -> list[dict]:
-    """One report entry per image (posed or not): pose world-to-camera OpenCV, K in original pixels; where
-    SfM ran with checks, "sfm": the strategy that posed it and each candidate's checks and evidence."""
+def image_records(solution: Solution, image_set: ImageSet, write: np.ndarray) -> list[dict]:
+    """One report entry per image (posed or not): source, confidence (None unposed), whether it was
+    ``written`` (bool mask), pose world-to-camera OpenCV, K in original pixels; where SfM ran with checks,
+    "sfm": the strategy that posed it and each candidate's checks and evidence."""
     refine = solution.info.get("refine", {}).get("images", {})
     intrinsics = solution.info.get("merge", {}).get("intrinsics", {})
     checks = solution.info.get("sfm_checks", {})
+    levels = confidence.assess(solution, image_set.names)
     records = []
     for i, image in enumerate(image_set):
-        rec: dict[str, Any] = {"name": image.name, "source": solution.sources[i], "width": image.size[0],
-                               "height": image.size[1]}
+        rec: dict[str, Any] = {"name": image.name, "source": solution.sources[i],
+                               "confidence": levels[i].record() if levels[i] else None,
+                               "written": bool(write[i]), "width": image.size[0], "height": image.size[1]}
         if solution.posed[i]:
             cam = original_cameras(solution, image_set, np.array([i]))
             scale = float(np.mean(image.scale))
@@ -243,12 +251,29 @@ def _thumbnail(path: Path, size: int) -> np.ndarray:
         return np.asarray(img)
 
 
-def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict) -> None:
-    """cameras.png: 3-D frustums coloured by source with the points (left), thumbnails (right)."""
+NO_POSE = "#7f7f7f"
+
+
+def _level_counts(levels: list[str | None], write: np.ndarray) -> dict[str, str]:
+    """Legend text per level present: "<label>: <count>", with how many of them were left out."""
+    out = {}
+    for level in confidence.LEVELS:
+        count = sum(v == level for v in levels)
+        left = sum(v == level and not w for v, w in zip(levels, write, strict=True))
+        if count:
+            out[level] = f"{confidence.LABELS[level]}: {count}" + (f" ({left} left out)" if left else "")
+    return out
+
+
+def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray) -> None:
+    """cameras.png: 3-D frustums of the posed images coloured by confidence with the points (left),
+    thumbnails (right); ``write`` marks the images written to the outputs."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
 
+    conf_all = confidence.assess(solution, image_set.names)
+    levels = [c.level if c else None for c in conf_all]
     index = np.flatnonzero(solution.posed)
     cams = original_cameras(solution, image_set, index)
     D = _display_frame(cams.R, cams.centers)
@@ -271,10 +296,11 @@ def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict) ->
     mid, half = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, 1e-9) * 1.05
     depth = frustum_depth(centers, points @ D.T if len(points) else None, half)
     for k, line in enumerate(frustum_lines(cams, depth)):
-        src = solution.sources[index[k]]
+        color = confidence.COLORS[levels[index[k]]]
         q = line @ D.T
-        ax.plot(q[:, 0], q[:, 1], q[:, 2], color=SOURCE_COLORS[src], linewidth=1.8)
-        ax.text(*centers[k], f" {index[k]}", color=SOURCE_COLORS[src], fontsize=10, fontweight="bold")
+        ax.plot(q[:, 0], q[:, 1], q[:, 2], color=color, linewidth=1.8,
+                linestyle="-" if write[index[k]] else "--")
+        ax.text(*centers[k], f" {index[k]}", color=color, fontsize=10, fontweight="bold")
     ax.set_xlim(mid[0] - half, mid[0] + half)
     ax.set_ylim(mid[1] - half, mid[1] + half)
     ax.set_zlim(mid[2] - half, mid[2] + half)
@@ -283,37 +309,43 @@ def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict) ->
     ax.set_xticklabels([])
     ax.set_yticklabels([])
     ax.set_zticklabels([])
-    counts = {s: solution.sources.count(s) for s in ("sfm", "rays+ba", "rays", "none")}
-    handles = [Line2D([0], [0], color=SOURCE_COLORS[s], lw=3, label=f"{SOURCE_LABELS[s]}: {c}")
-               for s, c in counts.items() if c]
-    ax.legend(handles=handles, loc="upper left", fontsize=11, frameon=True)
+    legend = _level_counts(levels, write)
+    handles = [Line2D([0], [0], color=confidence.COLORS[v], lw=3, label=text) for v, text in legend.items()]
+    ax.legend(handles=handles, loc="upper left", fontsize=11, frameon=True, title="confidence")
     n_sk = len(image_set.skipped)
-    fig.suptitle(f"{n} images ({', '.join(f'{c} {SOURCE_LABELS[s]}' for s, c in counts.items() if c)}), "
-                 f"{len(solution.points)} points" + (f"; {n_sk} skipped" if n_sk else ""), fontsize=14)
+    unposed = n - len(index)
+    fig.suptitle(f"{n} images: {int(write.sum())} written, {len(index) - int(write.sum())} left out"
+                 + (f", {unposed} without pose" if unposed else "") + f"; {len(solution.points)} points"
+                 + (f"; {n_sk} skipped" if n_sk else ""), fontsize=14)
     sub = grid[1].subgridspec(rows, cols, wspace=0.06, hspace=0.28)
     for i, image in enumerate(image_set):
         tax = fig.add_subplot(sub[i // cols, i % cols])
         tax.imshow(_thumbnail(image.work, conf["thumbnail"]))
-        src = solution.sources[i]
+        color = confidence.COLORS[levels[i]] if levels[i] else NO_POSE
         for spine in tax.spines.values():
-            spine.set_color(SOURCE_COLORS[src])
+            spine.set_color(color)
             spine.set_linewidth(4)
+            spine.set_linestyle("-" if write[i] else "--")
         tax.set_xticks([])
         tax.set_yticks([])
         err = solution.errors[i] * float(np.mean(image.scale))
         detail = f"{err:.2f} px" if np.isfinite(err) else "no points"
         name = image.name if len(image.name) <= 22 else image.name[:9] + "..." + image.name[-10:]
-        tax.set_title(f"{i}: {name}\n{SOURCE_LABELS[src]}, {detail}", fontsize=8,
-                      color=SOURCE_COLORS[src] if src != "rays" else "#c05000")
+        left = "" if write[i] else " (left out)"
+        tax.set_title(f"{i}: {name}{left}\n{confidence.describe(conf_all[i])}, {detail}", fontsize=8,
+                      color=color)
     with warnings.catch_warnings():  # names in scripts the font lacks are drawn as boxes: no warning
         warnings.filterwarnings("ignore", message="Glyph .* missing from font", category=UserWarning)
         fig.savefig(path, format="png")
 
 
-def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict) -> None:
-    """cameras.html: the same scene, interactive (plotly, JavaScript embedded: opens offline)."""
+def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray) -> None:
+    """cameras.html: the same scene, interactive (plotly, JavaScript embedded: opens offline); one legend
+    entry per confidence level (click to hide), hover: source, evidence, error, written or left out."""
     import plotly.graph_objects as go
 
+    conf_all = confidence.assess(solution, image_set.names)
+    levels = [c.level if c else None for c in conf_all]
     index = np.flatnonzero(solution.posed)
     cams = original_cameras(solution, image_set, index)
     D = _display_frame(cams.R, cams.centers)
@@ -328,33 +360,34 @@ def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict) -
                                    marker={"size": 1.5, "color": [f"rgb({r},{g},{b})" for r, g, b in colors]},
                                    hoverinfo="skip"))
     lines = frustum_lines(cams, depth)
-    for src in ("sfm", "rays+ba", "rays"):
-        ks = [k for k in range(len(index)) if solution.sources[index[k]] == src]
-        if not ks:
-            continue
+    for level, label in _level_counts(levels, write).items():
+        ks = [k for k in range(len(index)) if levels[index[k]] == level]
         xyz = []
         for k in ks:
             xyz.append(lines[k] @ D.T)
             xyz.append(np.full((1, 3), np.nan))
         q = np.concatenate(xyz)
-        fig.add_trace(go.Scatter3d(x=q[:, 0], y=q[:, 1], z=q[:, 2], mode="lines", name=SOURCE_LABELS[src],
-                                   line={"color": SOURCE_COLORS[src], "width": 4}, hoverinfo="skip"))
+        color = confidence.COLORS[level]
+        fig.add_trace(go.Scatter3d(x=q[:, 0], y=q[:, 1], z=q[:, 2], mode="lines", name=label,
+                                   legendgroup=level, line={"color": color, "width": 4}, hoverinfo="skip"))
         c = cams.centers[ks] @ D.T
         text = []
         for k in ks:
             i = index[k]
             err = solution.errors[i] * float(np.mean(image_set[i].scale))
-            text.append(f"{i}: {image_set[i].name}<br>{SOURCE_LABELS[src]}<br>"
+            text.append(f"{i}: {image_set[i].name}<br>{confidence.LABELS[level]}: "
+                        f"{confidence.describe(conf_all[i])}<br>source {SOURCE_LABELS[solution.sources[i]]}, "
                         + (f"{err:.2f} px, {solution.observations[i]} observations" if np.isfinite(err)
-                           else "no points"))
-        fig.add_trace(go.Scatter3d(x=c[:, 0], y=c[:, 1], z=c[:, 2], mode="markers+text",
+                           else "no points") + ("" if write[i] else "<br>left out of the outputs"))
+        fig.add_trace(go.Scatter3d(x=c[:, 0], y=c[:, 1], z=c[:, 2], mode="markers+text", legendgroup=level,
                                    text=[str(index[k]) for k in ks], hovertext=text, hoverinfo="text",
-                                   marker={"size": 4, "color": SOURCE_COLORS[src]}, showlegend=False))
-    fig.update_layout(title=f"rayinit: {len(index)} of {len(image_set)} images posed, "
-                            f"{len(solution.points)} points",
+                                   marker={"size": 4, "color": color}, showlegend=False))
+    fig.update_layout(title=f"rayinit: {len(index)} of {len(image_set)} images posed, {int(write.sum())} "
+                            f"written; {len(solution.points)} points",
                       scene={"aspectmode": "data", "xaxis": {"visible": False}, "yaxis": {"visible": False},
                              "zaxis": {"visible": False}},
-                      margin={"l": 0, "r": 0, "t": 40, "b": 0}, legend={"itemsizing": "constant"})
+                      margin={"l": 0, "r": 0, "t": 40, "b": 0},
+                      legend={"itemsizing": "constant", "title": {"text": "confidence"}})
     fig.write_html(str(path), include_plotlyjs=True, full_html=True)
 
 
@@ -363,26 +396,33 @@ def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict) -
 
 
 def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.PathLike,
-         report: dict | None = None, overwrite: bool = False, text: bool = False) -> Path:
+         report: dict | None = None, overwrite: bool = False, text: bool = False,
+         write: np.ndarray | None = None) -> Path:
     """Write every output of the module docstring into ``out_dir`` (atomically; never over an existing
-    folder without ``overwrite``). ``report`` (run-level facts: mode, timings, ...) goes into report.json."""
+    folder without ``overwrite``). ``write`` (bool per image; default every posed one): the images that go
+    into images/, transforms.json and sparse/0. ``report`` (run-level facts: mode, timings, ...) goes into
+    report.json, and gets its per-image records and point count added, as written."""
     conf = {**confs["default"], **conf}
     t_start = time.perf_counter()
     out_dir = check_writable(out_dir, overwrite)
-    index = np.flatnonzero(solution.posed)
+    write = solution.posed if write is None else np.asarray(write, dtype=bool) & solution.posed
+    index = np.flatnonzero(write)
     if len(index) == 0:
         raise ValueError("no image has a pose: nothing to write")
+    report = {} if report is None else report
     with atomic_output(out_dir, overwrite=overwrite) as tmp:
         tmp.mkdir()
         paths = copy_images(image_set, index, tmp / "images", conf["jpeg_quality"])
         cams = original_cameras(solution, image_set, index)
-        points = solution.points if len(solution.points) else None
-        scene = Scene(cams, paths, points=points, colors=solution.colors if points is not None else None)
-        write_transforms(scene, tmp / "transforms.json", ply_path=tmp / "points3D.ply")
-        model_dir = tmp / "sparse" / "0"
-        model_dir.mkdir(parents=True)
         rec = colmap_model(solution, image_set, index)
         rec.update_point_3d_errors()
+        ids = sorted(rec.point3D_ids())
+        points = np.array([rec.points3D[i].xyz for i in ids]).reshape(-1, 3) if ids else None
+        colors = np.array([rec.points3D[i].color for i in ids], np.uint8).reshape(-1, 3) if ids else None
+        write_transforms(Scene(cams, paths, points=points, colors=colors), tmp / "transforms.json",
+                         ply_path=tmp / "points3D.ply")
+        model_dir = tmp / "sparse" / "0"
+        model_dir.mkdir(parents=True)
         rec.write(str(model_dir))
         if text:
             rec.write_text(str(model_dir))
@@ -391,14 +431,14 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
             raise RuntimeError(f"the COLMAP model read back has {check.num_reg_images()} images, "
                                f"not {len(index)}")
         if conf["pictures"]:
-            plot_png(tmp / "cameras.png", solution, image_set, conf)
-            plot_html(tmp / "cameras.html", solution, image_set, conf)
-        full = {**(report or {}), "images": image_records(solution, image_set),
-                "skipped": image_set.skipped, "warnings": image_set.warnings,
-                "points": int(len(solution.points)),
-                "convention": "R, t world-to-camera (x_cam = R x_world + t), OpenCV camera axes (x right, "
-                              "y down, z forward); K in pixels of the upright original image, top-left "
-                              "pixel centre (0.5, 0.5); reprojection errors in original pixels"}
-        full.setdefault("timings", {})["export"] = time.perf_counter() - t_start
-        (tmp / "report.json").write_text(json.dumps(full, indent=1, default=json_default) + "\n")
+            plot_png(tmp / "cameras.png", solution, image_set, conf, write)
+            plot_html(tmp / "cameras.html", solution, image_set, conf, write)
+        report.update({"images": image_records(solution, image_set, write), "skipped": image_set.skipped,
+                       "warnings": image_set.warnings, "points": len(ids),
+                       "convention": "R, t world-to-camera (x_cam = R x_world + t), OpenCV camera axes (x "
+                                     "right, y down, z forward); K in pixels of the upright original image, "
+                                     "top-left pixel centre (0.5, 0.5); reprojection errors in original "
+                                     "pixels"})
+        report.setdefault("timings", {})["export"] = time.perf_counter() - t_start
+        (tmp / "report.json").write_text(json.dumps(report, indent=1, default=json_default) + "\n")
     return out_dir

@@ -26,7 +26,9 @@ The recipe, in order:
    and has >= ``min_observations`` observations; otherwise it keeps its initial pose (source "rays").
    Accepting by "reprojection error went down" is not used: BA lowers it also when it fails.
 4. A last triangulation at the final poses (thresholds of the last round, no BA) gives the points,
-   the observations and the reprojection errors reported per image.
+   the observations and the reprojection errors reported per image, and the evidence
+   ``rayinit.confidence`` grades: per refined image ``inliers_to_fixed``, its points that a fixed image
+   also sees; for the reference, ``inliers_to_refined``, its points that an anchored refined image sees.
 
 ``select_sample`` picks among several predicted samples the one most consistent with the verified
 matches: the median over image pairs of the median Sampson distance (px) of the pair's inlier matches
@@ -337,6 +339,13 @@ def linked_components(rec: pycolmap.Reconstruction, min_shared: int) -> list[set
     return list(groups.values())
 
 
+def shared_points(rec: pycolmap.Reconstruction, image_id: int, others: set[int]) -> int:
+    """How many of the 3-D points image ``image_id`` sees are also seen by an image in ``others``."""
+    points = rec.points3D
+    return sum(1 for p in rec.images[image_id].points2D if p.has_point3D()
+               and any(el.image_id in others for el in points[p.point3D_id].track.elements))
+
+
 def _strong_inliers(database: str | os.PathLike) -> dict[int, int]:
     db = pycolmap.Database.open(str(database))
     try:
@@ -421,6 +430,12 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, database: str | os
     # final points at the decided poses
     angle, reproj, _ = conf["rounds"][-1]
     rec = triangulate(conf, rec, database, image_set.work_dir, work_dir, angle, reproj)
+    accepted = {iid for iid in refine_ids if info["images"][image_set[ids[iid]].name]["accepted"]}
+    for iid in refine_ids:
+        info["images"][image_set[ids[iid]].name]["inliers_to_fixed"] = shared_points(rec, iid, set(fixed_ids))
+    if "reference" in info:
+        info["images"][info["reference"]]["inliers_to_refined"] = shared_points(rec, fixed_ids[0],
+                                                                                 accepted & anchored)
     set_points(sol, rec, image_set)
     info["points"] = int(rec.num_points3D())
     info["seconds"] = time.perf_counter() - t_start

@@ -1,0 +1,108 @@
+"""Confidence per image: the evidence that placed its pose, as one of four levels (strongest first).
+
+- ``sfm``: registered by SfM and passed the checks of ``rayinit.sfm_checks``; the record names the
+  ``strategy`` that posed it and the ``checks`` it passed (None where SfM ran without checks).
+- ``refined``: the prediction bundle-adjusted on the matches (source "rays+ba"); ``inliers_to_fixed``
+  (k): its 3-D points that a fixed image (SfM-posed, or the reference) also sees; ``anchored``: linked to
+  the fixed images through shared points (False: a group fitted back onto the prediction, whose
+  internal geometry is BA's but whose placement is the prediction's). The reference image that
+  refinement held fixed is ``refined`` too (``reference`` True, k = its points an anchored refined image
+  sees) when at least one such image exists: it is the frame the others were adjusted in.
+- ``guided``: placed by match-guided sampling with energy ``energy`` over ``matches`` matches. The
+  guided sampler reports that evidence per image name in ``Solution.info["guided"]`` as
+  ``{"energy": e, "matches": m}``; no stage does yet, so no image has this level today.
+- ``unsupported``: the learned guess alone; nothing in the images supports it.
+
+Images without a pose have no confidence. ``written`` applies ``rayinit run --unsupported``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from rayinit.align import Solution
+
+LEVELS = ("sfm", "refined", "guided", "unsupported")
+COLORS = {"sfm": "#2ca02c", "refined": "#1f77b4", "guided": "#9467bd", "unsupported": "#d62728"}
+LABELS = {"sfm": "SfM, checked", "refined": "refined by BA", "guided": "guided by matches",
+          "unsupported": "unsupported guess"}
+POLICIES = ("drop", "keep")
+
+
+@dataclass(frozen=True)
+class Confidence:
+    """One image's level and the numbers behind it (fields of other levels are None)."""
+
+    level: str
+    strategy: str | None = None
+    checks: list[str] | None = None
+    inliers_to_fixed: int | None = None
+    anchored: bool | None = None
+    reference: bool | None = None
+    energy: float | None = None
+    matches: int | None = None
+
+    def record(self) -> dict:
+        """The report.json entry: the level and the numbers that apply."""
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+
+def describe(c: Confidence | None) -> str:
+    """The evidence behind a level in a few words (tables, plots)."""
+    if c is None:
+        return "no pose"
+    if c.level == "sfm":
+        return f"SfM {c.strategy}, checked" if c.checks is not None else "SfM, unchecked"
+    if c.level == "refined":
+        return (f"BA reference, {c.inliers_to_fixed} pts to refined" if c.reference else
+                f"BA, {c.inliers_to_fixed} pts to fixed" + ("" if c.anchored else ", fitted back"))
+    if c.level == "guided":
+        return f"guided, energy {c.energy:.3g} over {c.matches} matches"
+    return "learned guess alone"
+
+
+def _sfm(checks: dict | None) -> Confidence:
+    strategy = checks.get("strategy") if checks else None
+    passed = checks.get(strategy, {}).get("checks") if strategy else None
+    return Confidence("sfm", strategy=strategy, checks=sorted(passed) if passed is not None else None)
+
+
+def assess(solution: Solution, names: list[str]) -> list[Confidence | None]:
+    """The confidence of each image of ``solution`` (``names`` in its order; None where unposed)."""
+    refine = solution.info.get("refine", {})
+    refined = refine.get("images", {})
+    guided = solution.info.get("guided", {})
+    sfm_checks = solution.info.get("sfm_checks", {})
+    anchored = any(r.get("reason") == "anchored" for r in refined.values())
+    out: list[Confidence | None] = []
+    for name, source in zip(names, solution.sources, strict=True):
+        evidence = refined.get(name, {})
+        if source == "sfm":
+            out.append(_sfm(sfm_checks.get(name)))
+        elif source == "rays+ba":
+            out.append(Confidence("refined", inliers_to_fixed=int(evidence["inliers_to_fixed"]),
+                                  anchored=evidence["reason"] == "anchored"))
+        elif source == "rays" and name == refine.get("reference") and anchored:
+            out.append(Confidence("refined", inliers_to_fixed=int(evidence["inliers_to_refined"]),
+                                  anchored=True, reference=True))
+        elif source == "rays" and name in guided:
+            out.append(Confidence("guided", energy=float(guided[name]["energy"]),
+                                  matches=int(guided[name]["matches"])))
+        elif source == "rays":
+            out.append(Confidence("unsupported"))
+        else:
+            out.append(None)
+    return out
+
+
+def written(confidences: list[Confidence | None], policy: str) -> np.ndarray:
+    """Which images go into transforms.json / sparse/0 / images/: every posed one with ``"keep"``; with
+    ``"drop"`` not the unsupported ones, unless every posed image is unsupported (then all are written:
+    there is nothing else to write, and the run says so loudly)."""
+    if policy not in POLICIES:
+        raise ValueError(f"--unsupported must be one of {', '.join(POLICIES)}, got {policy!r}")
+    posed = np.array([c is not None for c in confidences], dtype=bool)
+    supported = np.array([c is not None and c.level != "unsupported" for c in confidences], dtype=bool)
+    return supported if policy == "drop" and supported.any() else posed
