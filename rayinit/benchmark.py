@@ -311,7 +311,7 @@ def _auto(method: Method, images_dir: Path, masks_dir: Path | None, work: Path, 
     if threads:
         conf["sfm"]["num_threads"] = threads
     report = run.main(images_dir, work / "auto", mode="auto", masks=masks_dir, model=method.model, seed=seed,
-                      conf=conf)
+                      unsupported="keep", conf=conf)  # every pose scored; "supported" says which have support
     names = sorted(p.name for p in images_dir.iterdir())
     R, t, valid = read_posed(work / "auto", names)
     source = {r["name"]: r["source"] for r in report["images"]}

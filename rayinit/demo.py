@@ -90,7 +90,8 @@ def main(out_dir: Path, model: str = "default", size: int = 320) -> dict:
     sfm_ok = sfm_ok and bool(medians) and max(medians) < 1.0
 
     print("\n[2/2] 3 wide-baseline views, auto mode (SfM fails -> learned ray model)")
-    report = run_stage.main(wide_scene / "images", out_dir / "fallback_case", mode="auto", model=model)
+    report = run_stage.main(wide_scene / "images", out_dir / "fallback_case", mode="auto", model=model,
+                            unsupported="keep")  # the model's accuracy on every view
     sources = [im["source"] for im in report["images"]]
     acc_wide = _accuracy(out_dir / "fallback_case", wide_scene)
     print(f"  sources: {', '.join(sources)}; rotation@15 {acc_wide['rot@15']:.0%}, "

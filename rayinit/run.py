@@ -58,7 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rayinit import __version__, align, export, images, refine, sfm
+from rayinit import __version__, align, confidence, export, images, refine, sfm
 from rayinit.io import check_writable
 from rayinit.io.atomic import remove_leftovers, remove_stale_work_folders, work_folder
 from rayinit.io.colmap import check_text_names
@@ -140,7 +140,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
          refine_poses: bool = True,
          bboxes: str | Path | None = None, masks: str | Path | None = None, model: str = "default",
          method: str = "diffusion", samples: int = 1, device: str = "cpu", seed: int = 0, text: bool = False,
-         overwrite: bool = False, conf: str | dict = "default") -> dict:
+         overwrite: bool = False, unsupported: str = "drop", conf: str | dict = "default") -> dict:
     """The whole pipeline (module docstring) from IMAGES_DIR to OUT_DIR. Returns the report (as written to
     report.json). Raises ValueError / FileNotFoundError / FileExistsError with a one-line message."""
     if mode not in MODES:
@@ -149,6 +149,9 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not isinstance(samples, int) or samples < 1:
         raise ValueError(f"samples must be a positive integer, got {samples!r}")
+    if unsupported not in confidence.POLICIES:
+        raise ValueError(f"--unsupported must be one of {', '.join(confidence.POLICIES)}, "
+                         f"got {unsupported!r}")
     conf = _merge_conf(conf)
     conf["sfm"]["seed"] = seed
     if sfm_strategy is not None:
@@ -176,7 +179,8 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                     "options": {"sfm": conf["sfm"]["strategy"], "refine": refine_poses,
                                 "bboxes": str(bboxes) if bboxes else None,
                                 "masks": str(masks) if masks else None, "model": str(model),
-                                "method": method, "samples": samples, "device": device, "seed": seed}}
+                                "method": method, "samples": samples, "device": device, "seed": seed,
+                                "unsupported": unsupported}}
     with work_folder() as tmp:
         work = Path(tmp)
         t0 = time.perf_counter()
@@ -220,16 +224,36 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                              samples, device, seed)
         if result is not None and "images" in result.report:
             solution.info["sfm_checks"] = dict(zip(image_set.names, result.report["images"], strict=True))
+        write = _written(solution, image_set, unsupported)
         timings["total_before_export"] = time.perf_counter() - t_run
         report["timings"] = timings
         log.info("[export] writing %s ...", out_dir)
         export.main(conf["export"], solution, image_set, out_dir, report=report, overwrite=overwrite,
-                    text=text)
+                    text=text, write=write)
     timings["total"] = time.perf_counter() - t_run
-    report.update({"images": export.image_records(solution, image_set), "skipped": image_set.skipped,
-                   "points": int(len(solution.points))})
-
     return report
+
+
+def _written(solution: align.Solution, image_set: images.ImageSet, policy: str) -> np.ndarray:
+    """The images to write under ``--unsupported policy`` (``confidence.written``), with a warning for
+    every unsupported guess written or left out."""
+    levels = confidence.assess(solution, image_set.names)
+    write = confidence.written(levels, policy)
+    guesses = [i for i, c in enumerate(levels) if c is not None and c.level == "unsupported"]
+    if not guesses:
+        return write
+    names = ", ".join(image_set[i].name for i in guesses)
+    if policy == "keep":
+        log.warning("%d pose(s) are unsupported learned guesses, written as asked (--unsupported keep): %s",
+                    len(guesses), names)
+    elif write[guesses[0]]:
+        log.warning("NO pose is supported by the images: all %d are unsupported learned guesses; they are "
+                    "written anyway (nothing else to write), but a NeRF trained on them may be wrong: %s",
+                    len(guesses), names)
+    else:
+        log.warning("%d pose(s) are unsupported learned guesses, left out of the outputs (--unsupported "
+                    "drop; report.json keeps them): %s", len(guesses), names)
+    return write
 
 
 def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, work: Path, timings: dict,
@@ -289,17 +313,49 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
 
 
 def summary_table(report: dict) -> str:
-    """Per image: index, name, source, reprojection error (px, original pixels), observations."""
+    """Per image: index, name, source, confidence (level, its evidence; "left out" where not written),
+    reprojection error (px, original pixels), observations."""
     rows = report["images"]
     width = max([len("image")] + [len(r["name"]) for r in rows])
-    lines = [f"{'#':>3}  {'image':<{width}}  {'source':<8}  {'reproj px':>9}  {'obs':>6}"]
-    for i, r in enumerate(rows):
+    notes = [_confidence_note(r) for r in rows]
+    cw = max([len("confidence")] + [len(n) for n in notes])
+    lines = [f"{'#':>3}  {'image':<{width}}  {'source':<8}  {'confidence':<{cw}}  {'reproj px':>9}  "
+             f"{'obs':>6}"]
+    for i, (r, note) in enumerate(zip(rows, notes, strict=True)):
         err = r.get("reprojection_error_px")
-        lines.append(f"{i:>3}  {r['name']:<{width}}  {r['source']:<8}  "
+        lines.append(f"{i:>3}  {r['name']:<{width}}  {r['source']:<8}  {note:<{cw}}  "
                      f"{'-' if err is None else f'{err:.2f}':>9}  {r.get('observations', 0):>6}")
     for s in report.get("skipped", []):
         lines.append(f"{'-':>3}  {s['name']:<{width}}  skipped: {s['reason']}")
     return "\n".join(lines)
+
+
+def _confidence_note(record: dict) -> str:
+    c = record.get("confidence")
+    if c is None:
+        return "-"
+    text = f"{c['level']}: {confidence.describe(confidence.Confidence(**c))}"
+    return text if record.get("written", True) else text + " (left out)"
+
+
+def summary_line(report: dict, out_dir: str) -> str:
+    """The last line: counts per source, how many poses are unsupported guesses (and whether they were
+    written), points, seconds, where the outputs are."""
+    rows = report["images"]
+    counts = {s: sum(r["source"] == s for r in rows) for s in ("sfm", "rays+ba", "rays", "none")}
+    guesses = [r for r in rows if (r.get("confidence") or {}).get("level") == "unsupported"]
+    left_out = sum(not r["written"] for r in guesses)
+    n = f"{len(guesses)} unsupported guess{'es' if len(guesses) != 1 else ''}"
+    if not guesses:
+        note = n
+    elif left_out:
+        note = f"{n}, left out"
+    elif report["options"]["unsupported"] == "drop":
+        note = f"{n} (every pose), written: nothing else to write"
+    else:
+        note = f"{n}, written (--unsupported keep)"
+    return (f"{len(rows)} images: " + ", ".join(f"{c} {s}" for s, c in counts.items() if c) + f"; {note}; "
+            f"{report['points']} points; {report['timings']['total']:.1f} s; outputs in {out_dir}")
 
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -331,6 +387,14 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--text", action="store_true", help="also write the COLMAP model as text (refused "
                         "when a file name has spaces: that format cannot hold them)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR")
+    parser.add_argument("--unsupported", choices=confidence.POLICIES, default="drop",
+                        help="images whose pose is an unsupported learned guess (confidence "
+                        "'unsupported': no SfM, no BA on matches): drop (default) leaves them out of "
+                        "images/, transforms.json, sparse/0 and points3D.ply, because a NeRF trained on a "
+                        "wrong pose is harmed silently; keep writes them. Exception: where no image is "
+                        "supported (e.g. --mode rays on images without matches, or --no-refine) drop writes "
+                        "them all, with a loud warning, as there is nothing else to write. report.json "
+                        "lists every image either way, with its confidence and whether it was written")
     parser.add_argument("--fast", action="store_true", help="smaller processing copies (800 px) and fewer "
                         "features: faster, less accurate")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines, only warnings")
@@ -345,7 +409,7 @@ def run(args: argparse.Namespace) -> int:
                       refine_poses=args.refine, bboxes=args.bboxes,
                       masks=args.masks, model=args.model, method=args.method, samples=args.samples,
                       device=args.device, seed=args.seed, text=args.text, overwrite=args.overwrite,
-                      conf="fast" if args.fast else "default")
+                      unsupported=args.unsupported, conf="fast" if args.fast else "default")
     except (RuntimeError, OSError) as err:
         if isinstance(err, (FileNotFoundError, FileExistsError)):
             raise
@@ -353,7 +417,5 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
     print(summary_table(report))
-    counts = {s: sum(r["source"] == s for r in report["images"]) for s in ("sfm", "rays+ba", "rays", "none")}
-    print(f"{len(report['images'])} images: " + ", ".join(f"{c} {s}" for s, c in counts.items() if c)
-          + f"; {report['points']} points; {report['timings']['total']:.1f} s; outputs in {args.output}")
+    print(summary_line(report, args.output))
     return 0

@@ -74,7 +74,8 @@ def test_run_options_map_to_rayinit_run():
     kwargs = options.main_kwargs()
     assert kwargs == {"mode": "rays", "sfm_strategy": "global", "refine_poses": False,
                       "bboxes": Path("boxes.json"), "masks": Path("masks"), "model": "other",
-                      "method": "regression", "samples": 3, "device": "cuda", "seed": 7, "conf": "fast"}
+                      "method": "regression", "samples": 3, "device": "cuda", "seed": 7, "conf": "fast",
+                      "unsupported": "keep"}
     assert set(kwargs) <= set(inspect.signature(run.main).parameters)
     assert RunOptions().main_kwargs()["conf"] == "default"
     with pytest.raises(AttributeError):

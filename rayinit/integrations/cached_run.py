@@ -69,6 +69,7 @@ class RunOptions:
         kwargs["refine_poses"] = kwargs.pop("refine")
         kwargs["sfm_strategy"] = kwargs.pop("sfm")
         kwargs["conf"] = "fast" if kwargs.pop("fast") else "default"
+        kwargs["unsupported"] = "keep"  # the cache holds every pose; ``load`` leaves the guesses out
         return kwargs
 
 
