@@ -53,15 +53,25 @@ def synthetic_folder(tmp_path: Path, n: int = 5, seed: int = 4, size: int = 256)
     return d, views
 
 
+LEVELS = {"sfm": {"sfm"}, "rays+ba": {"refined"}, "rays": {"refined", "unsupported"}}
+
+
 def validate_outputs(out: Path, names: list[str]) -> dict:
-    """Every output exists, is readable by its reader and agrees with the others."""
+    """Every output exists, is readable by its reader and agrees with the others; ``names`` are the posed
+    images, of which the outputs hold those the report marks written (all but the unsupported guesses
+    with --unsupported drop, unless every pose is one)."""
     for f in ("transforms.json", "report.json", "cameras.png", "cameras.html", "sparse/0/cameras.bin",
               "sparse/0/images.bin", "sparse/0/points3D.bin"):
         assert (out / f).is_file(), f
     report = json.loads((out / "report.json").read_text())
     posed = [r for r in report["images"] if r["source"] != "none"]
     assert [r["name"] for r in posed] == names
-    assert all(r["source"] in SOURCES for r in posed)
+    assert all(r["source"] in SOURCES and r["confidence"]["level"] in LEVELS[r["source"]] for r in posed)
+    guess = [r["confidence"]["level"] == "unsupported" for r in posed]
+    drop = report["options"]["unsupported"] == "drop" and not all(guess)
+    assert [r["written"] for r in posed] == [not (drop and g) for g in guess]
+    posed = [r for r in posed if r["written"]]
+    names = [r["name"] for r in posed]
     for r in posed:
         assert np.asarray(r["R"]).shape == (3, 3) and np.asarray(r["K"]).shape == (3, 3)
         assert r["observations"] >= 0 and (r["reprojection_error_px"] is None) == (r["observations"] == 0)
@@ -126,7 +136,8 @@ def test_help_explains_the_options():
                          text=True)
     assert out.returncode == 0
     for word in ("--mode", "auto", "rays", "sfm", "--refine", "--no-refine", "--bboxes", "--masks", "--model",
-                 "--method", "--samples", "--device", "--seed", "--text", "--overwrite", "transforms.json"):
+                 "--method", "--samples", "--device", "--seed", "--text", "--overwrite", "--unsupported",
+                 "transforms.json"):
         assert word in out.stdout
 
 
@@ -349,7 +360,7 @@ def test_partial_registration_places_the_rest_by_similarity(tmp_path, monkeypatc
     assert [r["source"] for r in sfm_only["images"]] == ["sfm"] * 6 + ["none"]
     validate_outputs(tmp_path / "sfm_only", FOX6)
     monkeypatch.setattr(run, "predict", oracle(gt, deg=0.0))
-    report = run.main(d, tmp_path / "out", mode="auto", conf="fast")
+    report = run.main(d, tmp_path / "out", mode="auto", unsupported="keep", conf="fast")
     assert [r["source"] for r in report["images"]] == ["sfm"] * 6 + ["rays"]
     assert report["alignment"]["method"] == "rotations"  # a short arc: centres nearly on a line
     assert report["alignment"]["common_images"] == 6

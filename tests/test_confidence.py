@@ -1,0 +1,166 @@
+"""Confidence per image and ``rayinit run --unsupported keep|drop``.
+
+Real photos: 6 fox views and one unrelated noise image; the prediction is an oracle (the known cameras,
+rotations perturbed by 5 deg), so the test checks what the pipeline makes of the evidence, not a model.
+In auto mode SfM poses the 6 views (level ``sfm``) and the noise image keeps the prediction with no
+match (``unsupported``); in rays mode bundle adjustment refines the views against a reference image
+(``refined``) and the noise image stays ``unsupported``."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+from PIL import Image
+from test_run import FOX6, SHARED, noise_folder, oracle, textured, validate_outputs
+
+from rayinit import cli, confidence, run
+from rayinit.align import Solution
+from rayinit.io import read_ply, read_scene
+
+OTHER = "zz_other.png"
+
+
+@pytest.fixture(scope="module")
+def fox_runs(tmp_path_factory) -> dict[str, tuple[Path, dict]]:
+    """Outputs and reports of auto/keep, auto/drop (the default) and rays/drop on 6 fox views + noise."""
+    base = SHARED / "fox"
+    if not base.is_dir():
+        pytest.skip(f"shared data not found at {SHARED}")
+    tmp = tmp_path_factory.mktemp("fox")
+    d = tmp / "in"
+    d.mkdir()
+    for name in FOX6:
+        (d / name).symlink_to(base / "images" / name)
+    Image.fromarray(textured(540, 960, 9)).save(d / OTHER)
+    gt = read_scene(base / "transforms.json")
+    i0 = gt.names.index(FOX6[0])  # the noise image's "true" pose: a copy of one view, moved sideways
+    gt.images.append(d / OTHER)
+    for attr in ("R", "t", "K", "sizes", "dist"):
+        value = getattr(gt.cameras, attr)
+        setattr(gt.cameras, attr, np.concatenate([value, value[i0:i0 + 1]]))
+    gt.cameras.models = [*gt.cameras.models, gt.cameras.models[i0]]
+    gt.cameras.t[-1] += np.array([0.3, 0.0, 0.1])
+    runs = {}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(run, "predict", oracle(gt, deg=5.0))
+        for key, mode, policy in (("auto_keep", "auto", "keep"), ("auto_drop", "auto", None),
+                                  ("rays_drop", "rays", None)):
+            out = tmp / key
+            kwargs = {"unsupported": policy} if policy else {}
+            runs[key] = out, run.main(d, out, mode=mode, conf="fast", **kwargs)
+    return runs
+
+
+def levels(report: dict) -> list[str]:
+    return [r["confidence"]["level"] for r in report["images"]]
+
+
+def test_levels_on_real_photos(fox_runs):
+    _, auto = fox_runs["auto_drop"]
+    assert levels(auto) == ["sfm"] * 6 + ["unsupported"]
+    for r in auto["images"][:6]:
+        assert r["confidence"]["strategy"] == auto["sfm"]["strategy"] == "incremental"
+        assert set(r["confidence"]["checks"]) == set(r["sfm"]["incremental"]["checks"])
+        assert all(r["sfm"]["incremental"]["checks"].values())
+    assert auto["images"][6]["confidence"] == {"level": "unsupported"}
+    assert auto["options"]["unsupported"] == "drop"
+    _, rays = fox_runs["rays_drop"]
+    assert levels(rays) == ["refined"] * 6 + ["unsupported"]
+    refined = {r["name"]: r for r in rays["images"][:6]}
+    reference = refined[rays["refinement"]["reference"]]
+    assert reference["source"] == "rays" and reference["confidence"]["reference"] is True
+    for r in refined.values():
+        c = r["confidence"]
+        assert c["anchored"] is True and 0 < c["inliers_to_fixed"] <= r["observations"]
+        if r is not reference:
+            assert r["source"] == "rays+ba" and c["inliers_to_fixed"] == r["refinement"]["inliers_to_fixed"]
+    assert rays["images"][6]["source"] == "rays" and not rays["images"][6]["written"]
+    validate_outputs(fox_runs["rays_drop"][0], [*FOX6, OTHER])
+
+
+def read_model(out: Path) -> dict[str, tuple]:
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    return {im.name: (im.cam_from_world().matrix(), rec.cameras[im.camera_id].model.name,
+                      list(rec.cameras[im.camera_id].params), rec.cameras[im.camera_id].width)
+            for im in rec.images.values()}
+
+
+def test_drop_removes_exactly_the_unsupported_images(fox_runs):
+    (keep, keep_report), (drop, drop_report) = fox_runs["auto_keep"], fox_runs["auto_drop"]
+    validate_outputs(keep, [*FOX6, OTHER])
+    validate_outputs(drop, [*FOX6, OTHER])
+    assert [r["written"] for r in keep_report["images"]] == [True] * 7
+    assert [r["written"] for r in drop_report["images"]] == [True] * 6 + [False]
+    # transforms.json: the same frames, less the unsupported one
+    frames = {m: json.loads((out / "transforms.json").read_text())
+              for m, out in (("keep", keep), ("drop", drop))}
+    kept = [f for f in frames["keep"]["frames"] if f["file_path"] != f"images/{OTHER}"]
+    assert len(kept) == 6 and frames["drop"]["frames"] == kept
+    assert {k: v for k, v in frames["drop"].items() if k != "frames"} == \
+        {k: v for k, v in frames["keep"].items() if k != "frames"}
+    # sparse/0 read back: the same images, poses and cameras, less the unsupported one
+    model_keep, model_drop = read_model(keep), read_model(drop)
+    assert sorted(model_keep) == sorted([*FOX6, OTHER]) and sorted(model_drop) == FOX6
+    for name in FOX6:
+        (pose_k, *cam_k), (pose_d, *cam_d) = model_keep[name], model_drop[name]
+        assert np.allclose(pose_k, pose_d, atol=1e-9) and cam_k[0] == cam_d[0] and cam_k[2] == cam_d[2]
+        assert np.allclose(cam_k[1], cam_d[1], atol=1e-9)
+    # images/: the same copies, less the unsupported one
+    assert sorted(p.name for p in (drop / "images").iterdir()) == FOX6
+    for name in FOX6:
+        assert (drop / "images" / name).read_bytes() == (keep / "images" / name).read_bytes()
+    # the noise image sees no point: the points are the same (ply and model agree)
+    pts_k, _ = read_ply(keep / "points3D.ply")
+    pts_d, _ = read_ply(drop / "points3D.ply")
+    assert np.allclose(pts_k, pts_d) and len(pts_d) == drop_report["points"] > 0
+    # report.json keeps every image, with the same pose
+    assert [r["name"] for r in drop_report["images"]] == [r["name"] for r in keep_report["images"]]
+    assert np.allclose(drop_report["images"][6]["R"], keep_report["images"][6]["R"])
+
+
+def test_summary_says_how_many_poses_are_guesses(fox_runs):
+    (_, keep), (_, drop) = fox_runs["auto_keep"], fox_runs["auto_drop"]
+    assert "1 unsupported guess, left out;" in run.summary_line(drop, "out")
+    assert "1 unsupported guess, written (--unsupported keep);" in run.summary_line(keep, "out")
+    table = run.summary_table(drop).splitlines()
+    assert "confidence" in table[0]
+    assert "sfm: SfM incremental, checked" in table[1]
+    assert "unsupported" in table[7] and "(left out)" in table[7]
+    html = (fox_runs["auto_drop"][0] / "cameras.html").read_text()
+    assert '"name":"SfM, checked: 6"' in html and '"name":"unsupported guess: 1 (1 left out)"' in html
+
+
+def test_every_pose_a_guess_is_written_with_a_loud_warning(tmp_path, tiny_model, capsys):
+    """--mode rays on unrelated images: nothing supports any pose; drop writes them all and says so."""
+    d = noise_folder(tmp_path)
+    out = tmp_path / "out"
+    argv = ["run", str(d), "-o", str(out), "--mode", "rays", "--model", str(tiny_model)]
+    assert cli.main(argv) == 0
+    captured = capsys.readouterr()
+    assert "NO pose is supported by the images: all 3 are unsupported learned guesses" in captured.err
+    assert "; 3 unsupported guesses (every pose), written: nothing else to write;" in captured.out
+    report = validate_outputs(out, ["n0.png", "n1.png", "n2.png"])
+    assert levels(report) == ["unsupported"] * 3 and all(r["written"] for r in report["images"])
+    with pytest.raises(ValueError, match="--unsupported must be one of drop, keep"):
+        run.main(d, tmp_path / "x", mode="rays", unsupported="maybe")
+    assert not (tmp_path / "x").exists()
+
+
+def test_written_and_guided_evidence():
+    """The rule of ``written``; the guided level appears only where its evidence is passed."""
+    sol = Solution.empty(4)
+    sol.sources = ["sfm", "rays", "rays", "none"]
+    assert [c and c.level for c in confidence.assess(sol, list("abcd"))] == ["sfm", "unsupported",
+                                                                             "unsupported", None]
+    sol.info["guided"] = {"b": {"energy": 0.25, "matches": 40}}
+    got = confidence.assess(sol, list("abcd"))
+    assert got[1].record() == {"level": "guided", "energy": 0.25, "matches": 40}
+    assert got[2].level == "unsupported"
+    assert confidence.written(got, "drop").tolist() == [True, True, False, False]
+    assert confidence.written(got, "keep").tolist() == [True, True, True, False]
+    none = [confidence.Confidence("unsupported"), None]
+    assert confidence.written(none, "drop").tolist() == [True, False]
+    with pytest.raises(ValueError, match="--unsupported must be one of drop, keep"):
+        confidence.written(got, "maybe")
