@@ -30,11 +30,21 @@ sorted file-name order, pixels of the stored files) or --masks DIR (one mask per
 Without them the model sees the centre square of each photo. Boxes and masks are for the learned model
 only: SfM and refinement use every feature (background matches help hand-held captures).
 
+Confidence per image (rayinit.confidence), from the evidence that placed it: sfm (registered by SfM
+and passed the checks: strategy, checks), refined (bundle-adjusted: k = its points a fixed image also
+sees; the reference image held fixed counts when images were refined against it), guided (match-guided
+sampling: energy over m matches; no stage produces it yet), unsupported (the learned guess alone).
+--unsupported drop (default) leaves the unsupported images out of images/, transforms.json, sparse/0
+and points3D.ply (a NeRF trained on a wrong pose is harmed silently); keep writes them. Where every
+pose is unsupported (--mode rays without matches or with --no-refine) drop writes them all, warning,
+as nothing else could be written. The last line says how many poses are unsupported guesses.
+
 Outputs (OUT_DIR, written to a temporary folder and moved into place at the end; an existing OUT_DIR
-is never replaced without --overwrite): images/ (upright copies of the posed photos),
-transforms.json (nerfstudio), sparse/0 (COLMAP binary; --text adds .txt), points3D.ply, report.json
-(per image: source, pose, intrinsics, reprojection error, observations; timings; versions),
-cameras.png and cameras.html (plots). Poses: world-to-camera OpenCV in the files of COLMAP and
+is never replaced without --overwrite): images/ (upright copies of the written photos),
+transforms.json (nerfstudio), sparse/0 (COLMAP binary; --text adds .txt), points3D.ply (the points
+seen by >= 2 written images), report.json (every image: source, confidence, written, pose,
+intrinsics, reprojection error, observations; timings; versions), cameras.png and cameras.html
+(cameras coloured by confidence). Poses: world-to-camera OpenCV in the files of COLMAP and
 report.json, camera-to-world OpenGL in transforms.json; K in pixels of the upright originals.
 
 Input rules: unreadable files (corrupt, no permission, broken symlinks), images under 16 px on the
@@ -392,7 +402,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "'unsupported': no SfM, no BA on matches): drop (default) leaves them out of "
                         "images/, transforms.json, sparse/0 and points3D.ply, because a NeRF trained on a "
                         "wrong pose is harmed silently; keep writes them. Exception: where no image is "
-                        "supported (e.g. --mode rays on images without matches, or --no-refine) drop writes "
+                        "supported (--mode rays on images without matches or with --no-refine) drop writes "
                         "them all, with a loud warning, as there is nothing else to write. report.json "
                         "lists every image either way, with its confidence and whether it was written")
     parser.add_argument("--fast", action="store_true", help="smaller processing copies (800 px) and fewer "
