@@ -3,8 +3,8 @@
 OUT_DIR holds
 
 - ``images/``: copies of the written input images (posed; with ``write``, those it selects), upright
-  (files without EXIF rotation byte for byte,
-  rotated ones re-encoded without the tag: JPEG quality 95, 4:4:4), at their original resolution.
+  (files without EXIF rotation byte for byte, rotated ones re-encoded without the tag: JPEG quality
+  95, 4:4:4), at their original resolution.
   transforms.json and the COLMAP model refer to these, so OUT_DIR is a self-contained nerfstudio /
   COLMAP workspace that can be moved or shared, tools that ignore EXIF see the pixels the poses
   describe, and nothing done to OUT_DIR can touch the photos (copies, not links: sparse sets are small).
