@@ -9,7 +9,7 @@ accuracy @0.05/0.1/0.2 of the scene scale after the optimal similarity, and both
 every pair it is in and as a centre failure (as the paper counts COLMAP). Per draw also: whether every
 image got a pose, and seconds.
 
-Methods (``[LABEL=]KIND[@MODEL]``; MODEL is anything ``rayinit.load_model`` takes):
+Methods (``[LABEL=]KIND[+GUIDANCE][@MODEL]``; MODEL is anything ``rayinit.load_model`` takes):
   diffusion   the ray diffusion model (deterministic DDPM to the model's stop step); default model "default"
   regression  ray regression (default model "default_regression")
   rt          the R+T regression baseline (default model "default_rt")
@@ -23,6 +23,9 @@ Methods (``[LABEL=]KIND[@MODEL]``; MODEL is anything ``rayinit.load_model`` take
               seconds still count the features and matching they use
   auto        the whole ``rayinit run`` pipeline (SfM first, learned fallback with MODEL, alignment,
               bundle-adjustment refinement), read back from the transforms.json it writes
+  rays        the same pipeline in ``--mode rays`` (the learned prediction, refined on the matches)
+  +GUIDANCE   after auto or rays: ``rayinit run --guidance GUIDANCE`` (default, final or off), e.g.
+              ``rays+off``; without it the run's default
   constant    the no-information answer: one rotation and one centre for every image (its rotation
               scores are those of "all relative rotations are identity"; its centres all land on the
               true centroid). A model below it has learned nothing usable
@@ -56,16 +59,19 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-KINDS = ("diffusion", "regression", "rt", "colmap", "sfm", "auto", "constant")
+KINDS = ("diffusion", "regression", "rt", "colmap", "sfm", "auto", "rays", "constant")
 DEFAULT_MODELS = {"diffusion": "default", "regression": "default_regression", "rt": "default_rt",
-                  "auto": "default", "sfm": "auto"}
+                  "auto": "default", "rays": "default", "sfm": "auto"}
 LABELS = {"diffusion": "ray diffusion", "regression": "ray regression", "rt": "R+T regression",
-          "colmap": "COLMAP (SIFT)", "sfm": "SfM", "auto": "rayinit run (auto)",
+          "colmap": "COLMAP (SIFT)", "sfm": "SfM", "auto": "rayinit run (auto)", "rays": "rayinit run (rays)",
           "constant": "no-information baseline"}
 # the SfM strategies and the whole pipeline against COLMAP alone (issue: sparse-view SfM)
 SFM_METHODS = ["colmap", "sfm@incremental_fewview", "sfm@global", "sfm@global_fewview", "sfm@auto", "auto",
                "constant"]
 
+# match guidance on and off in both pipeline modes (issue: match-guided sampling)
+GUIDED_METHODS = ["rays+off", "rays+final", "rays", "auto+off", "auto", "colmap", "constant"]
+PIPELINE_KINDS = ("auto", "rays")  # methods that run the whole ``rayinit run`` pipeline in that mode
 ALL_METHODS = ("diffusion", "regression", "rt", "colmap", "auto", "constant")
 confs = {
     # the paper's protocol on the held-out synthetic split and the two real scenes of shared/data
@@ -88,6 +94,16 @@ confs = {
     # the SfM strategies on the real validation split (one SfM thread: reruns give the same numbers)
     "sfm_real_val": {"synthetic": None, "scenes": [], "split": "train_real", "n_views": [3, 5, 8],
                      "draws": 5, "seed": 0, "methods": SFM_METHODS, "run_conf": "default", "sfm_threads": 1},
+    # match guidance of the learned prediction (rayinit run --guidance) in both pipeline modes, beside
+    # COLMAP alone and the no-information answer, on the real validation split (one SfM thread)
+    "guided_real_val": {"synthetic": None, "scenes": [], "split": "train_real", "n_views": [3, 5, 8],
+                        "draws": 3, "seed": 0, "methods": GUIDED_METHODS, "run_conf": "default",
+                        "sfm_threads": 1},
+    # the same on fox, ethiopian_head and the synthetic split rendered at 512 px (SIFT finds features)
+    "guided_other": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 512},
+                     "scenes": ["../shared/data/fox", "../shared/data/ethiopian_head"], "split": None,
+                     "n_views": [3, 5, 8], "draws": 2, "seed": 0, "methods": GUIDED_METHODS,
+                     "run_conf": "default", "sfm_threads": 1},
     # the same methods on fox, ethiopian_head and the synthetic split rendered at 512 px
     "sfm_other": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 512},
                   "scenes": ["../shared/data/fox", "../shared/data/ethiopian_head"], "split": None,
@@ -105,14 +121,24 @@ class Method:
     kind: str
     model: str | None = None
     func: Callable | None = None
+    guidance: str | None = None  # pipeline kinds: ``rayinit run --guidance``; None: the run's default
 
 
 def parse_method(spec: str | Method) -> Method:
-    """``[LABEL=]KIND[@MODEL]`` -> Method (e.g. ``mixed=diffusion@runs/mixed_cpu/latest``)."""
+    """``[LABEL=]KIND[+GUIDANCE][@MODEL]`` -> Method (e.g. ``mixed=diffusion@runs/mixed_cpu/latest``,
+    ``rays+off``: the pipeline in --mode rays without match guidance)."""
     if isinstance(spec, Method):
         return spec
     label, _, rest = spec.rpartition("=")
     kind, _, model = rest.partition("@")
+    kind, _, guidance = kind.partition("+")
+    if guidance:
+        from rayinit.run import GUIDANCE_NAMES
+
+        if kind not in PIPELINE_KINDS:
+            raise ValueError(f"method {spec!r}: only {' and '.join(PIPELINE_KINDS)} take +GUIDANCE")
+        if guidance not in GUIDANCE_NAMES:
+            raise ValueError(f"method {spec!r}: unknown guidance {guidance!r} ({', '.join(GUIDANCE_NAMES)})")
     if kind not in KINDS:
         raise ValueError(f"unknown method {kind!r} in {spec!r}: choose from {', '.join(KINDS)}")
     if model and kind in ("colmap", "constant"):
@@ -125,7 +151,9 @@ def parse_method(spec: str | Method) -> Method:
             raise ValueError(f"method {spec!r}: unknown SfM strategy {model!r} ({', '.join(STRATEGY_NAMES)})")
         return Method(label or f"SfM {model}{' (checked)' if model == 'auto' else ''}", kind, model)
     default_label = LABELS[kind] if model == DEFAULT_MODELS.get(kind) else f"{LABELS[kind]} [{model}]"
-    return Method(label or default_label, kind, model)
+    if guidance:
+        default_label += ", unguided" if guidance == "off" else f", guidance {guidance}"
+    return Method(label or default_label, kind, model, guidance=guidance or None)
 
 
 @dataclass
@@ -242,7 +270,8 @@ def _database(image_set, work: Path, conf: dict, shared: dict) -> tuple[Path, fl
     from rayinit import sfm
 
     sfm.quiet_logs()
-    features = json.dumps([conf[k] for k in ("max_num_features", "camera_model", "single_camera")])
+    features = json.dumps([conf[k] for k in ("max_num_features", "max_image_size", "camera_model",
+                                             "single_camera")])
     matched = features + json.dumps(conf["two_view"], sort_keys=True)
     if matched not in shared:
         if features not in shared:
@@ -302,23 +331,27 @@ def read_posed(out_dir: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray,
     return R, t, valid
 
 
-def _auto(method: Method, images_dir: Path, masks_dir: Path | None, work: Path, run_conf: dict,
-          seed: int, threads: int | None) -> tuple:
-    """The whole pipeline; ``supported`` in the extra: images posed by SfM or refined on matches."""
+def _pipeline(method: Method, images_dir: Path, masks_dir: Path | None, work: Path, run_conf: dict,
+              seed: int, threads: int | None) -> tuple:
+    """The whole pipeline in the method's mode (auto / rays), every pose written; ``supported`` in the
+    extra: images whose confidence is not "unsupported" (SfM, refined or guided)."""
     from rayinit import export, run
 
     conf = {**copy.deepcopy(run_conf), "export": export.confs["minimal"]}
     if threads:
         conf["sfm"]["num_threads"] = threads
-    report = run.main(images_dir, work / "auto", mode="auto", masks=masks_dir, model=method.model, seed=seed,
-                      unsupported="keep", conf=conf)  # every pose scored; "supported" says which have support
+    out = work / f"run_{method.kind}_{len(list(work.glob('run_*')))}"
+    # every pose scored; "supported" says which have support
+    report = run.main(images_dir, out, mode=method.kind, masks=masks_dir, model=method.model, seed=seed,
+                      unsupported="keep", guidance=method.guidance or "default", conf=conf)
     names = sorted(p.name for p in images_dir.iterdir())
-    R, t, valid = read_posed(work / "auto", names)
+    R, t, valid = read_posed(out, names)
     source = {r["name"]: r["source"] for r in report["images"]}
+    level = {r["name"]: (r.get("confidence") or {}).get("level") for r in report["images"]}
     sources = list(source.values())
     return R, t, valid, {"sources": {s: sources.count(s) for s in sorted(set(sources))},
                          "strategy": report.get("sfm", {}).get("strategy"),
-                         "supported": [source.get(name) in ("sfm", "rays+ba") for name in names]}
+                         "supported": [level.get(name) not in (None, "unsupported") for name in names]}
 
 
 def registered_scores(R: np.ndarray, t: np.ndarray, gt_R: np.ndarray, gt_t: np.ndarray, posed: np.ndarray,
@@ -367,9 +400,9 @@ def run_draw(job: dict) -> list[dict]:
             try:
                 if method.func is not None:
                     R, t, valid = method.func(image_set, work)
-                elif method.kind == "auto":
-                    R, t, valid, extra = _auto(method, images_dir, masks_dir, work, run_conf, seed,
-                                               conf.get("sfm_threads"))
+                elif method.kind in PIPELINE_KINDS:
+                    R, t, valid, extra = _pipeline(method, images_dir, masks_dir, work, run_conf, seed,
+                                                   conf.get("sfm_threads"))
                 elif method.kind == "constant":
                     n = len(ids)
                     R, t, valid = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.ones(n, bool)
@@ -538,7 +571,10 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "(the SfM strategies, checked auto and the pipeline against COLMAP alone on those "
                         "scenes, one SfM thread), sfm_other (the same on fox, ethiopian_head and 512-px "
                         "synthetic scenes), prior (a learned model against the no-information answer on "
-                        "the synthetic and the real validation split; add models with --method)")
+                        "the synthetic and the real validation split; add models with --method), "
+                        "guided_real_val (rays and auto with and without match guidance, COLMAP alone and "
+                        "the no-information answer on the real validation split, 3 draws), guided_other "
+                        "(the same on fox, ethiopian_head and 512-px synthetic scenes)")
     parser.add_argument("--quick", action="store_true", help="same as --conf quick")
     parser.add_argument("--scenes", nargs="*", default=None, metavar="DIR",
                         help="scene folders with known cameras (replace the conf's real scenes)")
@@ -549,7 +585,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--n-views", type=int, nargs="+", default=None, metavar="N", help="values of N")
     parser.add_argument("--draws", type=int, default=None, help="draws per scene and N")
     parser.add_argument("--seed", type=int, default=None, help="draw seed (default 0)")
-    parser.add_argument("--method", action="append", default=None, metavar="[LABEL=]KIND[@MODEL]",
+    parser.add_argument("--method", action="append", default=None, metavar="[LABEL=]KIND[+GUIDANCE][@MODEL]",
                         help=f"a method (repeat; default: the conf's): KIND in {', '.join(KINDS)}")
     parser.add_argument("--fast-run", action="store_true", help="rayinit run's --fast settings for SfM and "
                         "the auto pipeline (smaller processing copies)")

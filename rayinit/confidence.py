@@ -8,9 +8,10 @@
   internal geometry is BA's but whose placement is the prediction's). The reference image that
   refinement held fixed is ``refined`` too (``reference`` True, k = its points an anchored refined image
   sees) when at least one such image exists: it is the frame the others were adjusted in.
-- ``guided``: placed by match-guided sampling with energy ``energy`` over ``matches`` matches. The
-  guided sampler reports that evidence per image name in ``Solution.info["guided"]`` as
-  ``{"energy": e, "matches": m}``; no stage does yet, so no image has this level today.
+- ``guided``: placed by the match-guided prediction (``rayinit run --guidance``) and not refined by BA:
+  ``matches`` of its guidance matches lie on the guided cameras' epipolar lines (at least the run's
+  ``min_inliers``), ``energy`` its epipolar energy. ``rayinit.run`` reports that evidence per image
+  name in ``Solution.info["guided"]`` as ``{"energy": e, "matches": m}``.
 - ``unsupported``: the learned guess alone; nothing in the images supports it.
 
 Images without a pose have no confidence. ``written`` applies ``rayinit run --unsupported``.
@@ -59,7 +60,7 @@ def describe(c: Confidence | None) -> str:
         return (f"BA reference, {c.inliers_to_fixed} pts to refined" if c.reference else
                 f"BA, {c.inliers_to_fixed} pts to fixed" + ("" if c.anchored else ", fitted back"))
     if c.level == "guided":
-        return f"guided, energy {c.energy:.3g} over {c.matches} matches"
+        return f"guided, {c.matches} matches fit" + ("" if c.energy is None else f", energy {c.energy:.2g}")
     return "learned guess alone"
 
 
@@ -88,7 +89,8 @@ def assess(solution: Solution, names: list[str]) -> list[Confidence | None]:
             out.append(Confidence("refined", inliers_to_fixed=int(evidence["inliers_to_refined"]),
                                   anchored=True, reference=True))
         elif source == "rays" and name in guided:
-            out.append(Confidence("guided", energy=float(guided[name]["energy"]),
+            energy = guided[name]["energy"]
+            out.append(Confidence("guided", energy=None if energy is None else float(energy),
                                   matches=int(guided[name]["matches"])))
         elif source == "rays":
             out.append(Confidence("unsupported"))

@@ -41,11 +41,11 @@ Matches = Mapping[tuple[int, int], tuple[np.ndarray | Tensor, np.ndarray | Tenso
 confs: dict[str, dict] = {
     # a full refinement: annealed robust scale (coarse to fine), restarts chosen by energy
     "default": {"steps": 300, "lr": 0.05, "lr_end": 0.03, "robust_scale": (1.0, 0.003),
-                "cheirality_weight": 1.0, "restarts": 5, "restart_deg": 30.0, "max_matches": 256,
+                "cheirality_weight": 1.0, "restarts": 2, "restart_deg": 30.0, "max_matches": 2048,
                 "fix_first": False},
     # inside the sampler, after every x0 prediction: a few cheap steps
     "sampler": {"steps": 10, "lr": 0.01, "lr_end": 0.3, "robust_scale": (0.05, 0.02),
-                "cheirality_weight": 1.0, "restarts": 0, "restart_deg": 0.0, "max_matches": 128,
+                "cheirality_weight": 1.0, "restarts": 0, "restart_deg": 0.0, "max_matches": 1024,
                 "fix_first": False},
 }
 
@@ -130,12 +130,11 @@ def _batched(R: Tensor, t: Tensor, K: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return R, t, K.to(R).expand(R.shape[0], *K.shape[-3:])
 
 
-def _pixel_rays(R: Tensor, K: Tensor, idx: Tensor, px: Tensor) -> Tensor:
-    """World-to-camera OpenCV R (B, N, 3, 3), K (B, N, 3, 3) in pixels: unit world directions (B, M, 3)
-    of pixels px (M, 2) of images idx (M,)."""
-    u = torch.cat([px, torch.ones_like(px[:, :1])], dim=-1).to(R)
-    cam = torch.linalg.solve(K[:, idx], u.expand(R.shape[0], -1, -1)[..., None])[..., 0]
-    return torch.nn.functional.normalize((R[:, idx].transpose(-1, -2) @ cam[..., None])[..., 0], dim=-1)
+def _camera_directions(K: Tensor, idx: Tensor, px: Tensor) -> Tensor:
+    """K (B, N, 3, 3) in pixels: camera-frame directions K^-1 [px, 1] (B, M, 3) of pixels px (M, 2) of
+    images idx (M,) (not normalised)."""
+    u = torch.cat([px, torch.ones_like(px[:, :1])], dim=-1).to(K)
+    return (torch.linalg.inv(K)[:, idx] @ u[None, :, :, None])[..., 0]
 
 
 def _per_pair_mean(values: Tensor, matches: MatchSet) -> Tensor:
@@ -157,8 +156,18 @@ def epipolar_energy(R: Tensor, t: Tensor, K: Tensor, matches: MatchSet, robust_s
     """
     R, t, K = _batched(R, t, K)
     c = -(R.transpose(-1, -2) @ t[..., None])[..., 0]  # (B, N, 3)
+    v_i, v_j = _camera_directions(K, matches.i, matches.p), _camera_directions(K, matches.j, matches.q)
+    return _energy(R, c, v_i, v_j, matches, robust_scale, cheirality_weight, min_sin)
+
+
+def _energy(R: Tensor, c: Tensor, v_i: Tensor, v_j: Tensor, matches: MatchSet, robust_scale: float,
+            cheirality_weight: float, min_sin: float = 1e-3) -> Energy:
+    """``epipolar_energy`` from world-to-camera OpenCV R (B, N, 3, 3), centres c (B, N, 3) and the
+    matches' camera-frame directions v_i, v_j (B, M, 3) (fixed while K is)."""
     scale = (c - c.mean(1, keepdim=True)).norm(dim=-1).mean(1).clamp_min(torch.finfo(R.dtype).tiny)
-    d_i, d_j = _pixel_rays(R, K, matches.i, matches.p), _pixel_rays(R, K, matches.j, matches.q)
+    Rt = R.transpose(-1, -2)
+    d_i = torch.nn.functional.normalize((Rt[:, matches.i] @ v_i[..., None])[..., 0], dim=-1)
+    d_j = torch.nn.functional.normalize((Rt[:, matches.j] @ v_j[..., None])[..., 0], dim=-1)
     c_i, c_j = c[:, matches.i], c[:, matches.j]
     m_i, m_j = torch.linalg.cross(c_i, d_i, dim=-1), torch.linalg.cross(c_j, d_j, dim=-1)
     sin = torch.linalg.cross(d_i, d_j, dim=-1).norm(dim=-1).clamp_min(min_sin)
@@ -195,6 +204,11 @@ def _random_rotations(shape: tuple[int, ...], deg: float, generator: torch.Gener
     return _exp_so3(axis * math.radians(deg))
 
 
+def _share(conf: dict, matches: Matches) -> int:
+    """Matches kept per pair: an equal share of ``conf["max_matches"]``, at least 16."""
+    return max(16, conf["max_matches"] // max(1, len(matches)))
+
+
 def _resolve(conf: str | Mapping) -> dict:
     if isinstance(conf, str):
         if conf not in confs:
@@ -210,6 +224,8 @@ def _resolve(conf: str | Mapping) -> dict:
 def _descend(R0: Tensor, c0: Tensor, K: Tensor, matches: MatchSet, conf: dict) -> tuple[Tensor, Tensor]:
     """World-to-camera OpenCV R0 (B, N, 3, 3), centres c0 (B, N, 3) of a unit-scale world -> R, centres
     after ``conf["steps"]`` Adam steps with the robust scale annealed geometrically."""
+    dtype = R0.dtype
+    R0, c0, K = R0.float(), c0.float(), K.float()  # float32 steps: twice as fast, final energy in float64
     B, N = R0.shape[:2]
     free = torch.ones(1, N, 1, dtype=R0.dtype)
     if conf["fix_first"]:
@@ -219,6 +235,7 @@ def _descend(R0: Tensor, c0: Tensor, K: Tensor, matches: MatchSet, conf: dict) -
     opt = torch.optim.Adam([omega, delta], lr=conf["lr"])
     hi, lo = conf["robust_scale"]
     steps = conf["steps"]
+    v_i, v_j = _camera_directions(K, matches.i, matches.p), _camera_directions(K, matches.j, matches.q)
     for k in range(steps):
         frac = k / max(steps - 1, 1)
         scale = hi * (lo / hi) ** frac
@@ -226,13 +243,19 @@ def _descend(R0: Tensor, c0: Tensor, K: Tensor, matches: MatchSet, conf: dict) -
             group["lr"] = conf["lr"] * conf["lr_end"] ** frac
         R = R0 @ _exp_so3(omega * free)
         c = c0 + delta * free
-        energy = epipolar_energy(R, -(R @ c[..., None])[..., 0], K, matches, scale, conf["cheirality_weight"])
+        energy = _energy(R, c, v_i, v_j, matches, scale, conf["cheirality_weight"])
         opt.zero_grad()
         energy.total.sum().backward()
         opt.step()
     with torch.no_grad():
         R = R0 @ _exp_so3(omega * free)
-        return R, c0 + delta * free
+        return _orthonormal(R.to(dtype)), (c0 + delta * free).to(dtype)
+
+
+def _orthonormal(R: Tensor) -> Tensor:
+    """The nearest rotations (SVD) of nearly orthonormal matrices (..., 3, 3)."""
+    U, _, Vh = torch.linalg.svd(R)
+    return U @ Vh
 
 
 def refine_cameras(R: Tensor, t: Tensor, K: Tensor, matches: Matches | MatchSet,
@@ -243,7 +266,8 @@ def refine_cameras(R: Tensor, t: Tensor, K: Tensor, matches: Matches | MatchSet,
     ``conf`` a name in ``confs`` or a dict overriding ``confs["default"]``: ``steps``, ``lr`` (radians
     and scene-scale units per step), ``robust_scale`` (start, end) annealed geometrically (coarse to
     fine), ``cheirality_weight``, ``restarts`` extra starts per sample with every free camera turned by
-    ``restart_deg`` about a random axis (the lowest final energy wins), ``max_matches`` per pair,
+    ``restart_deg`` about a random axis (the lowest final energy wins), ``max_matches`` over all pairs
+    (each pair keeps at most its share, and at least 16),
     ``fix_first`` (camera 0 fixed: the gauge; the energy is similarity invariant). Works in float64 on
     the CPU; returns tensors of R's dtype and device, in R's world (same similarity as the input).
     """
@@ -252,7 +276,7 @@ def refine_cameras(R: Tensor, t: Tensor, K: Tensor, matches: Matches | MatchSet,
     R_in, t_in, K_in = _batched(R, t, K)
     R64, t64, K64 = (x.detach().double().cpu() for x in (R_in, t_in, K_in))
     if not isinstance(matches, MatchSet):
-        matches = pack_matches(matches, R64.shape[1], cfg["max_matches"], generator)
+        matches = pack_matches(matches, R64.shape[1], _share(cfg, matches), generator)
     c = -(R64.transpose(-1, -2) @ t64[..., None])[..., 0]
     mean = c.mean(1, keepdim=True)
     scale = (c - mean).norm(dim=-1).mean(1).clamp_min(1e-12)[:, None, None]
@@ -301,7 +325,7 @@ class RayGuide:
         self.grid = grid
         n = len(self.boxes)
         self.matches = matches if isinstance(matches, MatchSet) else pack_matches(
-            matches, n, self.conf["max_matches"], generator)
+            matches, n, _share(self.conf, matches), generator)
         self.to_internal = to_internal or (lambda x: x)
         self.from_internal = from_internal or (lambda x: x)
         self.generator = generator

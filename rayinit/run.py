@@ -77,13 +77,25 @@ log = logging.getLogger("rayinit")
 
 MODES = ("auto", "rays", "sfm")
 METHODS = ("diffusion", "regression")
+# --guidance NAME: the ``rayinit.guidance`` conf of the steps inside the sampler (after every x0
+# prediction) and of the final pass on each sample; None: not done
+GUIDANCE = {"default": {"sampler": "sampler", "final": "default"},
+            "final": {"sampler": None, "final": "default"},
+            "off": {"sampler": None, "final": None}}
+GUIDANCE_NAMES = tuple(GUIDANCE)
+# which matches guide the prediction (rayinit.matches) and when a guided image counts as supported: at
+# least min_inliers of its matches within inlier_px (Sampson, processing pixels) of the guided cameras'
+# epipolar lines
+_GUIDE = {"min_verified": 15, "min_putative": 8, "max_per_pair": 400, "min_inliers": 30, "inlier_px": 2.0}
 
 confs = {
     "default": {"images": images.confs["default"], "sfm": sfm.confs["default"],
+                "matches": sfm.confs["matches_only"], "predict": {"steps": 10}, "guide": _GUIDE,
                 "align": align.confs["default"], "refine": refine.confs["default"],
                 "export": export.confs["default"]},
     # smaller processing copies and fewer features: about 3x faster, for tests and quick looks
-    "fast": {"images": images.confs["fast"], "sfm": sfm.confs["fast"], "align": align.confs["default"],
+    "fast": {"images": images.confs["fast"], "sfm": sfm.confs["fast"], "matches": sfm.confs["matches_only"],
+             "predict": {"steps": 10}, "guide": _GUIDE, "align": align.confs["default"],
              "refine": refine.confs["default"], "export": export.confs["default"]},
 }
 
@@ -125,9 +137,12 @@ def versions() -> dict:
 
 
 def predict(image_set: images.ImageSet, model: str = "default", method: str = "diffusion", samples: int = 1,
-            device: str = "cpu", seed: int = 0) -> list[dict]:
-    """Learned predictions (best model score first) for the processing copies: dicts with R, t
-    world-to-camera OpenCV in the model's normalised world, K in processing pixels, rays, crop boxes."""
+            device: str = "cpu", seed: int = 0, steps: int | None = None, matches: dict | None = None,
+            guidance: str = "off") -> list[dict]:
+    """Learned predictions (best first: model score, or energy when guided) for the processing copies:
+    dicts with R, t world-to-camera OpenCV in the model's normalised world, K in processing pixels, rays,
+    crop boxes. ``steps``: DDIM steps (None: DDPM to the model's stop step); ``matches`` {(i, j): (p, q)}
+    in processing pixels guide it as ``GUIDANCE[guidance]`` says."""
     from PIL import Image
 
     from rayinit import models
@@ -136,8 +151,12 @@ def predict(image_set: images.ImageSet, model: str = "default", method: str = "d
     for image in image_set:
         with Image.open(image.work) as img:
             arrays.append(np.asarray(img.convert("RGB")))
+    mode = GUIDANCE[guidance]
+    if mode["final"] is None and mode["sampler"] is None:
+        matches = None
     return models.predict_cameras(arrays, boxes=image_set.boxes, model=model, method=method, samples=samples,
-                                  device=device, seed=seed)
+                                  device=device, seed=seed, steps=steps, matches=matches or None,
+                                  guidance=mode["final"], sampler_guidance=mode["sampler"])
 
 
 def _merge_conf(conf: str | dict) -> dict:
@@ -150,7 +169,8 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
          refine_poses: bool = True,
          bboxes: str | Path | None = None, masks: str | Path | None = None, model: str = "default",
          method: str = "diffusion", samples: int = 1, device: str = "cpu", seed: int = 0, text: bool = False,
-         overwrite: bool = False, unsupported: str = "drop", conf: str | dict = "default") -> dict:
+         overwrite: bool = False, unsupported: str = "drop", guidance: str = "default",
+         steps: int | None = None, conf: str | dict = "default") -> dict:
     """The whole pipeline (module docstring) from IMAGES_DIR to OUT_DIR. Returns the report (as written to
     report.json). Raises ValueError / FileNotFoundError / FileExistsError with a one-line message."""
     if mode not in MODES:
@@ -159,11 +179,17 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not isinstance(samples, int) or samples < 1:
         raise ValueError(f"samples must be a positive integer, got {samples!r}")
+    if guidance not in GUIDANCE:
+        raise ValueError(f"--guidance must be one of {', '.join(GUIDANCE_NAMES)}, got {guidance!r}")
     if unsupported not in confidence.POLICIES:
         raise ValueError(f"--unsupported must be one of {', '.join(confidence.POLICIES)}, "
                          f"got {unsupported!r}")
     conf = _merge_conf(conf)
     conf["sfm"]["seed"] = seed
+    if steps is not None:
+        if not isinstance(steps, int) or steps < 0:
+            raise ValueError(f"--steps must be a non-negative integer, got {steps!r}")
+        conf["predict"]["steps"] = steps or None
     if sfm_strategy is not None:
         if sfm_strategy not in sfm.STRATEGY_NAMES:
             raise ValueError(f"--sfm must be one of {', '.join(sfm.STRATEGY_NAMES)}, got {sfm_strategy!r}")
@@ -190,7 +216,8 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                                 "bboxes": str(bboxes) if bboxes else None,
                                 "masks": str(masks) if masks else None, "model": str(model),
                                 "method": method, "samples": samples, "device": device, "seed": seed,
-                                "unsupported": unsupported}}
+                                "unsupported": unsupported, "guidance": guidance,
+                                "steps": conf["predict"]["steps"]}}
     with work_folder() as tmp:
         work = Path(tmp)
         t0 = time.perf_counter()
@@ -231,7 +258,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
             solution = result.solution
         else:
             solution = _rays(conf, image_set, result, work, timings, report, refine_poses, model, method,
-                             samples, device, seed)
+                             samples, device, seed, guidance)
         if result is not None and "images" in result.report:
             solution.info["sfm_checks"] = dict(zip(image_set.names, result.report["images"], strict=True))
         write = _written(solution, image_set, unsupported)
@@ -268,21 +295,32 @@ def _written(solution: align.Solution, image_set: images.ImageSet, policy: str) 
 
 def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, work: Path, timings: dict,
           report: dict, refine_poses: bool, model: str, method: str, samples: int, device: str,
-          seed: int) -> align.Solution:
-    """The learned prediction, sample choice, alignment to partial SfM and refinement."""
+          seed: int, guidance: str) -> align.Solution:
+    """The learned prediction (guided by the matches), sample choice, alignment to partial SfM and
+    refinement."""
+    from rayinit.matches import guidance_matches
+
     n = len(image_set)
+    guided = GUIDANCE[guidance]["final"] is not None or GUIDANCE[guidance]["sampler"] is not None
     database = result.database if result is not None else None
-    if database is None and (refine_poses or samples > 1):
-        log.info("[features] SIFT features and exhaustive matching (for refinement / sample choice) ...")
+    if database is None and (refine_poses or samples > 1 or guided):
+        log.info("[features] SIFT features and exhaustive matching (for guidance / refinement) ...")
         t0 = time.perf_counter()
-        database = sfm.main(conf["sfm"], image_set, work / "sfm", mapping=False).database
+        database = sfm.main(conf["matches"], image_set, work / "sfm", mapping=False).database
         timings["features"] = time.perf_counter() - t0
+    g = conf["guide"]
+    pairs = guidance_matches(database, image_set, g["min_verified"], g["min_putative"], g["max_per_pair"],
+                             seed) if database is not None and guided else []
     registered = result.n_registered if result is not None else 0
-    log.info("[rays] predicting %d camera%s with model %s (%s, %d sample%s) ...", n, "s" if n > 1 else "",
-             model, method, samples, "s" if samples > 1 else "")
+    steps = conf["predict"]["steps"]
+    log.info("[rays] predicting %d camera%s with model %s (%s%s, %d sample%s%s) ...", n, "s" if n > 1 else "",
+             model, method, f", DDIM {steps} steps" if steps and method == "diffusion" else "", samples,
+             "s" if samples > 1 else "", f", guided by {sum(map(len, pairs))} matches of {len(pairs)} pairs"
+             if pairs else "")
     t0 = time.perf_counter()
     try:
-        predictions = predict(image_set, model, method, samples, device, seed)
+        predictions = predict(image_set, model, method, samples, device, seed, steps,
+                              {(p.i, p.j): (p.points_i, p.points_j) for p in pairs}, guidance)
     except FileNotFoundError as err:
         if registered:
             raise FileNotFoundError(f"SfM registered {registered} of {n} images; placing the others needs "
@@ -294,11 +332,22 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
     timings["predict"] = time.perf_counter() - t0
     matches = refine.verified_matches(database, image_set, conf["refine"]["min_inliers"]) if database else []
     chosen, consistency = refine.select_sample(predictions, matches)
-    report["prediction"] = {"samples": len(predictions), "chosen": chosen,
+    if pairs:  # guided: sorted by energy, the lowest first
+        chosen = 0
+    report["prediction"] = {"samples": len(predictions), "chosen": chosen, "steps": steps,
                             "match_consistency_px": consistency,
                             "model_scores": [float(p["score"]) for p in predictions],
                             "verified_pairs": len(matches)}
-    if len(predictions) > 1 and matches:
+    support = _guided_support(predictions[chosen], pairs, image_set, g) if pairs else {}
+    if pairs:
+        report["prediction"]["guidance"] = {
+            "name": guidance, "pairs": len(pairs), "verified_pairs": sum(p.verified for p in pairs),
+            "matches": sum(map(len, pairs)), "energy": [p.get("energy") for p in predictions],
+            "inliers": {image_set[i].name: s["inliers"] for i, s in support.items()}}
+        log.info("[rays] guided sample %d of %d: energy %s; %d of %d images supported by >= %d matches "
+                 "within %.0f px", chosen, len(predictions), f"{predictions[chosen].get('energy', np.nan):.3g}",
+                 sum(s["supported"] for s in support.values()), n, g["min_inliers"], g["inlier_px"])
+    elif len(predictions) > 1 and matches:
         log.info("[rays] sample %d of %d is the most consistent with the matches (median Sampson %.2f px)",
                  chosen, len(predictions), consistency[chosen])
     sfm_solution = result.solution if result is not None and registered >= 2 else None
@@ -317,9 +366,30 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
         predicted = solution.sources.count("rays") + solution.sources.count("rays+ba")
         log.info("[refine] %d strong pairs; %d of %d predicted images refined in %.1f s",
                  stats["strong_pairs"], solution.sources.count("rays+ba"), predicted, timings["refine"])
-    elif not matches:
-        log.info("[rays] no verified matches between the images: the prediction is the answer")
+    elif not matches and not pairs:
+        log.info("[rays] no matches between the images: the prediction is the answer")
+    solution.info["guided"] = {image_set[i].name: {"energy": s["energy"], "matches": s["inliers"]}
+                               for i, s in support.items() if s["supported"]}
     return solution
+
+
+def _guided_support(prediction: dict, pairs: list, image_set: images.ImageSet, g: dict) -> dict[int, dict]:
+    """Per image with guidance matches: its energy (``energy_per_image``), how many of its matches lie
+    within ``inlier_px`` (Sampson, processing pixels) of the guided cameras' epipolar lines, and whether
+    that is at least ``min_inliers`` (a pose the matches support)."""
+    R, t, K = prediction["R"], prediction["t"], prediction["K"]
+    inliers = dict.fromkeys(range(len(image_set)), 0)
+    seen = set()
+    for p in pairs:
+        F = refine.fundamental_matrix(K[p.i], R[p.i], t[p.i], K[p.j], R[p.j], t[p.j])
+        good = int(np.sum(refine.sampson_distances(F, p.points_i, p.points_j) < g["inlier_px"])) \
+            if np.isfinite(F).all() else 0
+        inliers[p.i] += good
+        inliers[p.j] += good
+        seen |= {p.i, p.j}
+    energy = prediction.get("energy_per_image")
+    return {i: {"energy": None if energy is None else round(float(energy[i]), 4), "inliers": inliers[i],
+                "supported": inliers[i] >= g["min_inliers"]} for i in sorted(seen)}
 
 
 def summary_table(report: dict) -> str:
@@ -392,6 +462,15 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--samples", type=int, default=1, metavar="K",
                         help="diffusion samples; the one most consistent with the matches is used "
                         "(default 1)")
+    parser.add_argument("--guidance", choices=GUIDANCE_NAMES, default="default",
+                        help="match guidance of the learned prediction (rayinit.guidance): default: after "
+                        "every x0 prediction of the sampler a few gradient steps of the cameras on the "
+                        "epipolar energy of the matches (verified SIFT inliers; putative matches where a "
+                        "pair has none), then a final pass with restarts, and the sample of lowest energy; "
+                        "final: only the final pass; off: the prediction as the model made it")
+    parser.add_argument("--steps", type=int, default=None, metavar="S",
+                        help="DDIM sampling steps of the diffusion model (default 10; 0: the full "
+                        "deterministic DDPM to the model's stop step, 71 network calls)")
     parser.add_argument("--device", default="cpu", help="torch device for the model (default cpu)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--text", action="store_true", help="also write the COLMAP model as text (refused "
@@ -419,7 +498,8 @@ def run(args: argparse.Namespace) -> int:
                       refine_poses=args.refine, bboxes=args.bboxes,
                       masks=args.masks, model=args.model, method=args.method, samples=args.samples,
                       device=args.device, seed=args.seed, text=args.text, overwrite=args.overwrite,
-                      unsupported=args.unsupported, conf="fast" if args.fast else "default")
+                      unsupported=args.unsupported, guidance=args.guidance, steps=args.steps,
+                      conf="fast" if args.fast else "default")
     except (RuntimeError, OSError) as err:
         if isinstance(err, (FileNotFoundError, FileExistsError)):
             raise

@@ -43,13 +43,15 @@ def fox_runs(tmp_path_factory) -> dict[str, tuple[Path, dict]]:
     gt.cameras.models = [*gt.cameras.models, gt.cameras.models[i0]]
     gt.cameras.t[-1] += np.array([0.3, 0.0, 0.1])
     runs = {}
+    # one SfM thread: COLMAP is deterministic, so keep and drop can be compared to the last digit
+    fast_one_thread = {**run.confs["fast"], "sfm": {**run.confs["fast"]["sfm"], "num_threads": 1}}
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(run, "predict", oracle(gt, deg=5.0))
         for key, mode, policy in (("auto_keep", "auto", "keep"), ("auto_drop", "auto", None),
                                   ("rays_drop", "rays", None)):
             out = tmp / key
             kwargs = {"unsupported": policy} if policy else {}
-            runs[key] = out, run.main(d, out, mode=mode, conf="fast", **kwargs)
+            runs[key] = out, run.main(d, out, mode=mode, conf=fast_one_thread, **kwargs)
     return runs
 
 

@@ -110,7 +110,8 @@ def oracle(gt, deg: float = 5.0, seed: int = 0):
     """A stand-in for the learned prediction: the known cameras in another world, rotations perturbed."""
     s, Q, T = 0.7, Rotation.random(random_state=seed).as_matrix(), np.array([1.0, -2.0, 0.5])
 
-    def predict(image_set, model="default", method="diffusion", samples=1, device="cpu", seed=0):
+    def predict(image_set, model="default", method="diffusion", samples=1, device="cpu", seed=0, steps=None,
+                matches=None, guidance="off"):  # guidance ignored: the poses are the oracle's
         idx = [gt.names.index(n) for n in image_set.names]
         cams = gt.cameras.subset(idx)
         rng = np.random.default_rng(seed)
