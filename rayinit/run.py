@@ -344,8 +344,8 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
             "name": guidance, "pairs": len(pairs), "verified_pairs": sum(p.verified for p in pairs),
             "matches": sum(map(len, pairs)), "energy": [p.get("energy") for p in predictions],
             "inliers": {image_set[i].name: s["inliers"] for i, s in support.items()}}
-        log.info("[rays] guided sample %d of %d: energy %s; %d of %d images supported by >= %d matches "
-                 "within %.0f px", chosen, len(predictions), f"{predictions[chosen].get('energy', np.nan):.3g}",
+        log.info("[rays] guided sample %d of %d: energy %.3g; %d of %d images supported by >= %d matches "
+                 "within %.0f px", chosen, len(predictions), predictions[chosen].get("energy", np.nan),
                  sum(s["supported"] for s in support.values()), n, g["min_inliers"], g["inlier_px"])
     elif len(predictions) > 1 and matches:
         log.info("[rays] sample %d of %d is the most consistent with the matches (median Sampson %.2f px)",
