@@ -24,8 +24,11 @@ Methods (``[LABEL=]KIND[+GUIDANCE][@MODEL]``; MODEL is anything ``rayinit.load_m
   auto        the whole ``rayinit run`` pipeline (SfM first, learned fallback with MODEL, alignment,
               bundle-adjustment refinement), read back from the transforms.json it writes
   rays        the same pipeline in ``--mode rays`` (the learned prediction, refined on the matches)
-  +GUIDANCE   after auto or rays: ``rayinit run --guidance GUIDANCE`` (default, final or off), e.g.
-              ``rays+off``; without it the run's default
+  exact       synthetic scenes only: the learned prediction with the run's sampler (DDIM), guided by
+              exact correspondences from the rendered depth (``rayinit.data.correspondences``): the
+              sampler without the matcher
+  +GUIDANCE   after auto, rays or exact: ``rayinit run --guidance GUIDANCE`` (default, final or off),
+              e.g. ``rays+off``; without it the run's default
   constant    the no-information answer: one rotation and one centre for every image (its rotation
               scores are those of "all relative rotations are identity"; its centres all land on the
               true centroid). A model below it has learned nothing usable
@@ -59,11 +62,12 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-KINDS = ("diffusion", "regression", "rt", "colmap", "sfm", "auto", "rays", "constant")
+KINDS = ("diffusion", "regression", "rt", "colmap", "sfm", "auto", "rays", "exact", "constant")
 DEFAULT_MODELS = {"diffusion": "default", "regression": "default_regression", "rt": "default_rt",
-                  "auto": "default", "rays": "default", "sfm": "auto"}
+                  "auto": "default", "rays": "default", "exact": "default", "sfm": "auto"}
 LABELS = {"diffusion": "ray diffusion", "regression": "ray regression", "rt": "R+T regression",
           "colmap": "COLMAP (SIFT)", "sfm": "SfM", "auto": "rayinit run (auto)", "rays": "rayinit run (rays)",
+          "exact": "ray diffusion, exact matches",
           "constant": "no-information baseline"}
 # the SfM strategies and the whole pipeline against COLMAP alone (issue: sparse-view SfM)
 SFM_METHODS = ["colmap", "sfm@incremental_fewview", "sfm@global", "sfm@global_fewview", "sfm@auto", "auto",
@@ -72,6 +76,7 @@ SFM_METHODS = ["colmap", "sfm@incremental_fewview", "sfm@global", "sfm@global_fe
 # match guidance on and off in both pipeline modes (issue: match-guided sampling)
 GUIDED_METHODS = ["rays+off", "rays+final", "rays", "auto+off", "auto", "colmap", "constant"]
 PIPELINE_KINDS = ("auto", "rays")  # methods that run the whole ``rayinit run`` pipeline in that mode
+GUIDED_KINDS = (*PIPELINE_KINDS, "exact")  # methods that take +GUIDANCE
 ALL_METHODS = ("diffusion", "regression", "rt", "colmap", "auto", "constant")
 confs = {
     # the paper's protocol on the held-out synthetic split and the two real scenes of shared/data
@@ -104,6 +109,11 @@ confs = {
                      "scenes": ["../shared/data/fox", "../shared/data/ethiopian_head"], "split": None,
                      "n_views": [3, 5, 8], "draws": 2, "seed": 0, "methods": GUIDED_METHODS,
                      "run_conf": "default", "sfm_threads": 1},
+    # the guided sampler on exact correspondences (rendered depth) of the held-out synthetic split
+    "guided_exact": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 224}, "scenes": [],
+                     "split": None, "n_views": [3, 5, 8], "draws": 3, "seed": 0,
+                     "methods": ["exact+off", "exact+final", "exact", "constant"], "run_conf": "default",
+                     "sfm_threads": 1},
     # the same methods on fox, ethiopian_head and the synthetic split rendered at 512 px
     "sfm_other": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 512},
                   "scenes": ["../shared/data/fox", "../shared/data/ethiopian_head"], "split": None,
@@ -135,8 +145,8 @@ def parse_method(spec: str | Method) -> Method:
     if guidance:
         from rayinit.run import GUIDANCE_NAMES
 
-        if kind not in PIPELINE_KINDS:
-            raise ValueError(f"method {spec!r}: only {' and '.join(PIPELINE_KINDS)} take +GUIDANCE")
+        if kind not in GUIDED_KINDS:
+            raise ValueError(f"method {spec!r}: only {', '.join(GUIDED_KINDS)} take +GUIDANCE")
         if guidance not in GUIDANCE_NAMES:
             raise ValueError(f"method {spec!r}: unknown guidance {guidance!r} ({', '.join(GUIDANCE_NAMES)})")
     if kind not in KINDS:
@@ -262,6 +272,34 @@ def _learned(method: Method, image_set, work: Path, run_conf: dict, seed: int) -
     kind = "regression" if method.kind in ("regression", "rt") else "diffusion"
     pred = run.predict(image_set, model=_model(method.model), method=kind, seed=seed)[0]
     return pred["R"], pred["t"], np.ones(len(image_set), bool), {}
+
+
+_VIEWS: dict[tuple[str, int], object] = {}
+
+
+def _exact(method: Method, bench: BenchScene, ids: list[int], image_set, run_conf: dict, seed: int) -> tuple:
+    """The learned prediction (the run's sampler) guided by exact matches from the rendered depth of a
+    synthetic scene (re-rendered from its seed: same seed, same views)."""
+    from rayinit import run, synth
+    from rayinit.data.correspondences import exact_matches
+    from rayinit.data.synthetic import synthesize
+
+    if bench.group != "synthetic":
+        raise ValueError(f"{bench.name}: exact matches need a synthetic scene (rendered depth)")
+    size = int(bench.scene.cameras.sizes[0][0])
+    key = (bench.name, size)
+    if key not in _VIEWS:
+        _VIEWS.clear()  # one scene at a time: the draws of a scene follow each other
+        scene_seed = int(bench.name.removeprefix("scene_"))
+        _VIEWS[key] = synthesize(scene_seed, len(bench.scene), size)
+        if synth.scene_name(scene_seed) != bench.name:
+            raise ValueError(f"{bench.name}: not a synthetic scene name")
+    matches = exact_matches(_VIEWS[key], seed, ids=ids)
+    pred = run.predict(image_set, model=_model(method.model), seed=seed, steps=run_conf["predict"]["steps"],
+                       matches=matches, guidance=method.guidance or "default")[0]
+    return pred["R"], pred["t"], np.ones(len(image_set), bool), {
+        "pairs": len(matches), "matches": int(sum(len(p) for p, _ in matches.values())),
+        "energy": pred.get("energy")}
 
 
 def _database(image_set, work: Path, conf: dict, shared: dict) -> tuple[Path, float]:
@@ -403,6 +441,8 @@ def run_draw(job: dict) -> list[dict]:
                 elif method.kind in PIPELINE_KINDS:
                     R, t, valid, extra = _pipeline(method, images_dir, masks_dir, work, run_conf, seed,
                                                    conf.get("sfm_threads"))
+                elif method.kind == "exact":
+                    R, t, valid, extra = _exact(method, bench, ids, image_set, run_conf, seed)
                 elif method.kind == "constant":
                     n = len(ids)
                     R, t, valid = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.ones(n, bool)
@@ -574,7 +614,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "the synthetic and the real validation split; add models with --method), "
                         "guided_real_val (rays and auto with and without match guidance, COLMAP alone and "
                         "the no-information answer on the real validation split, 3 draws), guided_other "
-                        "(the same on fox, ethiopian_head and 512-px synthetic scenes)")
+                        "(the same on fox, ethiopian_head and 512-px synthetic scenes), guided_exact "
+                        "(the guided sampler on exact correspondences of the synthetic split)")
     parser.add_argument("--quick", action="store_true", help="same as --conf quick")
     parser.add_argument("--scenes", nargs="*", default=None, metavar="DIR",
                         help="scene folders with known cameras (replace the conf's real scenes)")

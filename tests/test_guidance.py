@@ -8,6 +8,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from rayinit import metrics
+from rayinit.data.correspondences import exact_matches
 from rayinit.data.synthetic import look_at, synthesize
 from rayinit.guidance import epipolar_energy, pack_matches, refine_cameras
 from rayinit.models import load_model, predict_cameras
@@ -43,38 +44,6 @@ def project(R, t, K, points: np.ndarray) -> np.ndarray:
 def all_pairs(px: np.ndarray) -> dict:
     n = len(px)
     return {(i, j): (px[i], px[j]) for i in range(n) for j in range(i + 1, n)}
-
-
-def depth_matches(views, i: int, j: int, rng: np.random.Generator, n: int = 300, tol: float = 0.01) -> tuple:
-    """Exact correspondences of a rendered scene: object pixels of view i lifted with its depth to the
-    surface, projected into view j and kept where view j's depth there agrees (visible)."""
-    cams, depth, size = views.cameras, views.depths, views.images.shape[1]
-    rows, cols = np.nonzero(views.masks[i])
-    pick = rng.choice(len(rows), min(n, len(rows)), replace=False)
-    p = np.stack([cols[pick] + 0.5, rows[pick] + 0.5], axis=1)
-    z = depth[i, rows[pick], cols[pick]]
-    x_cam = np.linalg.solve(cams.K[i], np.concatenate([p, np.ones((len(p), 1))], 1).T).T * z[:, None]
-    world = (x_cam - cams.t[i]) @ cams.R[i]
-    x_j = world @ cams.R[j].T + cams.t[j]
-    uvw = x_j @ cams.K[j].T
-    q = uvw[:, :2] / uvw[:, 2:]
-    inside = (x_j[:, 2] > 0) & (q > 0).all(1) & (q < size).all(1)
-    qi = np.clip(np.floor(q).astype(int), 0, size - 1)
-    seen = np.abs(depth[j, qi[:, 1], qi[:, 0]] - x_j[:, 2]) < tol * x_j[:, 2]
-    keep = inside & seen
-    return p[keep], q[keep]
-
-
-def scene_matches(views, seed: int) -> dict:
-    rng = np.random.default_rng(seed)
-    n = len(views.cameras)
-    out = {}
-    for i in range(n):
-        for j in range(i + 1, n):
-            p, q = depth_matches(views, i, j, rng)
-            if len(p) >= 8:
-                out[(i, j)] = (p, q)
-    return out
 
 
 def perturb(R: torch.Tensor, t: torch.Tensor, deg: float, centre_noise: float, seed: int
@@ -138,19 +107,21 @@ def test_cheirality_catches_the_twisted_pair():
     assert float(flipped.cheirality) > 0.3 and float(flipped.total) > 0.3
 
 
-@pytest.mark.slow  # about 1 minute: refine_cameras with the default conf takes 2-12 s per call here
-@pytest.mark.parametrize("n", [3, 5, 8])
+@pytest.mark.parametrize("n", [3, 5, 8])  # about 3 s each
 def test_guidance_recovers_30_degree_starts_on_a_rendered_scene(n):
-    accs = []
+    """Exact correspondences from the rendered depth; every camera turned by 30 deg and its centre moved:
+    guidance alone brings rot@15 from at most 50 % to at least 90 %."""
+    starts, accs = [], []
     for seed in range(2):
         views = synthesize(seed, n, size=128, max_arc_deg=90.0)  # views that share surface
         cams = views.cameras
         R, t, K = (torch.tensor(x) for x in (cams.R, cams.t, cams.K))
-        matches = scene_matches(views, seed)
+        matches = exact_matches(views, seed)
         R0, t0 = perturb(R, t, 30.0, 0.05, 10 + seed)
         out = refine_cameras(R0, t0, K, matches, generator=torch.Generator().manual_seed(seed))
+        starts.append(metrics.rotation_accuracy(R0.numpy(), cams.R))
         accs.append(metrics.rotation_accuracy(out.R.numpy(), cams.R))
-    assert np.mean(accs) >= 0.9, accs
+    assert np.mean(starts) <= 0.5 and np.mean(accs) >= 0.9, (starts, accs)
 
 
 @pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
