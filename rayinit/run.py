@@ -84,9 +84,11 @@ GUIDANCE = {"default": {"sampler": "sampler", "final": "default"},
             "off": {"sampler": None, "final": None}}
 GUIDANCE_NAMES = tuple(GUIDANCE)
 # which matches guide the prediction (rayinit.matches) and when a guided image counts as supported: at
-# least min_inliers of its matches within inlier_px (Sampson, processing pixels) of the guided cameras'
-# epipolar lines
-_GUIDE = {"min_verified": 15, "min_putative": 8, "max_per_pair": 400, "min_inliers": 30, "inlier_px": 2.0}
+# least min_inliers of its matches, and min_share of them, within inlier_px (Sampson, processing pixels)
+# of the guided cameras' epipolar lines (a share, as a turn about the baseline's normal keeps many matches
+# on their lines)
+_GUIDE = {"min_verified": 15, "min_putative": 8, "max_per_pair": 400, "min_inliers": 30, "min_share": 0.5,
+          "inlier_px": 2.0}
 
 confs = {
     "default": {"images": images.confs["default"], "sfm": sfm.confs["default"],
@@ -343,10 +345,12 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
         report["prediction"]["guidance"] = {
             "name": guidance, "pairs": len(pairs), "verified_pairs": sum(p.verified for p in pairs),
             "matches": sum(map(len, pairs)), "energy": [p.get("energy") for p in predictions],
-            "inliers": {image_set[i].name: s["inliers"] for i, s in support.items()}}
-        log.info("[rays] guided sample %d of %d: energy %.3g; %d of %d images supported by >= %d matches "
-                 "within %.0f px", chosen, len(predictions), predictions[chosen].get("energy", np.nan),
-                 sum(s["supported"] for s in support.values()), n, g["min_inliers"], g["inlier_px"])
+            "inliers": {image_set[i].name: s["inliers"] for i, s in support.items()},
+            "inlier_share": {image_set[i].name: s["share"] for i, s in support.items()}}
+        log.info("[rays] guided sample %d of %d: energy %.3g; %d of %d images supported (>= %d matches and "
+                 "%.0f %% of theirs within %.0f px)", chosen, len(predictions),
+                 predictions[chosen].get("energy", np.nan), sum(s["supported"] for s in support.values()), n,
+                 g["min_inliers"], 100 * g["min_share"], g["inlier_px"])
     elif len(predictions) > 1 and matches:
         log.info("[rays] sample %d of %d is the most consistent with the matches (median Sampson %.2f px)",
                  chosen, len(predictions), consistency[chosen])
@@ -376,20 +380,24 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
 def _guided_support(prediction: dict, pairs: list, image_set: images.ImageSet, g: dict) -> dict[int, dict]:
     """Per image with guidance matches: its energy (``energy_per_image``), how many of its matches lie
     within ``inlier_px`` (Sampson, processing pixels) of the guided cameras' epipolar lines, and whether
-    that is at least ``min_inliers`` (a pose the matches support)."""
+    that is at least ``min_inliers`` and ``min_share`` of its matches (a pose the matches support)."""
     R, t, K = prediction["R"], prediction["t"], prediction["K"]
     inliers = dict.fromkeys(range(len(image_set)), 0)
+    total = dict.fromkeys(range(len(image_set)), 0)
     seen = set()
     for p in pairs:
         F = refine.fundamental_matrix(K[p.i], R[p.i], t[p.i], K[p.j], R[p.j], t[p.j])
         good = int(np.sum(refine.sampson_distances(F, p.points_i, p.points_j) < g["inlier_px"])) \
             if np.isfinite(F).all() else 0
-        inliers[p.i] += good
-        inliers[p.j] += good
+        for i in (p.i, p.j):
+            inliers[i] += good
+            total[i] += len(p)
         seen |= {p.i, p.j}
     energy = prediction.get("energy_per_image")
     return {i: {"energy": None if energy is None else round(float(energy[i]), 4), "inliers": inliers[i],
-                "supported": inliers[i] >= g["min_inliers"]} for i in sorted(seen)}
+                "share": round(inliers[i] / max(total[i], 1), 3),
+                "supported": inliers[i] >= g["min_inliers"] and inliers[i] >= g["min_share"] * total[i]}
+            for i in sorted(seen)}
 
 
 def summary_table(report: dict) -> str:

@@ -13,10 +13,12 @@ import numpy as np
 import pycolmap
 import pytest
 from PIL import Image
+from scipy.spatial.transform import Rotation
 from test_run import FOX6, SHARED, noise_folder, oracle, textured, validate_outputs
 
 from rayinit import cli, confidence, run
 from rayinit.align import Solution
+from rayinit.conventions import world_to_camera_from_centers
 from rayinit.io import read_ply, read_scene
 
 OTHER = "zz_other.png"
@@ -166,3 +168,45 @@ def test_written_and_guided_evidence():
     assert confidence.written(none, "drop").tolist() == [True, False]
     with pytest.raises(ValueError, match="--unsupported must be one of drop, keep"):
         confidence.written(got, "maybe")
+
+
+def test_guided_level_from_the_matches(tmp_path):
+    """--mode rays --no-refine with guidance: fox views whose (known) poses the matches support within
+    2 px are ``guided``, with their inlier count; a view turned by 10 deg (about the image's vertical axis:
+    many matches stay on their horizontal epipolar lines, but not most) and the noise image are not;
+    --guidance off uses no matches, so every pose is an unsupported guess."""
+    base = SHARED / "fox"
+    if not base.is_dir():
+        pytest.skip(f"shared data not found at {SHARED}")
+    d = tmp_path / "in"
+    d.mkdir()
+    for name in FOX6:
+        (d / name).symlink_to(base / "images" / name)
+    Image.fromarray(textured(540, 960, 9)).save(d / OTHER)
+    gt = read_scene(base / "transforms.json")
+    gt = gt.subset([gt.names.index(n) for n in FOX6])
+
+    def predict(image_set, *args):  # the known fox poses, view 5 turned by 10 deg; noise at view 0's
+        cams = gt.cameras.subset([gt.names.index(n) for n in image_set.names[:6]])
+        R, c, K = cams.R.copy(), cams.centers.copy(), cams.K.copy()
+        R[5] = Rotation.from_rotvec([0.0, np.radians(10.0), 0.0]).as_matrix() @ R[5]
+        R, c, K = (np.concatenate([x, x[:1]]) for x in (R, c, K))
+        for i, im in enumerate(image_set):
+            K[i, 0] /= im.scale[0]
+            K[i, 1] /= im.scale[1]
+        return [{"R": R, "t": world_to_camera_from_centers(R, c), "K": K, "score": 0.0, "rays": None}]
+
+    conf = {**run.confs["fast"], "sfm": {**run.confs["fast"]["sfm"], "num_threads": 1}}
+    reports = {}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(run, "predict", predict)
+        for guidance in ("default", "off"):
+            reports[guidance] = run.main(d, tmp_path / guidance, mode="rays", refine_poses=False,
+                                         guidance=guidance, unsupported="keep", conf=conf)
+    guided = reports["default"]
+    assert levels(guided) == ["guided"] * 5 + ["unsupported"] * 2
+    assert all(r["confidence"]["matches"] >= 30 for r in guided["images"][:5])
+    share = guided["prediction"]["guidance"]["inlier_share"]
+    assert min(share[name] for name in FOX6[:5]) > 0.7 and share[FOX6[5]] < 0.5 and share.get(OTHER, 0) < 0.5
+    assert "guidance" not in reports["off"]["prediction"]
+    assert levels(reports["off"]) == ["unsupported"] * 7
