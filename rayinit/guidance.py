@@ -268,8 +268,9 @@ def refine_cameras(R: Tensor, t: Tensor, K: Tensor, matches: Matches | MatchSet,
     fine), ``cheirality_weight``, ``restarts`` extra starts per sample with every free camera turned by
     ``restart_deg`` about a random axis (the lowest final energy wins), ``max_matches`` over all pairs
     (each pair keeps at most its share, and at least 16),
-    ``fix_first`` (camera 0 fixed: the gauge; the energy is similarity invariant). Works in float64 on
-    the CPU; returns tensors of R's dtype and device, in R's world (same similarity as the input).
+    ``fix_first`` (camera 0 fixed: the gauge; the energy is similarity invariant). The input cameras are
+    kept where no descent ends lower. Steps in float32 on the CPU, energies in float64; returns tensors
+    of R's dtype and device, in R's world (same similarity as the input).
     """
     cfg = _resolve(conf)
     squeeze = R.ndim == 3
@@ -293,10 +294,12 @@ def refine_cameras(R: Tensor, t: Tensor, K: Tensor, matches: Matches | MatchSet,
     c_fit = c_fit * scale.repeat(len(starts), 1, 1) + mean.repeat(len(starts), 1, 1)
     t_fit = -(R_fit @ c_fit[..., None])[..., 0]
     lo = cfg["robust_scale"][1]
+    # the input is a candidate too: Adam's first steps move every parameter by about lr even at a minimum
+    R_fit, t_fit, K_all = torch.cat([R_fit, R64]), torch.cat([t_fit, t64]), torch.cat([K_all, K64])
     with torch.no_grad():
         final = epipolar_energy(R_fit, t_fit, K_all, matches, lo, cfg["cheirality_weight"])
-        initial = epipolar_energy(R64, t64, K64, matches, lo, cfg["cheirality_weight"]).total
-    best = final.total.reshape(len(starts), B).argmin(0) * B + torch.arange(B)
+        initial = final.total[-B:]
+    best = final.total.reshape(len(starts) + 1, B).argmin(0) * B + torch.arange(B)
     out = Refined(R_fit[best], t_fit[best], final.total[best], final.per_image[best], initial)
     out = Refined(*(x.to(R_in) for x in (out.R, out.t, out.energy, out.per_image, out.initial)))
     if squeeze:

@@ -273,3 +273,32 @@ def test_reference_rays_give_internal_cameras(tmp_path, monkeypatch, regression)
     assert np.allclose(pred["R"], R.numpy(), atol=1e-4)
     assert np.allclose(pred["t"], t.numpy(), atol=1e-3)
     assert np.allclose(pred["K"], K.numpy(), rtol=1e-4, atol=0.02)
+
+
+def test_guidance_round_trips_the_reference_ray_frame(release):
+    """The sampler guide on a reference model: rays of true cameras in the reference frame (PyTorch3D
+    normalised world) -> internal cameras -> guidance on exact matches (already at its minimum) -> rays
+    re-rendered in the reference frame: the same rays, and the energy of the true cameras ~0."""
+    from rayinit.guidance import RayGuide
+
+    model = load_model(release[0])
+    sizes = [(320, 240), (200, 300), (256, 256)]
+    gen = np.random.default_rng(2)
+    images = [gen.integers(0, 255, (h, w, 3), dtype=np.uint8) for w, h in sizes]
+    inputs = prepare_inputs(images, [[100, 60, 220, 200], None, [30, 40, 150, 140]], 224, 16)
+    R, t = normalised_cameras(3, seed=4)
+    K = torch.tensor([[[280.0, 0, 160], [0, 280, 120], [0, 0, 1]], [[250.0, 0, 100], [0, 250, 150], [0, 0, 1]],
+                      [[300.0, 0, 128], [0, 300, 128], [0, 0, 1]]], dtype=torch.float64)  # centred
+    points = gen.uniform(-0.5, 0.5, (300, 3))
+    x = np.einsum("nij,mj->nmi", R.numpy(), points) + t.numpy()[:, None]
+    px = np.einsum("nij,nmj->nmi", K.numpy(), x)
+    px = px[..., :2] / px[..., 2:]
+    matches = {(i, j): (px[i], px[j]) for i in range(3) for j in range(i + 1, 3)}
+    rays = geometry.cameras_to_rays(R, t, K, inputs["crop_boxes"].double(), model.grid)
+    x0 = model.from_internal_rays(rays)[None]  # (1, N, P, 6) in the reference frame
+    assert not torch.allclose(x0, rays[None])  # the frames differ
+    guide = RayGuide(inputs["crop_boxes"], inputs["image_sizes"], model.grid, matches, "sampler",
+                     model.to_internal_rays, model.from_internal_rays)
+    out = guide(x0, 29)
+    assert float(guide.energy[0]) < 1e-6
+    torch.testing.assert_close(out, x0, atol=2e-4, rtol=0)
