@@ -287,8 +287,9 @@ def test_guidance_round_trips_the_reference_ray_frame(release):
     images = [gen.integers(0, 255, (h, w, 3), dtype=np.uint8) for w, h in sizes]
     inputs = prepare_inputs(images, [[100, 60, 220, 200], None, [30, 40, 150, 140]], 224, 16)
     R, t = normalised_cameras(3, seed=4)
-    K = torch.tensor([[[280.0, 0, 160], [0, 280, 120], [0, 0, 1]], [[250.0, 0, 100], [0, 250, 150], [0, 0, 1]],
-                      [[300.0, 0, 128], [0, 300, 128], [0, 0, 1]]], dtype=torch.float64)  # centred
+    K = torch.tensor([[[280.0, 0, 160], [0, 280, 120], [0, 0, 1]],  # principal points at the centres
+                      [[250.0, 0, 100], [0, 250, 150], [0, 0, 1]],
+                      [[300.0, 0, 128], [0, 300, 128], [0, 0, 1]]], dtype=torch.float64)
     points = gen.uniform(-0.5, 0.5, (300, 3))
     x = np.einsum("nij,mj->nmi", R.numpy(), points) + t.numpy()[:, None]
     px = np.einsum("nij,nmj->nmi", K.numpy(), x)
