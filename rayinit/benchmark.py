@@ -308,8 +308,8 @@ def _database(image_set, work: Path, conf: dict, shared: dict) -> tuple[Path, fl
     from rayinit import sfm
 
     sfm.quiet_logs()
-    features = json.dumps([conf[k] for k in ("max_num_features", "max_image_size", "camera_model",
-                                             "single_camera")])
+    features = json.dumps([conf[k] for k in ("max_num_features", "max_image_size", "first_octave",
+                                             "camera_model", "single_camera")])
     matched = features + json.dumps(conf["two_view"], sort_keys=True)
     if matched not in shared:
         if features not in shared:

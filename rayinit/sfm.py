@@ -54,14 +54,15 @@ _BASE = {"camera_model": "SIMPLE_RADIAL", "single_camera": False, "num_threads":
          "two_view": {"min_num_inliers": 10},
          "strategy": "auto", "verify": True, "checks": sfm_checks.confs["default"],
          # min_observations: a registered image seeing fewer 3-D points is not trusted
-         "min_observations": 30, "max_image_size": 3200}
+         "min_observations": 30, "max_image_size": 3200, "first_octave": -1}
 confs = {
     "default": {**_BASE, "max_num_features": 8192},
     "fast": {**_BASE, "max_num_features": 4096},
-    # matches for refinement and guidance of a learned prediction (--mode rays): on fox (8 views, 960 px)
-    # as many verified inliers as the default (4449 vs 4549) in 60 % of the extraction and 40 % of the
-    # matching time
-    "matches_only": {**_BASE, "max_num_features": 2048, "max_image_size": 800},
+    # matches for refinement and guidance of a learned prediction (--mode rays): SIFT from the image's own
+    # resolution (first octave 0: COLMAP's -1 first doubles the image). On 8 fox views (960 px): 26
+    # verified pairs, 2383 inliers in 1.2 s (extraction + matching), against 26 pairs, 4549 inliers in
+    # 5.0 s with the default
+    "matches_only": {**_BASE, "max_num_features": 4096, "first_octave": 0},
 }
 
 
@@ -110,6 +111,7 @@ def extract_features(conf: dict, image_set: ImageSet, database: str | os.PathLik
     options.num_threads = conf["num_threads"]
     options.sift.max_num_features = conf["max_num_features"]
     options.max_image_size = conf["max_image_size"]
+    options.sift.first_octave = conf["first_octave"]
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = conf["camera_model"]
     mode = pycolmap.CameraMode.SINGLE if conf["single_camera"] else pycolmap.CameraMode.AUTO

@@ -34,8 +34,8 @@ PLUGIN = ROOT / "rayinit" / "integrations" / "nerfstudio.py"
 FOX4 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg"]
 # a value other than the default for every option
 OTHER = {"mode": "rays", "sfm": "global", "refine": False, "bboxes": Path("boxes.json"),
-         "masks": Path("masks"), "model": "other", "method": "regression", "samples": 3, "device": "cuda",
-         "seed": 7, "fast": True}
+         "masks": Path("masks"), "model": "other", "method": "regression", "samples": 3, "guidance": "off",
+         "steps": 0, "device": "cuda", "seed": 7, "fast": True}
 
 
 def photo_folder(root: Path, n: int = 3, seed: int = 0) -> Path:
@@ -74,8 +74,8 @@ def test_run_options_map_to_rayinit_run():
     kwargs = options.main_kwargs()
     assert kwargs == {"mode": "rays", "sfm_strategy": "global", "refine_poses": False,
                       "bboxes": Path("boxes.json"), "masks": Path("masks"), "model": "other",
-                      "method": "regression", "samples": 3, "device": "cuda", "seed": 7, "conf": "fast",
-                      "unsupported": "keep"}
+                      "method": "regression", "samples": 3, "guidance": "off", "steps": 0, "device": "cuda",
+                      "seed": 7, "conf": "fast", "unsupported": "keep"}
     assert set(kwargs) <= set(inspect.signature(run.main).parameters)
     assert RunOptions().main_kwargs()["conf"] == "default"
     with pytest.raises(AttributeError):

@@ -54,6 +54,8 @@ class RunOptions:
     model: str = "default"
     method: str = "diffusion"
     samples: int = 1
+    guidance: str = "default"
+    steps: int | None = None
     device: str = "cpu"
     seed: int = 0
     fast: bool = False

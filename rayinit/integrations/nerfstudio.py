@@ -73,6 +73,10 @@ class RayinitDataParserConfig(DataParserConfig):
     """rayinit run --method."""
     samples: int = 1
     """rayinit run --samples."""
+    guidance: Literal["default", "final", "off"] = "default"
+    """rayinit run --guidance: match guidance of the learned prediction."""
+    steps: int | None = None
+    """rayinit run --steps: DDIM steps of the diffusion model (None: 10; 0: the full DDPM)."""
     device: str = "cpu"
     """rayinit run --device (for the learned model)."""
     seed: int = 0
