@@ -41,12 +41,10 @@ Matches = Mapping[tuple[int, int], tuple[np.ndarray | Tensor, np.ndarray | Tenso
 confs: dict[str, dict] = {
     # a full refinement: annealed robust scale (coarse to fine), restarts chosen by energy
     "default": {"steps": 300, "lr": 0.05, "lr_end": 0.03, "robust_scale": (1.0, 0.003),
-                "cheirality_weight": 1.0, "restarts": 2, "restart_deg": 30.0, "max_matches": 2048,
-                "fix_first": False},
+                "cheirality_weight": 1.0, "restarts": 2, "restart_deg": 30.0, "max_matches": 2048},
     # inside the sampler, after every x0 prediction: a few cheap steps
     "sampler": {"steps": 10, "lr": 0.01, "lr_end": 0.3, "robust_scale": (0.05, 0.02),
-                "cheirality_weight": 1.0, "restarts": 0, "restart_deg": 0.0, "max_matches": 1024,
-                "fix_first": False},
+                "cheirality_weight": 1.0, "restarts": 0, "restart_deg": 0.0, "max_matches": 1024},
 }
 
 
@@ -221,15 +219,15 @@ def _resolve(conf: str | Mapping) -> dict:
     return {**confs["default"], **conf}
 
 
-def _descend(R0: Tensor, c0: Tensor, K: Tensor, matches: MatchSet, conf: dict) -> tuple[Tensor, Tensor]:
+def _descend(R0: Tensor, c0: Tensor, K: Tensor, matches: MatchSet, conf: dict, fixed: Tensor
+             ) -> tuple[Tensor, Tensor]:
     """World-to-camera OpenCV R0 (B, N, 3, 3), centres c0 (B, N, 3) of a unit-scale world -> R, centres
-    after ``conf["steps"]`` Adam steps with the robust scale annealed geometrically."""
+    after ``conf["steps"]`` Adam steps with the robust scale annealed geometrically; cameras where
+    ``fixed`` (N,) is True do not move."""
     dtype = R0.dtype
     R0, c0, K = R0.float(), c0.float(), K.float()  # float32 steps: twice as fast, final energy in float64
     B, N = R0.shape[:2]
-    free = torch.ones(1, N, 1, dtype=R0.dtype)
-    if conf["fix_first"]:
-        free[:, 0] = 0
+    free = (~fixed).to(R0.dtype).reshape(1, N, 1)
     omega = torch.zeros(B, N, 3, dtype=R0.dtype, requires_grad=True)
     delta = torch.zeros(B, N, 3, dtype=R0.dtype, requires_grad=True)
     opt = torch.optim.Adam([omega, delta], lr=conf["lr"])
@@ -259,7 +257,8 @@ def _orthonormal(R: Tensor) -> Tensor:
 
 
 def refine_cameras(R: Tensor, t: Tensor, K: Tensor, matches: Matches | MatchSet,
-                   conf: str | Mapping = "default", generator: torch.Generator | None = None) -> Refined:
+                   conf: str | Mapping = "default", generator: torch.Generator | None = None,
+                   fixed: np.ndarray | Tensor | None = None) -> Refined:
     """World-to-camera OpenCV R (B, N, 3, 3) or (N, 3, 3), t, K (N, 3, 3) in pixels, matches per pair in
     rayinit pixels -> cameras refined by Adam on ``epipolar_energy`` (intrinsics fixed).
 
@@ -267,9 +266,10 @@ def refine_cameras(R: Tensor, t: Tensor, K: Tensor, matches: Matches | MatchSet,
     and scene-scale units per step), ``robust_scale`` (start, end) annealed geometrically (coarse to
     fine), ``cheirality_weight``, ``restarts`` extra starts per sample with every free camera turned by
     ``restart_deg`` about a random axis (the lowest final energy wins), ``max_matches`` over all pairs
-    (each pair keeps at most its share, and at least 16),
-    ``fix_first`` (camera 0 fixed: the gauge; the energy is similarity invariant). The input cameras are
-    kept where no descent ends lower. Steps in float32 on the CPU, energies in float64; returns tensors
+    (each pair keeps at most its share, and at least 16). ``fixed`` (N,) bool: cameras that do not move
+    (e.g. SfM-posed ones; they also fix the gauge, else it stays free: the energy is similarity
+    invariant, and a free gauge converged faster than camera 0 fixed). The input cameras are kept
+    where no descent ends lower. Steps in float32 on the CPU, energies in float64; returns tensors
     of R's dtype and device, in R's world (same similarity as the input).
     """
     cfg = _resolve(conf)
@@ -283,16 +283,20 @@ def refine_cameras(R: Tensor, t: Tensor, K: Tensor, matches: Matches | MatchSet,
     scale = (c - mean).norm(dim=-1).mean(1).clamp_min(1e-12)[:, None, None]
     c_unit = (c - mean) / scale
     B, N = R64.shape[:2]
+    fixed = torch.zeros(N, dtype=torch.bool) if fixed is None else torch.as_tensor(fixed, dtype=torch.bool)
+    if fixed.shape != (N,):
+        raise ValueError(f"fixed must hold one flag per camera ({N}), got shape {tuple(fixed.shape)}")
     starts = [R64]
     for _ in range(cfg["restarts"]):
         turn = _random_rotations((B, N), cfg["restart_deg"], generator, torch.float64)
-        turn[:, 0] = torch.eye(3, dtype=torch.float64) if cfg["fix_first"] else turn[:, 0]
+        turn[:, fixed] = torch.eye(3, dtype=torch.float64)
         starts.append(turn @ R64)
     R_all = torch.cat(starts)
     K_all = K64.repeat(len(starts), 1, 1, 1)
-    R_fit, c_fit = _descend(R_all, c_unit.repeat(len(starts), 1, 1), K_all, matches, cfg)
+    R_fit, c_fit = _descend(R_all, c_unit.repeat(len(starts), 1, 1), K_all, matches, cfg, fixed)
     c_fit = c_fit * scale.repeat(len(starts), 1, 1) + mean.repeat(len(starts), 1, 1)
     t_fit = -(R_fit @ c_fit[..., None])[..., 0]
+    R_fit[:, fixed], t_fit[:, fixed] = R_all[:, fixed], t64.repeat(len(starts), 1, 1)[:, fixed]  # exact
     lo = cfg["robust_scale"][1]
     # the input is a candidate too: Adam's first steps move every parameter by about lr even at a minimum
     R_fit, t_fit, K_all = torch.cat([R_fit, R64]), torch.cat([t_fit, t64]), torch.cat([K_all, K64])

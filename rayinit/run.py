@@ -359,6 +359,11 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
         log.info("[rays] SfM registered no model: the learned prediction alone")
     solution = align.merge(conf["align"], predictions[chosen], image_set, sfm_solution)
     report["alignment"] = solution.info["merge"]["alignment"]
+    if pairs and sfm_solution is not None and GUIDANCE[guidance]["final"] is not None:
+        support = _anchored_guidance(solution, pairs, GUIDANCE[guidance]["final"], seed, report, image_set, g)
+        report["prediction"]["guidance"] |= {
+            "inliers": {image_set[i].name: s["inliers"] for i, s in support.items()},
+            "inlier_share": {image_set[i].name: s["share"] for i, s in support.items()}}
     if refine_poses and database is not None:
         log.info("[refine] bundle adjustment of the predicted poses on the verified matches ...")
         t0 = time.perf_counter()
@@ -375,6 +380,35 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
     solution.info["guided"] = {image_set[i].name: {"energy": s["energy"], "matches": s["inliers"]}
                                for i, s in support.items() if s["supported"]}
     return solution
+
+
+def _anchored_guidance(solution: align.Solution, pairs: list, conf: str, seed: int, report: dict,
+                       image_set: images.ImageSet, g: dict) -> dict[int, dict]:
+    """The final guidance pass again in the SfM model's world (world-to-camera OpenCV, K in processing
+    pixels), the SfM-posed cameras held fixed. A predicted camera takes the guided pose only where the
+    matches then support it (``_guided_support``): one whose matches are junk keeps the prediction.
+    Changes ``solution`` in place; returns the support of the poses it keeps."""
+    import torch
+
+    from rayinit.guidance import refine_cameras
+
+    fixed = np.array([s == "sfm" for s in solution.sources])
+    matches = {(p.i, p.j): (p.points_i, p.points_j) for p in pairs}
+    out = refine_cameras(*(torch.as_tensor(x) for x in (solution.R, solution.t, solution.K)), matches, conf,
+                         torch.Generator().manual_seed(int(seed)), fixed=fixed)
+    R, t = solution.R.copy(), solution.t.copy()
+    free = ~fixed & solution.posed
+    R[free], t[free] = out.R.numpy()[free], out.t.numpy()[free]
+    support = _guided_support({"R": R, "t": t, "K": solution.K}, pairs, image_set, g)
+    take = [i for i in np.flatnonzero(free) if support.get(i, {}).get("supported")]
+    solution.R[take], solution.t[take] = R[take], t[take]
+    report["prediction"]["guidance"]["anchored"] = {
+        "fixed": int(fixed.sum()), "energy": float(out.energy), "initial_energy": float(out.initial),
+        "moved": [image_set[i].name for i in take]}
+    log.info("[rays] guidance with the %d SfM-posed cameras fixed: energy %.3g -> %.3g; %d of %d predicted "
+             "images take the guided pose (supported by the matches)", int(fixed.sum()), float(out.initial),
+             float(out.energy), len(take), int(free.sum()))
+    return _guided_support({"R": solution.R, "t": solution.t, "K": solution.K}, pairs, image_set, g)
 
 
 def _guided_support(prediction: dict, pairs: list, image_set: images.ImageSet, g: dict) -> dict[int, dict]:

@@ -187,3 +187,22 @@ def test_predict_cameras_with_guidance_any_method(tiny_model):
         assert preds[0]["rays"].shape == plain[0]["rays"].shape
         acc_guided, acc_plain = (metrics.rotation_accuracy(p[0]["R"], R_true) for p in (preds, plain))
         assert acc_guided >= acc_plain
+
+
+def test_fixed_cameras_stay_and_anchor_the_others():
+    """With cameras 0..3 fixed at the truth, a camera turned by 40 deg and moved comes back to within
+    2 deg in the fixed cameras' world; the fixed ones do not move (to the last digit)."""
+    views = synthesize(3, 5, size=128, max_arc_deg=90.0)
+    cams = views.cameras
+    R, t, K = (torch.tensor(x) for x in (cams.R, cams.t, cams.K))
+    R0, t0 = R.clone(), t.clone()
+    R0[4] = torch.tensor(Rotation.from_rotvec([0.0, np.radians(40.0), 0.0]).as_matrix()) @ R[4]
+    t0[4] = t[4] * 1.1
+    fixed = np.array([True, True, True, True, False])
+    out = refine_cameras(R0, t0, K, exact_matches(views, 3), generator=torch.Generator().manual_seed(0),
+                         fixed=fixed)
+    torch.testing.assert_close(out.R[:4], R[:4], atol=1e-9, rtol=0)
+    torch.testing.assert_close(out.t[:4], t[:4], atol=1e-9, rtol=0)
+    assert metrics.rotation_angle_deg(out.R[4].numpy() @ R[4].numpy().T) < 2.0
+    with pytest.raises(ValueError, match="one flag per camera"):
+        refine_cameras(R0, t0, K, exact_matches(views, 3), fixed=np.ones(3, bool))
