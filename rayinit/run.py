@@ -20,6 +20,16 @@ model with the most images that pass every check, and only those images (rayinit
 the rule). report.json says, per image,
 which strategy posed it and which checks it passed.
 
+Match guidance (--guidance, default "default"; rayinit.guidance): the learned prediction is steered by
+the SIFT matches (verified two-view inliers; putative matches where a pair has none). An epipolar
+energy on the rays of every match (zero for the true cameras, similarity invariant, with a cheirality
+term) gets a few Adam steps of the cameras after every x0 prediction of the sampler (DDIM, --steps,
+default 10), then a final pass with restarts, and the sample of lowest energy wins. With partial SfM
+the final pass runs again in the SfM model's world with the SfM cameras fixed; a predicted camera
+takes that pose only where the matches then support it. "final" keeps only the final pass(es), "off"
+the prediction as the model made it. In --mode rays the matches come from SIFT at the images' own
+resolution (fast); in auto mode from the SfM database.
+
 Refinement (--refine, default on) runs where a prediction placed images: bundle adjustment of those
 poses on the verified SIFT matches, with the intrinsics fixed, the SfM poses (or one reference image)
 fixed and a position prior; an image is refined ("rays+ba") only if the matches link it to the fixed
@@ -32,8 +42,9 @@ only: SfM and refinement use every feature (background matches help hand-held ca
 
 Confidence per image (rayinit.confidence), from the evidence that placed it: sfm (registered by SfM
 and passed the checks: strategy, checks), refined (bundle-adjusted: k = its points a fixed image also
-sees; the reference image held fixed counts when images were refined against it), guided (match-guided
-sampling: energy over m matches; no stage produces it yet), unsupported (the learned guess alone).
+sees; the reference image held fixed counts when images were refined against it), guided (not
+refined, but >= 30 of its guidance matches, and half of them, within 2 px of the guided cameras'
+epipolar lines: that count and its energy), unsupported (the learned guess alone).
 --unsupported drop (default) leaves the unsupported images out of images/, transforms.json, sparse/0
 and points3D.ply (a NeRF trained on a wrong pose is harmed silently); keep writes them. Where every
 pose is unsupported (--mode rays without matches or with --no-refine) drop writes them all, warning,
@@ -502,8 +513,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "reference checkpoint folder (default: default)")
     parser.add_argument("--method", choices=METHODS, default="diffusion", help="sampling (default diffusion)")
     parser.add_argument("--samples", type=int, default=1, metavar="K",
-                        help="diffusion samples; the one most consistent with the matches is used "
-                        "(default 1)")
+                        help="diffusion samples (batched): with guidance the one of lowest energy is used, "
+                        "without the one most consistent with the verified matches (default 1)")
     parser.add_argument("--guidance", choices=GUIDANCE_NAMES, default="default",
                         help="match guidance of the learned prediction (rayinit.guidance): default: after "
                         "every x0 prediction of the sampler a few gradient steps of the cameras on the "
