@@ -141,6 +141,8 @@ def summary(out: Path) -> None:
     variants |= {f"min_wide_points={v}": {"min_wide_points": v} for v in (0, 30)}
     variants |= {f"max_nearest_angle_deg={v}": {"max_nearest_angle_deg": v} for v in (30.0, 45.0, 90.0, 1e9)}
     variants |= {f"min_shared_points={v}": {"min_shared_points": v} for v in sfm_checks.LINKS}
+    variants |= {f"no ties rule, nearest {a}": {"ties_to_first": False, "max_nearest_angle_deg": a}
+                 for a in (60.0, 90.0)}
     variants |= {"incremental only": {"order": ("incremental",)},
                  "incremental + fewview": {"order": ("incremental", "incremental_fewview")},
                  "global first": {"order": ("global", "global_fewview", "incremental",

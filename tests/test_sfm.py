@@ -146,6 +146,15 @@ def test_disagreeing_models_lose_the_images_they_disagree_on():
     _, checks, _ = sfm_checks.decide({**sfm_checks.confs["default"], "disagreement": "both"}, third, 30)
     assert [checks[name][2]["agreement"] for name in ("incremental", "global", "global_fewview")] == \
         [False, False, True]
+    # three candidates that all disagree on image 2 (no two agree): the first (COLMAP's mapper) keeps it
+    # with ties_to_first, none without
+    fourth = [evidence[0], evidence[1], ("global_fewview", evidence[0][1],
+              {**rots, 2: Rotation.from_rotvec([np.radians(30), 0, 0]).as_matrix() @ rots[2]})]
+    _, checks, _ = sfm_checks.decide(sfm_checks.confs["default"], fourth, 30)
+    assert [checks[name][2]["agreement"] for name in ("incremental", "global", "global_fewview")] == \
+        [True, False, False]
+    _, checks, _ = sfm_checks.decide({**sfm_checks.confs["default"], "ties_to_first": False}, fourth, 30)
+    assert not any(checks[name][2]["agreement"] for name in ("incremental", "global", "global_fewview"))
 
 
 def test_one_thread_is_deterministic(tmp_path):
