@@ -27,7 +27,7 @@ Methods (``[LABEL=]KIND[+GUIDANCE][@MODEL]``; MODEL is anything ``rayinit.load_m
   exact       synthetic scenes only: the learned prediction with the run's sampler (DDIM), guided by
               exact correspondences from the rendered depth (``rayinit.data.correspondences``): the
               sampler without the matcher
-  +GUIDANCE   after auto, rays or exact: ``rayinit run --guidance GUIDANCE`` (default, final or off),
+  +GUIDANCE   after auto, rays or exact: ``rayinit run --guidance GUIDANCE`` (final, sampler or off),
               e.g. ``rays+off``; without it the run's default
   constant    the no-information answer: one rotation and one centre for every image (its rotation
               scores are those of "all relative rotations are identity"; its centres all land on the
@@ -74,7 +74,7 @@ SFM_METHODS = ["colmap", "sfm@incremental_fewview", "sfm@global", "sfm@global_fe
                "constant"]
 
 # match guidance on and off in both pipeline modes (issue: match-guided sampling)
-GUIDED_METHODS = ["rays+off", "rays+final", "rays", "auto+off", "auto", "colmap", "constant"]
+GUIDED_METHODS = ["rays+off", "rays", "rays+sampler", "auto+off", "auto", "colmap", "constant"]
 PIPELINE_KINDS = ("auto", "rays")  # methods that run the whole ``rayinit run`` pipeline in that mode
 GUIDED_KINDS = (*PIPELINE_KINDS, "exact")  # methods that take +GUIDANCE
 ALL_METHODS = ("diffusion", "regression", "rt", "colmap", "auto", "constant")
@@ -112,7 +112,7 @@ confs = {
     # the guided sampler on exact correspondences (rendered depth) of the held-out synthetic split
     "guided_exact": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 224}, "scenes": [],
                      "split": None, "n_views": [3, 5, 8], "draws": 3, "seed": 0,
-                     "methods": ["exact+off", "exact+final", "exact", "constant"], "run_conf": "default",
+                     "methods": ["exact+off", "exact", "exact+sampler", "constant"], "run_conf": "default",
                      "sfm_threads": 1},
     # the same methods on fox, ethiopian_head and the synthetic split rendered at 512 px
     "sfm_other": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 512},
@@ -296,7 +296,7 @@ def _exact(method: Method, bench: BenchScene, ids: list[int], image_set, run_con
             raise ValueError(f"{bench.name}: not a synthetic scene name")
     matches = exact_matches(_VIEWS[key], seed, ids=ids)
     pred = run.predict(image_set, model=_model(method.model), seed=seed, steps=run_conf["predict"]["steps"],
-                       matches=matches, guidance=method.guidance or "default")[0]
+                       matches=matches, guidance=method.guidance or "final")[0]
     return pred["R"], pred["t"], np.ones(len(image_set), bool), {
         "pairs": len(matches), "matches": int(sum(len(p) for p, _ in matches.values())),
         "energy": pred.get("energy")}
@@ -381,7 +381,7 @@ def _pipeline(method: Method, images_dir: Path, masks_dir: Path | None, work: Pa
     out = work / f"run_{method.kind}_{len(list(work.glob('run_*')))}"
     # every pose scored; "supported" says which have support
     report = run.main(images_dir, out, mode=method.kind, masks=masks_dir, model=method.model, seed=seed,
-                      unsupported="keep", guidance=method.guidance or "default", conf=conf)
+                      unsupported="keep", guidance=method.guidance or "final", conf=conf)
     names = sorted(p.name for p in images_dir.iterdir())
     R, t, valid = read_posed(out, names)
     source = {r["name"]: r["source"] for r in report["images"]}

@@ -20,15 +20,16 @@ model with the most images that pass every check, and only those images (rayinit
 the rule). report.json says, per image,
 which strategy posed it and which checks it passed.
 
-Match guidance (--guidance, default "default"; rayinit.guidance): the learned prediction is steered by
+Match guidance (--guidance, default "final"; rayinit.guidance): the learned prediction is steered by
 the SIFT matches (verified two-view inliers; putative matches where a pair has none). An epipolar
 energy on the rays of every match (zero for the true cameras, similarity invariant, with a cheirality
-term) gets a few Adam steps of the cameras after every x0 prediction of the sampler (DDIM, --steps,
-default 10), then a final pass with restarts, and the sample of lowest energy wins. With partial SfM
-the final pass runs again in the SfM model's world with the SfM cameras fixed; a predicted camera
-takes that pose only where the matches then support it. "final" keeps only the final pass(es), "off"
-the prediction as the model made it. In --mode rays the matches come from SIFT at the images' own
-resolution (fast); in auto mode from the SfM database.
+term) is lowered by Adam steps of the cameras: "final" runs one pass with restarts on each sample's
+cameras (DDIM, --steps, default 10) and keeps the sample of lowest energy; "sampler" also takes a few
+steps after every x0 prediction inside the sampler and continues sampling from the guided x0 (as
+accurate on the benchmark, and slower); "off" keeps the prediction as the model made it. With
+partial SfM the final pass runs again in the SfM model's world with the SfM cameras fixed; a
+predicted camera takes that pose only where the matches then support it. In --mode rays the matches
+come from SIFT at the images' own resolution (fast); in auto mode from the SfM database.
 
 Refinement (--refine, default on) runs where a prediction placed images: bundle adjustment of those
 poses on the verified SIFT matches, with the intrinsics fixed, the SfM poses (or one reference image)
@@ -90,8 +91,8 @@ MODES = ("auto", "rays", "sfm")
 METHODS = ("diffusion", "regression")
 # --guidance NAME: the ``rayinit.guidance`` conf of the steps inside the sampler (after every x0
 # prediction) and of the final pass on each sample; None: not done
-GUIDANCE = {"default": {"sampler": "sampler", "final": "default"},
-            "final": {"sampler": None, "final": "default"},
+GUIDANCE = {"final": {"sampler": None, "final": "default"},
+            "sampler": {"sampler": "sampler", "final": "default"},
             "off": {"sampler": None, "final": None}}
 GUIDANCE_NAMES = tuple(GUIDANCE)
 # which matches guide the prediction (rayinit.matches) and when a guided image counts as supported: at
@@ -182,7 +183,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
          refine_poses: bool = True,
          bboxes: str | Path | None = None, masks: str | Path | None = None, model: str = "default",
          method: str = "diffusion", samples: int = 1, device: str = "cpu", seed: int = 0, text: bool = False,
-         overwrite: bool = False, unsupported: str = "drop", guidance: str = "default",
+         overwrite: bool = False, unsupported: str = "drop", guidance: str = "final",
          steps: int | None = None, conf: str | dict = "default") -> dict:
     """The whole pipeline (module docstring) from IMAGES_DIR to OUT_DIR. Returns the report (as written to
     report.json). Raises ValueError / FileNotFoundError / FileExistsError with a one-line message."""
@@ -515,12 +516,14 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--samples", type=int, default=1, metavar="K",
                         help="diffusion samples (batched): with guidance the one of lowest energy is used, "
                         "without the one most consistent with the verified matches (default 1)")
-    parser.add_argument("--guidance", choices=GUIDANCE_NAMES, default="default",
-                        help="match guidance of the learned prediction (rayinit.guidance): default: after "
-                        "every x0 prediction of the sampler a few gradient steps of the cameras on the "
-                        "epipolar energy of the matches (verified SIFT inliers; putative matches where a "
-                        "pair has none), then a final pass with restarts, and the sample of lowest energy; "
-                        "final: only the final pass; off: the prediction as the model made it")
+    parser.add_argument("--guidance", choices=GUIDANCE_NAMES, default="final",
+                        help="match guidance of the learned prediction (rayinit.guidance): final "
+                        "(default): gradient steps of the predicted cameras on the epipolar energy of the "
+                        "matches (verified SIFT inliers; putative matches where a pair has none), with "
+                        "restarts, and the sample of lowest energy; sampler: also a few steps after every "
+                        "x0 prediction inside the sampler (as accurate on the benchmark, slower); off: the "
+                        "prediction as the model made it. Measured on real photos (BENCHMARKS.md section "
+                        "7): camera centres better, rotations no better with the current model")
     parser.add_argument("--steps", type=int, default=None, metavar="S",
                         help="DDIM sampling steps of the diffusion model (default 10; 0: the full "
                         "deterministic DDPM to the model's stop step, 71 network calls)")

@@ -200,10 +200,10 @@ def test_guided_level_from_the_matches(tmp_path):
     reports = {}
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(run, "predict", predict)
-        for guidance in ("default", "off"):
+        for guidance in ("final", "off"):
             reports[guidance] = run.main(d, tmp_path / guidance, mode="rays", refine_poses=False,
                                          guidance=guidance, unsupported="keep", conf=conf)
-    guided = reports["default"]
+    guided = reports["final"]
     assert levels(guided) == ["guided"] * 5 + ["unsupported"] * 2
     assert all(r["confidence"]["matches"] >= 30 for r in guided["images"][:5])
     share = guided["prediction"]["guidance"]["inlier_share"]

@@ -54,7 +54,7 @@ class RunOptions:
     model: str = "default"
     method: str = "diffusion"
     samples: int = 1
-    guidance: str = "default"
+    guidance: str = "final"
     steps: int | None = None
     device: str = "cpu"
     seed: int = 0

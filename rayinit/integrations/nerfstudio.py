@@ -73,7 +73,7 @@ class RayinitDataParserConfig(DataParserConfig):
     """rayinit run --method."""
     samples: int = 1
     """rayinit run --samples."""
-    guidance: Literal["default", "final", "off"] = "default"
+    guidance: Literal["final", "sampler", "off"] = "final"
     """rayinit run --guidance: match guidance of the learned prediction."""
     steps: int | None = None
     """rayinit run --steps: DDIM steps of the diffusion model (None: 10; 0: the full DDPM)."""
