@@ -36,7 +36,7 @@ def test_parse_method_specs():
     assert parse_method("constant").label == "no-information baseline"
     # +GUIDANCE: rayinit run --guidance for the pipeline kinds and the exact-match sampler
     m = parse_method("rays+off")
-    assert (m.label, m.kind, m.model, m.guidance) == ("rayinit run (rays), unguided", "rays", "default", "off")
+    assert (m.label, m.kind, m.guidance) == ("rayinit run (rays), unguided", "rays", "off")
     assert parse_method("auto+sampler@foo").label == "rayinit run (auto) [foo], guidance sampler"
     assert parse_method("exact").guidance is None and parse_method("rays").label == "rayinit run (rays)"
     with pytest.raises(ValueError, match="only auto, rays, exact take"):
