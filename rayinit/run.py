@@ -48,7 +48,7 @@ refined, but >= 30 of its guidance matches, and half of them, within 2 px of the
 epipolar lines: that count and its energy), unsupported (the learned guess alone).
 --unsupported drop (default) leaves the unsupported images out of images/, transforms.json, sparse/0
 and points3D.ply (a NeRF trained on a wrong pose is harmed silently); keep writes them. Where every
-pose is unsupported (--mode rays without matches or with --no-refine) drop writes them all, warning,
+pose is unsupported (e.g. --mode rays without matches) drop writes them all, warning,
 as nothing else could be written. The last line says how many poses are unsupported guesses.
 
 Outputs (OUT_DIR, written to a temporary folder and moved into place at the end; an existing OUT_DIR
@@ -534,10 +534,11 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR")
     parser.add_argument("--unsupported", choices=confidence.POLICIES, default="drop",
                         help="images whose pose is an unsupported learned guess (confidence "
-                        "'unsupported': no SfM, no BA on matches): drop (default) leaves them out of "
+                        "'unsupported': not posed by SfM, not refined by BA, not supported by the guidance "
+                        "matches): drop (default) leaves them out of "
                         "images/, transforms.json, sparse/0 and points3D.ply, because a NeRF trained on a "
                         "wrong pose is harmed silently; keep writes them. Exception: where no image is "
-                        "supported (--mode rays on images without matches or with --no-refine) drop writes "
+                        "supported (e.g. --mode rays on images without matches) drop writes "
                         "them all, with a loud warning, as there is nothing else to write. report.json "
                         "lists every image either way, with its confidence and whether it was written")
     parser.add_argument("--fast", action="store_true", help="smaller processing copies (800 px) and fewer "
