@@ -377,7 +377,7 @@ def _pipeline(method: Method, images_dir: Path, masks_dir: Path | None, work: Pa
 
     conf = {**copy.deepcopy(run_conf), "export": export.confs["minimal"]}
     if threads:
-        conf["sfm"]["num_threads"] = threads
+        conf["sfm"]["num_threads"] = conf["matches"]["num_threads"] = threads
     out = work / f"run_{method.kind}_{len(list(work.glob('run_*')))}"
     # every pose scored; "supported" says which have support
     report = run.main(images_dir, out, mode=method.kind, masks=masks_dir, model=method.model, seed=seed,

@@ -371,6 +371,13 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
         log.info("[rays] SfM registered no model: the learned prediction alone")
     solution = align.merge(conf["align"], predictions[chosen], image_set, sfm_solution)
     report["alignment"] = solution.info["merge"]["alignment"]
+    # the chosen sample before the final guidance pass: refined too, and kept where its refined cameras
+    # put more matches on their epipolar lines (from a prior at chance the energy has wrong minima that
+    # trap bundle adjustment, e.g. on forward-facing captures)
+    start = None
+    if "start" in predictions[chosen]:
+        start = align.merge(conf["align"], {**predictions[chosen], **predictions[chosen]["start"]}, image_set,
+                            sfm_solution)
     if pairs and sfm_solution is not None and GUIDANCE[guidance]["final"] is not None:
         support = _anchored_guidance(solution, pairs, GUIDANCE[guidance]["final"], seed, report, image_set, g)
         report["prediction"]["guidance"] |= {
@@ -381,6 +388,20 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
         t0 = time.perf_counter()
         stats = refine.prepare_database(conf["refine"], database, work / "refine.db", solution, image_set)
         solution = refine.main(conf["refine"], solution, image_set, work / "refine.db", work / "refine")
+        if start is not None:  # its own database: preparing it drops pairs that contradict the poses
+            refine.prepare_database(conf["refine"], database, work / "refine_start.db", start, image_set)
+            unguided = refine.main(conf["refine"], start, image_set, work / "refine_start.db",
+                                   work / "refine_start")
+            fits = {name: sum(v["inliers"] for v in _guided_support(
+                        {"R": sol.R, "t": sol.t, "K": sol.K}, pairs, image_set, g).values())
+                    for name, sol in (("guided", solution), ("start", unguided))}
+            kept = "start" if fits["start"] > fits["guided"] else "guided"
+            report["prediction"]["guidance"]["refined_from"] = {"kept": kept, "matches_within_px": fits}
+            log.info("[refine] matches on the epipolar lines after refining the guided cameras %d, the "
+                     "unguided start %d: the %s kept", fits["guided"], fits["start"],
+                     "guided" if kept == "guided" else "unguided start")
+            if kept == "start":
+                solution, support = unguided, {}
         timings["refine"] = time.perf_counter() - t0
         summary = {k: v for k, v in solution.info["refine"].items() if k != "images"}
         report["refinement"] = {**stats, **summary}

@@ -168,7 +168,8 @@ def predict_cameras(images, boxes=None, model: str | Path | RayModel = "default"
 
 def _guided(preds: list[dict], matches, conf: str | dict, grid: int, seed: int) -> list[dict]:
     """Predictions (world-to-camera OpenCV R, t; K in original pixels) -> the same after a final
-    ``refine_cameras`` pass on ``matches``, batched over the predictions; rays re-rendered."""
+    ``refine_cameras`` pass on ``matches``, batched over the predictions; rays re-rendered; "start"
+    holds the cameras before the pass ({"R", "t"})."""
     from rayinit import geometry
 
     R, t, K = (torch.as_tensor(np.stack([p[k] for p in preds])) for k in ("R", "t", "K"))
@@ -179,6 +180,6 @@ def _guided(preds: list[dict], matches, conf: str | dict, grid: int, seed: int) 
         rays = None if p["rays"] is None else geometry.cameras_to_rays(out.R[k], out.t[k], K[k], boxes, grid)
         energy = float(out.energy[k])
         guided.append({**p, "R": out.R[k].numpy(), "t": out.t[k].numpy(), "score": energy, "energy": energy,
-                       "energy_per_image": out.per_image[k].numpy(),
+                       "energy_per_image": out.per_image[k].numpy(), "start": {"R": p["R"], "t": p["t"]},
                        "rays": None if rays is None else rays.numpy()})
     return guided
