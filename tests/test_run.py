@@ -416,3 +416,32 @@ def test_default_model_on_inthewild(tmp_path):
             out = tmp_path / f"{scene}_{mode}"
             run.main(base / scene / "images", out, mode=mode, bboxes=base / scene / "bboxes.json", samples=2)
             validate_outputs(out, names)
+
+
+def test_guided_refinement_keeps_the_start_that_fits_the_matches(tmp_path, monkeypatch):
+    """--mode rays with guidance: the prediction's cameras before the final pass ("start", here the known
+    fox poses) and after it (here random rotations and the centres in reverse order) are both refined; the
+    one whose refined cameras put more matches on their epipolar lines is kept: the start."""
+    base = need_shared("fox")
+    d = tmp_path / "in"
+    d.mkdir()
+    for name in FOX6:
+        (d / name).symlink_to(base / "images" / name)
+    gt = read_scene(base / "transforms.json")
+    good = oracle(gt, deg=0.0)
+
+    def predict(image_set, *args):
+        pred = good(image_set)[0]
+        centers = -np.einsum("nji,nj->ni", pred["R"], pred["t"])[::-1]  # the centres in reverse order
+        R = Rotation.random(len(centers), random_state=1).as_matrix()  # and random rotations
+        return [{**pred, "R": R, "t": world_to_camera_from_centers(R, centers), "energy": 1.0,
+                 "start": {"R": pred["R"], "t": pred["t"]}}]
+
+    monkeypatch.setattr(run, "predict", predict)
+    conf = {**run.confs["fast"], "matches": {**run.confs["fast"]["matches"], "num_threads": 1}}
+    report = run.main(d, tmp_path / "out", mode="rays", guidance="final", conf=conf)
+    fits = report["prediction"]["guidance"]["refined_from"]
+    assert fits["kept"] == "start" and fits["matches_within_px"]["start"] > fits["matches_within_px"]["guided"]
+    out = read_transforms(tmp_path / "out" / "transforms.json")
+    g = gt.subset([gt.names.index(n) for n in out.names]).cameras
+    assert evaluate_cameras(out.cameras.R, out.cameras.t, g.R, g.t)["rot@15"] == 1.0
