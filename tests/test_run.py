@@ -441,7 +441,8 @@ def test_guided_refinement_keeps_the_start_that_fits_the_matches(tmp_path, monke
     conf = {**run.confs["fast"], "matches": {**run.confs["fast"]["matches"], "num_threads": 1}}
     report = run.main(d, tmp_path / "out", mode="rays", guidance="final", conf=conf)
     fits = report["prediction"]["guidance"]["refined_from"]
-    assert fits["kept"] == "start" and fits["matches_within_px"]["start"] > fits["matches_within_px"]["guided"]
+    within = fits["matches_within_px"]
+    assert fits["kept"] == "start" and within["start"] > within["guided"]
     out = read_transforms(tmp_path / "out" / "transforms.json")
     g = gt.subset([gt.names.index(n) for n in out.names]).cameras
     assert evaluate_cameras(out.cameras.R, out.cameras.t, g.R, g.t)["rot@15"] == 1.0
