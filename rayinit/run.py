@@ -28,7 +28,9 @@ cameras (DDIM, --steps, default 10) and keeps the sample of lowest energy; "samp
 steps after every x0 prediction inside the sampler and continues sampling from the guided x0 (as
 accurate on the benchmark, and slower); "off" keeps the prediction as the model made it. With
 partial SfM the final pass runs again in the SfM model's world with the SfM cameras fixed; a
-predicted camera takes that pose only where the matches then support it. In --mode rays the matches
+predicted camera takes that pose only where the matches then support it. With refinement, the
+sample's cameras from before the final pass are refined too, and where their refined cameras put
+more matches on their epipolar lines (within 2 px) they are kept instead. In --mode rays the matches
 come from SIFT at the images' own resolution (fast); in auto mode from the SfM database.
 
 Refinement (--refine, default on) runs where a prediction placed images: bundle adjustment of those
