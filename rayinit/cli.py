@@ -43,9 +43,25 @@ class Terminated(BaseException):
     """SIGTERM, raised where the program is so that clean-up runs as for Ctrl-C."""
 
 
+_received: list[int] = []  # the signals that reached the running command
+
+
 def _terminate(signum, frame) -> None:
+    _received.append(signum)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the clean-up short
     raise Terminated
+
+
+def _signal_exit(command: str, terminated: bool) -> int:
+    """The last line and exit code of a command a signal stopped (the last signal received decides)."""
+    terminated = (_received[-1] == signal.SIGTERM) if _received else terminated
+    print(f"rayinit {command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+    return 143 if terminated else 130
+
+
+def _interrupt(signum, frame) -> None:
+    _received.append(signum)
+    raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,20 +71,26 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser([first] if first in COMMANDS else COMMANDS).parse_args(argv)
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if in_main else None
+    # Ctrl-C recorded too: a library call interrupted while converting its arguments (pybind11) turns
+    # the KeyboardInterrupt into another error, which must still end as an interruption
+    previous_int = signal.signal(signal.SIGINT, _interrupt) if in_main and \
+        signal.getsignal(signal.SIGINT) is signal.default_int_handler else None
+    _received.clear()
     try:
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, FileExistsError) as err:
-        print(f"rayinit {args.command}: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"rayinit {args.command}: interrupted", file=sys.stderr)
-        return 130
-    except Terminated:
-        print(f"rayinit {args.command}: terminated", file=sys.stderr)
-        return 143
+        code = int(args.func(args) or 0)
+        return _signal_exit(args.command, False) if _received else code  # a command that caught it itself
+    except BaseException as err:
+        if _received or isinstance(err, (KeyboardInterrupt, Terminated)):
+            return _signal_exit(args.command, isinstance(err, Terminated))
+        if isinstance(err, (ValueError, FileNotFoundError, FileExistsError)):
+            print(f"rayinit {args.command}: error: {err}", file=sys.stderr)
+            return 2
+        raise
     finally:
         if in_main:
             signal.signal(signal.SIGTERM, previous)
+            if previous_int is not None:
+                signal.signal(signal.SIGINT, previous_int)
 
 
 if __name__ == "__main__":

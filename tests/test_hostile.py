@@ -525,3 +525,22 @@ def test_after_sigkill_the_next_run_removes_the_leftovers(tmp_path, tiny_model):
     assert "the work folder of a run that was killed" in err
     assert (out / "transforms.json").is_file()
     no_leftovers(tmp_path)
+
+
+@pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted"),
+                                             (signal.SIGTERM, 143, "terminated")])
+def test_a_signal_that_a_library_turns_into_another_error_still_ends_as_one(monkeypatch, capsys, sig, code,
+                                                                             word):
+    """A signal that arrives while a pybind11 call converts its arguments reaches Python as a TypeError
+    ("incompatible function arguments"); the command still ends as interrupted / terminated."""
+
+    def command(args):
+        try:
+            signal.raise_signal(sig)
+        except (KeyboardInterrupt, cli.Terminated):
+            raise TypeError("extract_features(): incompatible function arguments") from None
+
+    monkeypatch.setattr(run, "run", command)
+    assert cli.main(["run", "in", "-o", "out"]) == code
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"rayinit run: {word}"
+    assert signal.getsignal(signal.SIGTERM) is not cli._terminate
