@@ -289,11 +289,11 @@ def _exact(method: Method, bench: BenchScene, ids: list[int], image_set, run_con
     size = int(bench.scene.cameras.sizes[0][0])
     key = (bench.name, size)
     if key not in _VIEWS:
-        _VIEWS.clear()  # one scene at a time: the draws of a scene follow each other
         scene_seed = int(bench.name.removeprefix("scene_"))
-        _VIEWS[key] = synthesize(scene_seed, len(bench.scene), size)
         if synth.scene_name(scene_seed) != bench.name:
             raise ValueError(f"{bench.name}: not a synthetic scene name")
+        _VIEWS.clear()  # one scene at a time: the draws of a scene follow each other
+        _VIEWS[key] = synthesize(scene_seed, len(bench.scene), size)
     matches = exact_matches(_VIEWS[key], seed, ids=ids)
     pred = run.predict(image_set, model=_model(method.model), seed=seed, steps=run_conf["predict"]["steps"],
                        matches=matches, guidance=method.guidance or "final")[0]

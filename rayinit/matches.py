@@ -35,6 +35,11 @@ class PairMatches:
         return len(self.points_i)
 
 
+def by_pair(pairs: list[PairMatches]) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+    """{(i, j): (points of i, points of j)}: the form ``rayinit.guidance`` takes."""
+    return {(p.i, p.j): (p.points_i, p.points_j) for p in pairs}
+
+
 def guidance_matches(database: str | os.PathLike, image_set: ImageSet, min_verified: int = 15,
                      min_putative: int = 8, max_per_pair: int = 400, seed: int = 0) -> list[PairMatches]:
     """Per pair of ``image_set`` images: its verified inliers where it has at least ``min_verified`` of a

@@ -314,7 +314,7 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
           seed: int, guidance: str) -> align.Solution:
     """The learned prediction (guided by the matches), sample choice, alignment to partial SfM and
     refinement."""
-    from rayinit.matches import guidance_matches
+    from rayinit.matches import by_pair, guidance_matches
 
     n = len(image_set)
     guided = GUIDANCE[guidance]["final"] is not None or GUIDANCE[guidance]["sampler"] is not None
@@ -336,7 +336,7 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
     t0 = time.perf_counter()
     try:
         predictions = predict(image_set, model, method, samples, device, seed, steps,
-                              {(p.i, p.j): (p.points_i, p.points_j) for p in pairs}, guidance)
+                              by_pair(pairs), guidance)
     except FileNotFoundError as err:
         if registered:
             raise FileNotFoundError(f"SfM registered {registered} of {n} images; placing the others needs "
@@ -359,8 +359,7 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
         report["prediction"]["guidance"] = {
             "name": guidance, "pairs": len(pairs), "verified_pairs": sum(p.verified for p in pairs),
             "matches": sum(map(len, pairs)), "energy": [p.get("energy") for p in predictions],
-            "inliers": {image_set[i].name: s["inliers"] for i, s in support.items()},
-            "inlier_share": {image_set[i].name: s["share"] for i, s in support.items()}}
+            **_support_record(support, image_set)}
         log.info("[rays] guided sample %d of %d: energy %.3g; %d of %d images supported (>= %d matches and "
                  "%.0f %% of theirs within %.0f px)", chosen, len(predictions),
                  predictions[chosen].get("energy", np.nan), sum(s["supported"] for s in support.values()), n,
@@ -382,9 +381,7 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
                             sfm_solution)
     if pairs and sfm_solution is not None and GUIDANCE[guidance]["final"] is not None:
         support = _anchored_guidance(solution, pairs, GUIDANCE[guidance]["final"], seed, report, image_set, g)
-        report["prediction"]["guidance"] |= {
-            "inliers": {image_set[i].name: s["inliers"] for i, s in support.items()},
-            "inlier_share": {image_set[i].name: s["share"] for i, s in support.items()}}
+        report["prediction"]["guidance"] |= _support_record(support, image_set)
     if refine_poses and database is not None:
         log.info("[refine] bundle adjustment of the predicted poses on the verified matches ...")
         t0 = time.perf_counter()
@@ -426,11 +423,12 @@ def _anchored_guidance(solution: align.Solution, pairs: list, conf: str, seed: i
     import torch
 
     from rayinit.guidance import refine_cameras
+    from rayinit.matches import by_pair
 
     fixed = np.array([s == "sfm" for s in solution.sources])
-    matches = {(p.i, p.j): (p.points_i, p.points_j) for p in pairs}
-    out = refine_cameras(*(torch.as_tensor(x) for x in (solution.R, solution.t, solution.K)), matches, conf,
-                         torch.Generator().manual_seed(int(seed)), fixed=fixed)
+    cameras = (torch.as_tensor(x) for x in (solution.R, solution.t, solution.K))
+    out = refine_cameras(*cameras, by_pair(pairs), conf, torch.Generator().manual_seed(int(seed)),
+                         fixed=fixed)
     R, t = solution.R.copy(), solution.t.copy()
     free = ~fixed & solution.posed
     R[free], t[free] = out.R.numpy()[free], out.t.numpy()[free]
@@ -444,6 +442,12 @@ def _anchored_guidance(solution: align.Solution, pairs: list, conf: str, seed: i
              "images take the guided pose (supported by the matches)", int(fixed.sum()), float(out.initial),
              float(out.energy), len(take), int(free.sum()))
     return _guided_support({"R": solution.R, "t": solution.t, "K": solution.K}, pairs, image_set, g)
+
+
+def _support_record(support: dict[int, dict], image_set: images.ImageSet) -> dict:
+    """The report's per-image name view of ``_guided_support``: inlier counts and shares."""
+    return {"inliers": {image_set[i].name: s["inliers"] for i, s in support.items()},
+            "inlier_share": {image_set[i].name: s["share"] for i, s in support.items()}}
 
 
 def _guided_support(prediction: dict, pairs: list, image_set: images.ImageSet, g: dict) -> dict[int, dict]:

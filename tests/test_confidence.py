@@ -24,19 +24,29 @@ from rayinit.io import read_ply, read_scene
 OTHER = "zz_other.png"
 
 
-@pytest.fixture(scope="module")
-def fox_runs(tmp_path_factory) -> dict[str, tuple[Path, dict]]:
-    """Outputs and reports of auto/keep, auto/drop (the default) and rays/drop on 6 fox views + noise."""
+# one SfM thread: COLMAP is deterministic, so runs can be compared to the last digit
+FAST_ONE_THREAD = {**run.confs["fast"], "sfm": {**run.confs["fast"]["sfm"], "num_threads": 1}}
+
+
+def fox_and_other(tmp: Path) -> Path:
+    """``tmp/in``: links to the 6 fox views and one unrelated textured image (OTHER)."""
     base = SHARED / "fox"
     if not base.is_dir():
         pytest.skip(f"shared data not found at {SHARED}")
-    tmp = tmp_path_factory.mktemp("fox")
     d = tmp / "in"
     d.mkdir()
     for name in FOX6:
         (d / name).symlink_to(base / "images" / name)
     Image.fromarray(textured(540, 960, 9)).save(d / OTHER)
-    gt = read_scene(base / "transforms.json")
+    return d
+
+
+@pytest.fixture(scope="module")
+def fox_runs(tmp_path_factory) -> dict[str, tuple[Path, dict]]:
+    """Outputs and reports of auto/keep, auto/drop (the default) and rays/drop on 6 fox views + noise."""
+    tmp = tmp_path_factory.mktemp("fox")
+    d = fox_and_other(tmp)
+    gt = read_scene(SHARED / "fox" / "transforms.json")
     i0 = gt.names.index(FOX6[0])  # the noise image's "true" pose: a copy of one view, moved sideways
     gt.images.append(d / OTHER)
     for attr in ("R", "t", "K", "sizes", "dist"):
@@ -45,15 +55,13 @@ def fox_runs(tmp_path_factory) -> dict[str, tuple[Path, dict]]:
     gt.cameras.models = [*gt.cameras.models, gt.cameras.models[i0]]
     gt.cameras.t[-1] += np.array([0.3, 0.0, 0.1])
     runs = {}
-    # one SfM thread: COLMAP is deterministic, so keep and drop can be compared to the last digit
-    fast_one_thread = {**run.confs["fast"], "sfm": {**run.confs["fast"]["sfm"], "num_threads": 1}}
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(run, "predict", oracle(gt, deg=5.0))
         for key, mode, policy in (("auto_keep", "auto", "keep"), ("auto_drop", "auto", None),
                                   ("rays_drop", "rays", None)):
             out = tmp / key
             kwargs = {"unsupported": policy} if policy else {}
-            runs[key] = out, run.main(d, out, mode=mode, conf=fast_one_thread, **kwargs)
+            runs[key] = out, run.main(d, out, mode=mode, conf=FAST_ONE_THREAD, **kwargs)
     return runs
 
 
@@ -175,15 +183,8 @@ def test_guided_level_from_the_matches(tmp_path):
     2 px are ``guided``, with their inlier count; a view turned by 10 deg (about the image's vertical axis:
     many matches stay on their horizontal epipolar lines, but not most) and the noise image are not;
     --guidance off uses no matches, so every pose is an unsupported guess."""
-    base = SHARED / "fox"
-    if not base.is_dir():
-        pytest.skip(f"shared data not found at {SHARED}")
-    d = tmp_path / "in"
-    d.mkdir()
-    for name in FOX6:
-        (d / name).symlink_to(base / "images" / name)
-    Image.fromarray(textured(540, 960, 9)).save(d / OTHER)
-    gt = read_scene(base / "transforms.json")
+    d = fox_and_other(tmp_path)
+    gt = read_scene(SHARED / "fox" / "transforms.json")
     gt = gt.subset([gt.names.index(n) for n in FOX6])
 
     def predict(image_set, *args):  # the known fox poses, view 5 turned by 10 deg; noise at view 0's
@@ -196,13 +197,12 @@ def test_guided_level_from_the_matches(tmp_path):
             K[i, 1] /= im.scale[1]
         return [{"R": R, "t": world_to_camera_from_centers(R, c), "K": K, "score": 0.0, "rays": None}]
 
-    conf = {**run.confs["fast"], "sfm": {**run.confs["fast"]["sfm"], "num_threads": 1}}
     reports = {}
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(run, "predict", predict)
         for guidance in ("final", "off"):
             reports[guidance] = run.main(d, tmp_path / guidance, mode="rays", refine_poses=False,
-                                         guidance=guidance, unsupported="keep", conf=conf)
+                                         guidance=guidance, unsupported="keep", conf=FAST_ONE_THREAD)
     guided = reports["final"]
     assert levels(guided) == ["guided"] * 5 + ["unsupported"] * 2
     assert all(r["confidence"]["matches"] >= 30 for r in guided["images"][:5])
