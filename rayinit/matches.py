@@ -23,13 +23,16 @@ UNINFORMATIVE = ("UNDEFINED", "DEGENERATE", "WATERMARK", "MULTIPLE")
 
 @dataclass
 class PairMatches:
-    """Matches of image ``i`` and image ``j`` (indices into the ImageSet): points (M, 2) in each."""
+    """Matches of image ``i`` and image ``j`` (indices into the ImageSet): points (M, 2) in each;
+    ``config`` the name of the verified two-view geometry (``pycolmap.TwoViewGeometryConfiguration``),
+    empty for putative matches."""
 
     i: int
     j: int
     points_i: np.ndarray
     points_j: np.ndarray
     verified: bool
+    config: str = ""
 
     def __len__(self) -> int:
         return len(self.points_i)
@@ -55,7 +58,7 @@ def guidance_matches(database: str | os.PathLike, image_set: ImageSet, min_verif
             name = pycolmap.TwoViewGeometryConfiguration(geometry.config).name
             inliers = np.asarray(geometry.inlier_matches).reshape(-1, 2)
             if name not in UNINFORMATIVE and len(inliers) >= min_verified:
-                verified[pair_id] = inliers
+                verified[pair_id] = (inliers, name)
         putative = dict(zip(*db.read_all_matches(), strict=True))
     finally:
         db.close()
@@ -66,7 +69,7 @@ def guidance_matches(database: str | os.PathLike, image_set: ImageSet, min_verif
         if a not in index or b not in index:
             continue
         is_verified = pair_id in verified
-        m = verified[pair_id] if is_verified else np.asarray(putative[pair_id]).reshape(-1, 2)
+        m, config = verified[pair_id] if is_verified else (np.asarray(putative[pair_id]).reshape(-1, 2), "")
         if not is_verified and len(m) < min_putative:
             continue
         if len(m) > max_per_pair:
@@ -75,5 +78,5 @@ def guidance_matches(database: str | os.PathLike, image_set: ImageSet, min_verif
         pi, pj = keypoints[a][m[:, 0]], keypoints[b][m[:, 1]]
         if i > j:
             i, j, pi, pj = j, i, pj, pi
-        out.append(PairMatches(i, j, pi, pj, is_verified))
+        out.append(PairMatches(i, j, pi, pj, is_verified, config))
     return sorted(out, key=lambda p: (p.i, p.j))

@@ -100,9 +100,10 @@ GUIDANCE_NAMES = tuple(GUIDANCE)
 # which matches guide the prediction (rayinit.matches) and when a guided image counts as supported: at
 # least min_inliers of its matches, and min_share of them, within inlier_px (Sampson, processing pixels)
 # of the guided cameras' epipolar lines (a share, as a turn about the baseline's normal keeps many matches
-# on their lines)
+# on their lines); another start replaces the first (the prediction as the model made it) only where its
+# refined cameras put at least min_gain more matches within inlier_px
 _GUIDE = {"min_verified": 15, "min_putative": 8, "max_per_pair": 400, "min_inliers": 30, "min_share": 0.5,
-          "inlier_px": 2.0}
+          "inlier_px": 2.0, "min_gain": 30}
 
 confs = {
     "default": {"images": images.confs["default"], "sfm": sfm.confs["default"],
@@ -372,46 +373,92 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
         log.info("[rays] SfM registered no model: the learned prediction alone")
     solution = align.merge(conf["align"], predictions[chosen], image_set, sfm_solution)
     report["alignment"] = solution.info["merge"]["alignment"]
-    # the chosen sample before the final guidance pass: refined too, and kept where its refined cameras
-    # put more matches on their epipolar lines (from a prior at chance the energy has wrong minima that
-    # trap bundle adjustment, e.g. on forward-facing captures)
-    start = None
+    # candidates, each refined; the one whose refined cameras put the most matches on their epipolar lines
+    # is kept where it beats the first by g["min_gain"]. The first is the chosen sample before the final
+    # guidance pass ("start": where the matches do not clearly favour another, the prediction stays as the
+    # model made it; from a prior at chance the energy has wrong minima that trap bundle adjustment, e.g.
+    # on forward-facing captures), then the guided one, then the cameras chained from the strong pairs'
+    # own relative poses (rayinit.two_view)
+    first = "guided" if pairs else "prediction"
+    candidates, supports = {}, {}
     if "start" in predictions[chosen]:
-        start = align.merge(conf["align"], {**predictions[chosen], **predictions[chosen]["start"]}, image_set,
-                            sfm_solution)
+        before = {**predictions[chosen], **predictions[chosen]["start"]}
+        candidates["start"] = align.merge(conf["align"], before, image_set, sfm_solution)
+        supports["start"] = {}
+    candidates[first], supports[first] = solution, support
     if pairs and sfm_solution is not None and GUIDANCE[guidance]["final"] is not None:
         support = _anchored_guidance(solution, pairs, GUIDANCE[guidance]["final"], seed, report, image_set, g)
+        supports[first] = support
         report["prediction"]["guidance"] |= _support_record(support, image_set)
-    if refine_poses and database is not None:
+    if pairs and GUIDANCE[guidance]["final"] is not None:
+        chained = _two_view_start(solution, pairs, GUIDANCE[guidance]["final"], seed, report)
+        if chained is not None:
+            candidates["two-view"] = chained
+            supports["two-view"] = _guided_support({"R": chained.R, "t": chained.t, "K": chained.K}, pairs,
+                                                   image_set, g)
+    refining = refine_poses and database is not None
+    if refining:
         log.info("[refine] bundle adjustment of the predicted poses on the verified matches ...")
         t0 = time.perf_counter()
-        stats = refine.prepare_database(conf["refine"], database, work / "refine.db", solution, image_set)
-        solution = refine.main(conf["refine"], solution, image_set, work / "refine.db", work / "refine")
-        if start is not None:  # its own database: preparing it drops pairs that contradict the poses
-            refine.prepare_database(conf["refine"], database, work / "refine_start.db", start, image_set)
-            unguided = refine.main(conf["refine"], start, image_set, work / "refine_start.db",
-                                   work / "refine_start")
-            fits = {name: sum(v["inliers"] for v in _guided_support(
-                        {"R": sol.R, "t": sol.t, "K": sol.K}, pairs, image_set, g).values())
-                    for name, sol in (("guided", solution), ("start", unguided))}
-            kept = "start" if fits["start"] > fits["guided"] else "guided"
-            report["prediction"]["guidance"]["refined_from"] = {"kept": kept, "matches_within_px": fits}
-            log.info("[refine] matches on the epipolar lines after refining the guided cameras %d, the "
-                     "unguided start %d: the %s kept", fits["guided"], fits["start"],
-                     "guided" if kept == "guided" else "unguided start")
-            if kept == "start":
-                solution, support = unguided, {}
+        all_stats = {}
+        for k, (name, candidate) in enumerate(candidates.items()):
+            # each its own database: preparing it drops pairs that contradict the poses
+            suffix = "" if k == 0 else f"_{name}"
+            all_stats[name] = refine.prepare_database(conf["refine"], database, work / f"refine{suffix}.db",
+                                                      candidate, image_set)
+            candidates[name] = refine.main(conf["refine"], candidate, image_set, work / f"refine{suffix}.db",
+                                           work / f"refine{suffix}")
         timings["refine"] = time.perf_counter() - t0
+    kept = next(iter(candidates))
+    if len(candidates) > 1:
+        fits = {name: _matches_on_lines(sol, pairs, g["inlier_px"]) for name, sol in candidates.items()}
+        best = max(fits, key=fits.get)
+        kept = best if fits[best] >= fits[kept] + g["min_gain"] else kept
+        report["prediction"]["guidance"]["refined_from"] = {"kept": kept, "matches_within_px": fits,
+                                                            "min_gain": g["min_gain"]}
+        log.info("[%s] matches on the epipolar lines%s: %s; the %s kept", "refine" if refining else "rays",
+                 " after refinement" if refining else "",
+                 ", ".join(f"{name} {v}" for name, v in fits.items()), kept)
+        support = supports[kept]
+    solution = candidates[kept]
+    if refining:
         summary = {k: v for k, v in solution.info["refine"].items() if k != "images"}
-        report["refinement"] = {**stats, **summary}
+        report["refinement"] = {**all_stats[kept], **summary}
         predicted = solution.sources.count("rays") + solution.sources.count("rays+ba")
         log.info("[refine] %d strong pairs; %d of %d predicted images refined in %.1f s",
-                 stats["strong_pairs"], solution.sources.count("rays+ba"), predicted, timings["refine"])
+                 all_stats[kept]["strong_pairs"], solution.sources.count("rays+ba"), predicted,
+                 timings["refine"])
     elif not matches and not pairs:
         log.info("[rays] no matches between the images: the prediction is the answer")
     solution.info["guided"] = {image_set[i].name: {"energy": s["energy"], "matches": s["inliers"]}
                                for i, s in support.items() if s["supported"]}
     return solution
+
+
+def _two_view_start(solution: align.Solution, pairs: list, conf: str, seed: int, report: dict
+                    ) -> align.Solution | None:
+    """The cameras of ``solution`` (world-to-camera OpenCV, K in processing pixels) with the images of
+    strong verified pairs re-posed by chaining the pairs' relative poses (``rayinit.two_view``; the
+    SfM-posed ones fixed), then the final guidance pass; None where no pair is strong enough."""
+    import dataclasses
+
+    import torch
+
+    from rayinit import two_view
+    from rayinit.guidance import refine_cameras
+    from rayinit.matches import by_pair
+
+    rel = two_view.relative_poses(pairs, solution.K)
+    fixed = np.array([s == "sfm" for s in solution.sources])
+    R, t, placed = two_view.chain(rel, solution.R, solution.t, fixed)
+    report["prediction"]["guidance"]["two_view"] = {"pairs": len(rel), "placed": int(placed.sum())}
+    if not placed.any():
+        return None
+    out = refine_cameras(*(torch.as_tensor(x) for x in (R, t, solution.K)), by_pair(pairs), conf,
+                         torch.Generator().manual_seed(int(seed)), fixed=fixed)
+    log.info("[rays] %d images re-posed from the relative poses of %d strong pairs, guided: energy %.3g",
+             int(placed.sum()), len(rel), float(out.energy))
+    return dataclasses.replace(solution, R=out.R.numpy(), t=out.t.numpy(), info=dict(solution.info))
 
 
 def _anchored_guidance(solution: align.Solution, pairs: list, conf: str, seed: int, report: dict,
@@ -450,18 +497,31 @@ def _support_record(support: dict[int, dict], image_set: images.ImageSet) -> dic
             "inlier_share": {image_set[i].name: s["share"] for i, s in support.items()}}
 
 
+def _pair_inliers(R: np.ndarray, t: np.ndarray, K: np.ndarray, pairs: list, inlier_px: float) -> list[int]:
+    """Per guidance pair: its matches within ``inlier_px`` (Sampson, processing pixels) of the epipolar
+    lines of world-to-camera OpenCV cameras R, t with K in processing pixels."""
+    out = []
+    for p in pairs:
+        F = refine.fundamental_matrix(K[p.i], R[p.i], t[p.i], K[p.j], R[p.j], t[p.j])
+        out.append(int(np.sum(refine.sampson_distances(F, p.points_i, p.points_j) < inlier_px))
+                   if np.isfinite(F).all() else 0)
+    return out
+
+
+def _matches_on_lines(solution: align.Solution, pairs: list, inlier_px: float) -> int:
+    """How many guidance matches (each once) lie within ``inlier_px`` of ``solution``'s epipolar lines."""
+    return sum(_pair_inliers(solution.R, solution.t, solution.K, pairs, inlier_px))
+
+
 def _guided_support(prediction: dict, pairs: list, image_set: images.ImageSet, g: dict) -> dict[int, dict]:
     """Per image with guidance matches: its energy (``energy_per_image``), how many of its matches lie
     within ``inlier_px`` (Sampson, processing pixels) of the guided cameras' epipolar lines, and whether
     that is at least ``min_inliers`` and ``min_share`` of its matches (a pose the matches support)."""
-    R, t, K = prediction["R"], prediction["t"], prediction["K"]
     inliers = dict.fromkeys(range(len(image_set)), 0)
     total = dict.fromkeys(range(len(image_set)), 0)
     seen = set()
-    for p in pairs:
-        F = refine.fundamental_matrix(K[p.i], R[p.i], t[p.i], K[p.j], R[p.j], t[p.j])
-        good = int(np.sum(refine.sampson_distances(F, p.points_i, p.points_j) < g["inlier_px"])) \
-            if np.isfinite(F).all() else 0
+    for p, good in zip(pairs, _pair_inliers(prediction["R"], prediction["t"], prediction["K"], pairs,
+                                            g["inlier_px"]), strict=True):
         for i in (p.i, p.j):
             inliers[i] += good
             total[i] += len(p)

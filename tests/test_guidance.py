@@ -187,6 +187,11 @@ def test_predict_cameras_with_guidance_any_method(tiny_model):
         assert preds[0]["rays"].shape == plain[0]["rays"].shape
         acc_guided, acc_plain = (metrics.rotation_accuracy(p[0]["R"], R_true) for p in (preds, plain))
         assert acc_guided >= acc_plain
+    # the final pass only: "start" is the unguided prediction exactly, rays too (run.py refits from them)
+    final_only = predict_cameras(images, model=net, steps=3, matches=matches, sampler_guidance=None)
+    plain = predict_cameras(images, model=net, steps=3)
+    for key in ("R", "t", "rays"):
+        np.testing.assert_array_equal(final_only[0]["start"][key], plain[0][key])
 
 
 def test_fixed_cameras_stay_and_anchor_the_others():

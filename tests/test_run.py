@@ -418,31 +418,42 @@ def test_default_model_on_inthewild(tmp_path):
             validate_outputs(out, names)
 
 
-def test_guided_refinement_keeps_the_start_that_fits_the_matches(tmp_path, monkeypatch):
-    """--mode rays with guidance: the prediction's cameras before the final pass ("start", here the known
-    fox poses) and after it (here random rotations and the centres in reverse order) are both refined; the
-    one whose refined cameras put more matches on their epipolar lines is kept: the start."""
+def wrong_prediction(good, start: bool):
+    """A ``run.predict`` whose guided cameras are random rotations at the true centres in reverse order;
+    with ``start``, the cameras before the final pass ("start") are the known ones of ``good``."""
+
+    def predict(image_set, *args):
+        pred = good(image_set)[0]
+        centers = -np.einsum("nji,nj->ni", pred["R"], pred["t"])[::-1]
+        R = Rotation.random(len(centers), random_state=1).as_matrix()
+        wrong = {**pred, "R": R, "t": world_to_camera_from_centers(R, centers), "energy": 1.0}
+        return [{**wrong, "start": {"R": pred["R"], "t": pred["t"]}} if start else wrong]
+
+    return predict
+
+
+@pytest.mark.parametrize("start", [True, False])
+def test_guided_refinement_keeps_the_start_that_fits_the_matches(tmp_path, monkeypatch, start):
+    """--mode rays with guidance: the guided cameras (here wrong), the cameras before the final pass (with
+    ``start``: the known fox poses) and the cameras chained from the strong pairs' relative poses
+    (two-view) are all refined; the start stays unless another puts ``min_gain`` more matches on their
+    epipolar lines after refinement, and the one kept is right."""
     base = need_shared("fox")
     d = tmp_path / "in"
     d.mkdir()
     for name in FOX6:
         (d / name).symlink_to(base / "images" / name)
     gt = read_scene(base / "transforms.json")
-    good = oracle(gt, deg=0.0)
-
-    def predict(image_set, *args):
-        pred = good(image_set)[0]
-        centers = -np.einsum("nji,nj->ni", pred["R"], pred["t"])[::-1]  # the centres in reverse order
-        R = Rotation.random(len(centers), random_state=1).as_matrix()  # and random rotations
-        return [{**pred, "R": R, "t": world_to_camera_from_centers(R, centers), "energy": 1.0,
-                 "start": {"R": pred["R"], "t": pred["t"]}}]
-
-    monkeypatch.setattr(run, "predict", predict)
+    monkeypatch.setattr(run, "predict", wrong_prediction(oracle(gt, deg=0.0), start))
     conf = {**run.confs["fast"], "matches": {**run.confs["fast"]["matches"], "num_threads": 1}}
     report = run.main(d, tmp_path / "out", mode="rays", guidance="final", conf=conf)
     fits = report["prediction"]["guidance"]["refined_from"]
     within = fits["matches_within_px"]
-    assert fits["kept"] == "start" and within["start"] > within["guided"]
+    assert set(within) == ({"guided", "start", "two-view"} if start else {"guided", "two-view"})
+    assert fits["kept"] != "guided" and within[fits["kept"]] > max(within.values()) - fits["min_gain"]
+    assert fits["kept"] == "start" or within[fits["kept"]] >= within.get("start", 0) + fits["min_gain"]
+    assert within["two-view"] > within["guided"] and (not start or within["start"] > within["guided"])
+    assert report["prediction"]["guidance"]["two_view"]["placed"] >= 5
     out = read_transforms(tmp_path / "out" / "transforms.json")
     g = gt.subset([gt.names.index(n) for n in out.names]).cameras
     assert evaluate_cameras(out.cameras.R, out.cameras.t, g.R, g.t)["rot@15"] == 1.0

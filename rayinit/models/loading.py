@@ -169,7 +169,7 @@ def predict_cameras(images, boxes=None, model: str | Path | RayModel = "default"
 def _guided(preds: list[dict], matches, conf: str | dict, grid: int, seed: int) -> list[dict]:
     """Predictions (world-to-camera OpenCV R, t; K in original pixels) -> the same after a final
     ``refine_cameras`` pass on ``matches``, batched over the predictions; rays re-rendered; "start"
-    holds the cameras before the pass ({"R", "t"})."""
+    holds the cameras and rays before the pass ({"R", "t", "rays"})."""
     from rayinit import geometry
 
     R, t, K = (torch.as_tensor(np.stack([p[k] for p in preds])) for k in ("R", "t", "K"))
@@ -179,7 +179,8 @@ def _guided(preds: list[dict], matches, conf: str | dict, grid: int, seed: int) 
         boxes = torch.as_tensor(p["crop_boxes"], dtype=torch.float64)
         rays = None if p["rays"] is None else geometry.cameras_to_rays(out.R[k], out.t[k], K[k], boxes, grid)
         energy = float(out.energy[k])
+        start = {"R": p["R"], "t": p["t"], "rays": p["rays"]}
         guided.append({**p, "R": out.R[k].numpy(), "t": out.t[k].numpy(), "score": energy, "energy": energy,
-                       "energy_per_image": out.per_image[k].numpy(), "start": {"R": p["R"], "t": p["t"]},
+                       "energy_per_image": out.per_image[k].numpy(), "start": start,
                        "rays": None if rays is None else rays.numpy()})
     return guided
