@@ -99,7 +99,7 @@ def main(scene: Path, ns: list[int], threads: int, rays: bool = True) -> list[di
         line = f"N={row['n']:>3}: "
         if rays:
             stages = ", ".join(f"{k} {v:.1f}" for k, v in row["rays_stages"].items()
-                               if k in ("images", "features", "predict", "refine"))
+                               if k in ("images", "features", "predict", "two_view", "refine"))
             line += f"rays {row['rays']['seconds']:7.1f} s {row['rays']['peak_mb']:7.0f} MB ({stages}) | "
         mapping = ", ".join(f"{k[8:]} {v:.1f}" for k, v in row["auto_timings"].items()
                             if k.startswith("mapping_"))
@@ -116,17 +116,18 @@ def main(scene: Path, ns: list[int], threads: int, rays: bool = True) -> list[di
 
 def table(rows: list[dict]) -> str:
     rays = "rays" in rows[0]
-    head = "| N | rays: s | rays: peak MB | predict s | features s | refine s " if rays else "| N "
+    head = ("| N | rays: s | rays: peak MB | predict s | features s | two-view s | refine s " if rays
+            else "| N ")
     lines = [head + "| COLMAP: s | COLMAP: peak MB | COLMAP registered | SfM auto: s | auto / COLMAP "
              "| auto posed | auto strategy | extra mapping s |",
-             "|---:|" + "---:|" * (5 if rays else 0) + "---:|---:|---:|---:|---:|---:|---|---:|"]
+             "|---:|" + "---:|" * (6 if rays else 0) + "---:|---:|---:|---:|---:|---:|---|---:|"]
     for r in rows:
         line = f"| {r['n']} "
         if rays:
             st = r["rays_stages"]
             line += (f"| {r['rays']['seconds']:.1f} | {r['rays']['peak_mb']:.0f} | "
                      f"{st.get('predict', float('nan')):.1f} | {st.get('features', float('nan')):.1f} | "
-                     f"{st.get('refine', float('nan')):.1f} ")
+                     f"{st.get('two_view', float('nan')):.1f} | {st.get('refine', float('nan')):.1f} ")
         extra = sum(v for k, v in r["auto_timings"].items()
                     if k.startswith("mapping_") and k != "mapping_incremental")
         colmap, auto = r["colmap"]["seconds"], r["auto"]["seconds"]

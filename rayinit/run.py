@@ -28,10 +28,15 @@ cameras (DDIM, --steps, default 10) and keeps the sample of lowest energy; "samp
 steps after every x0 prediction inside the sampler and continues sampling from the guided x0 (as
 accurate on the benchmark, and slower); "off" keeps the prediction as the model made it. With
 partial SfM the final pass runs again in the SfM model's world with the SfM cameras fixed; a
-predicted camera takes that pose only where the matches then support it. With refinement, the
-sample's cameras from before the final pass are refined too, and where their refined cameras put
-more matches on their epipolar lines (within 2 px) they are kept instead. In --mode rays the matches
-come from SIFT at the images' own resolution (fast); in auto mode from the SfM database.
+predicted camera takes that pose only where the matches then support it. A third start comes from the
+matches alone (rayinit.two_view): the relative poses of the strong verified pairs (>= 30 inliers of a
+general geometry), chained over a maximum spanning forest and placed onto the predicted (or the SfM)
+cameras, then the same final pass. The three starts (the sample's cameras from before the final pass
+first, the guided ones, the two-view ones) are each refined (bundle adjustment with --refine), and the
+first stays unless another puts >= 30 more matches within 2 px of their epipolar lines and the
+matches support at least one of its predicted images (refined, or guided): where the matches favour
+nothing, the prediction stays as the model made it. In --mode rays the matches come
+from SIFT at the images' own resolution (fast); in auto mode from the SfM database.
 
 Refinement (--refine, default on) runs where a prediction placed images: bundle adjustment of those
 poses on the verified SIFT matches, with the intrinsics fixed, the SfM poses (or one reference image)
@@ -101,7 +106,7 @@ GUIDANCE_NAMES = tuple(GUIDANCE)
 # least min_inliers of its matches, and min_share of them, within inlier_px (Sampson, processing pixels)
 # of the guided cameras' epipolar lines (a share, as a turn about the baseline's normal keeps many matches
 # on their lines); another start replaces the first (the prediction as the model made it) only where its
-# refined cameras put at least min_gain more matches within inlier_px
+# refined cameras put at least min_gain more matches within inlier_px and support one of its images
 _GUIDE = {"min_verified": 15, "min_putative": 8, "max_per_pair": 400, "min_inliers": 30, "min_share": 0.5,
           "inlier_px": 2.0, "min_gain": 30}
 
@@ -374,11 +379,11 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
     solution = align.merge(conf["align"], predictions[chosen], image_set, sfm_solution)
     report["alignment"] = solution.info["merge"]["alignment"]
     # candidates, each refined; the one whose refined cameras put the most matches on their epipolar lines
-    # is kept where it beats the first by g["min_gain"]. The first is the chosen sample before the final
-    # guidance pass ("start": where the matches do not clearly favour another, the prediction stays as the
-    # model made it; from a prior at chance the energy has wrong minima that trap bundle adjustment, e.g.
-    # on forward-facing captures), then the guided one, then the cameras chained from the strong pairs'
-    # own relative poses (rayinit.two_view)
+    # is kept where it beats the first by g["min_gain"] and supports one of its images. The first is the
+    # chosen sample before the final guidance pass ("start": where the matches do not clearly favour
+    # another, the prediction stays as the model made it; from a prior at chance the energy has wrong
+    # minima that trap bundle adjustment, e.g. on forward-facing captures), then the guided one, then the
+    # cameras chained from the strong pairs' own relative poses (rayinit.two_view)
     first = "guided" if pairs else "prediction"
     candidates, supports = {}, {}
     if "start" in predictions[chosen]:
@@ -391,7 +396,9 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
         supports[first] = support
         report["prediction"]["guidance"] |= _support_record(support, image_set)
     if pairs and GUIDANCE[guidance]["final"] is not None:
+        t0 = time.perf_counter()
         chained = _two_view_start(solution, pairs, GUIDANCE[guidance]["final"], seed, report)
+        timings["two_view"] = time.perf_counter() - t0
         if chained is not None:
             candidates["two-view"] = chained
             supports["two-view"] = _guided_support({"R": chained.R, "t": chained.t, "K": chained.K}, pairs,
@@ -412,9 +419,12 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
     kept = next(iter(candidates))
     if len(candidates) > 1:
         fits = {name: _matches_on_lines(sol, pairs, g["inlier_px"]) for name, sol in candidates.items()}
-        best = max(fits, key=fits.get)
-        kept = best if fits[best] >= fits[kept] + g["min_gain"] else kept
+        backed = {name: sol.sources.count("rays+ba") + sum(
+                      s["supported"] for i, s in supports[name].items() if sol.sources[i] == "rays")
+                  for name, sol in candidates.items()}
+        kept = choose_start(fits, backed, g["min_gain"])
         report["prediction"]["guidance"]["refined_from"] = {"kept": kept, "matches_within_px": fits,
+                                                            "supported_images": backed,
                                                             "min_gain": g["min_gain"]}
         log.info("[%s] matches on the epipolar lines%s: %s; the %s kept", "refine" if refining else "rays",
                  " after refinement" if refining else "",
@@ -433,6 +443,16 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
     solution.info["guided"] = {image_set[i].name: {"energy": s["energy"], "matches": s["inliers"]}
                                for i, s in support.items() if s["supported"]}
     return solution
+
+
+def choose_start(fits: dict[str, int], backed: dict[str, int], min_gain: int) -> str:
+    """The start kept among refined candidates (in order, the first the prediction as the model made it):
+    ``fits`` their matches within the inlier distance of their epipolar lines, ``backed`` their predicted
+    images the matches support (refined by BA, or guided). The one with the most fits replaces the first
+    only where it has at least ``min_gain`` more and backs an image (as the anchored pass takes a guided
+    pose only where the matches support it); else the first stays."""
+    first, best = next(iter(fits)), max(fits, key=fits.get)
+    return best if fits[best] >= fits[first] + min_gain and backed[best] > 0 else first
 
 
 def _two_view_start(solution: align.Solution, pairs: list, conf: str, seed: int, report: dict
@@ -609,8 +629,12 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "matches (verified SIFT inliers; putative matches where a pair has none), with "
                         "restarts, and the sample of lowest energy; sampler: also a few steps after every "
                         "x0 prediction inside the sampler (as accurate on the benchmark, slower); off: the "
-                        "prediction as the model made it. Measured on real photos (BENCHMARKS.md section "
-                        "7): camera centres better, rotations no better with the current model")
+                        "prediction as the model made it. Guided runs also try the cameras chained from the "
+                        "strong pairs' own relative poses; the unguided prediction stays unless a guided "
+                        "start puts >= 30 more matches on their epipolar lines after refinement and supports "
+                        "an image. Measured on the real validation split (BENCHMARKS.md section 7): rot@15 "
+                        "+23.0 pp in --mode rays and +2.4 pp in auto mode over --guidance off; about 3 s "
+                        "more at N = 8")
     parser.add_argument("--steps", type=int, default=None, metavar="S",
                         help="DDIM sampling steps of the diffusion model (default 10; 0: the full "
                         "deterministic DDPM to the model's stop step, 71 network calls)")

@@ -457,3 +457,14 @@ def test_guided_refinement_keeps_the_start_that_fits_the_matches(tmp_path, monke
     out = read_transforms(tmp_path / "out" / "transforms.json")
     g = gt.subset([gt.names.index(n) for n in out.names]).cameras
     assert evaluate_cameras(out.cameras.R, out.cameras.t, g.R, g.t)["rot@15"] == 1.0
+
+
+def test_choose_start_needs_a_clear_gain_and_a_supported_image():
+    """The first start (the unguided prediction) stays unless another has min_gain more matches on its
+    epipolar lines and supports an image; ties go to the first."""
+    backed = {"start": 0, "guided": 2, "two-view": 3}
+    assert run.choose_start({"start": 100, "guided": 129, "two-view": 90}, backed, 30) == "start"
+    assert run.choose_start({"start": 100, "guided": 130, "two-view": 90}, backed, 30) == "guided"
+    assert run.choose_start({"start": 100, "guided": 130, "two-view": 500}, backed, 30) == "two-view"
+    assert run.choose_start({"start": 9, "guided": 41, "two-view": 4}, {**backed, "guided": 0}, 30) == "start"
+    assert run.choose_start({"guided": 50, "two-view": 50}, backed, 0) == "guided"
