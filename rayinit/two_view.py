@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
+from rayinit.conventions import camera_centers, nearest_rotation, world_to_camera_from_centers
 from rayinit.matches import PairMatches
 
 __all__ = ["RelativePose", "chain", "confs", "relative_poses"]
@@ -119,11 +120,6 @@ def _tree_poses(edges: list[RelativePose], first: int) -> dict[int, tuple[np.nda
     return poses
 
 
-def _project_rotation(M: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(M)
-    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-
-
 def chain(rel: list[RelativePose], R: np.ndarray, t: np.ndarray, fixed: np.ndarray | None = None
           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Relative poses, the current world-to-camera OpenCV R (N, 3, 3), t (N, 3) -> (R, t, placed):
@@ -135,14 +131,14 @@ def chain(rel: list[RelativePose], R: np.ndarray, t: np.ndarray, fixed: np.ndarr
     n = len(R)
     fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
     R_out, t_out, placed = R.copy(), t.copy(), np.zeros(n, bool)
-    centres = -np.einsum("nji,nj->ni", R, t)
+    centres = camera_centers(R, t)
     for edges in _forest(rel, n):
         members = sorted({r.i for r in edges} | {r.j for r in edges})
         anchors = [i for i in members if fixed[i]] or members
         local = _tree_poses(edges, anchors[0])
         # world -> tree frame: a rotation Q with R_i = R_local_i Q, fitted on the anchors' rotations
-        Q = _project_rotation(sum(local[i][0].T @ R[i] for i in anchors))
-        y = {i: Q.T @ (-local[i][0].T @ local[i][1]) for i in members}  # tree-frame centres, world axes
+        Q = nearest_rotation(sum(local[i][0].T @ R[i] for i in anchors))[0]
+        y = {i: Q.T @ camera_centers(*local[i])[0] for i in members}  # tree-frame centres, world axes
         fit = anchors if len(anchors) >= 2 else members
         ys, cs = np.array([y[i] for i in fit]), centres[fit]
         spread = np.linalg.norm(ys - ys.mean(0), axis=1).mean()
@@ -154,6 +150,6 @@ def chain(rel: list[RelativePose], R: np.ndarray, t: np.ndarray, fixed: np.ndarr
             if fixed[i]:
                 continue
             R_out[i] = local[i][0] @ Q
-            t_out[i] = -R_out[i] @ (scale * y[i] + offset)
+            t_out[i] = world_to_camera_from_centers(R_out[i], scale * y[i] + offset)[0]
             placed[i] = True
     return R_out, t_out, placed

@@ -10,7 +10,7 @@ from test_guidance import project, random_rig
 
 from rayinit import metrics
 from rayinit.guidance import refine_cameras
-from rayinit.matches import PairMatches
+from rayinit.matches import PairMatches, by_pair
 from rayinit.two_view import chain, relative_poses
 
 
@@ -64,8 +64,7 @@ def test_chain_recovers_cameras_from_random_starts(n):
     R1, t1, placed = chain(relative_poses(pairs, K), R0, t0)
     assert placed.all()
     assert metrics.relative_rotation_errors(R1, R).max() < 3.0
-    matches = {(p.i, p.j): (p.points_i, p.points_j) for p in pairs}
-    out = refine_cameras(*(torch.as_tensor(x) for x in (R1, t1, K)), matches)
+    out = refine_cameras(*(torch.as_tensor(x) for x in (R1, t1, K)), by_pair(pairs))
     scores = metrics.evaluate_cameras(out.R.numpy(), out.t.numpy(), R, t)
     assert scores["rot@15"] == 1.0 and scores["cc@0.1"] == 1.0
 
@@ -88,8 +87,7 @@ def test_chain_keeps_fixed_cameras_and_places_the_others_in_their_world():
     np.testing.assert_array_equal(R1[4], R0[4])
     for i in (2, 3):
         assert metrics.rotation_angle_deg(R1[i] @ R[i].T) < 0.5
-    matches = {(p.i, p.j): (p.points_i, p.points_j) for p in pairs}
-    out = refine_cameras(*(torch.as_tensor(x) for x in (R1, t1, K)), matches, fixed=fixed)
+    out = refine_cameras(*(torch.as_tensor(x) for x in (R1, t1, K)), by_pair(pairs), fixed=fixed)
     c, c1 = metrics.camera_centers(R, t), metrics.camera_centers(out.R.numpy(), out.t.numpy())
     scale = np.linalg.norm(c - c.mean(0), axis=1).mean()
     assert np.linalg.norm(c1[2:4] - c[2:4], axis=1).max() < 0.1 * scale
