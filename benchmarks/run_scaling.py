@@ -2,7 +2,8 @@
 ``auto`` strategy, seconds and peak memory.
 
     .venv/bin/python benchmarks/run_scaling.py [--scene ../shared/data/fox] [--n 2 4 8 16 32 43]
-        [--no-rays] [--json runs/run_scaling.json] [--plot docs/images/run_scaling.png]
+        [--no-rays] [--features sift xfeat-lighterglue ...] [--json runs/run_scaling.json]
+        [--plot docs/images/run_scaling.png]
 
 For every N, N frames spread evenly over the scene's sequence are linked into a folder and these
 commands run, each in its own process (so its peak memory is its own: ``os.wait4``'s ``ru_maxrss``):
@@ -15,7 +16,11 @@ commands run, each in its own process (so its peak memory is its own: ``os.wait4
   mapping with COLMAP's thresholds (``rayinit.sfm.colmap_alone``; this script re-runs itself with
   ``--child-sfm colmap``);
 - SfM auto: the same loading, features and matching, then ``--sfm auto`` (incremental, checks, and the
-  further strategies only while images are left out: their mapping seconds are printed).
+  further strategies only while images are left out: their mapping seconds are printed);
+- with ``--features A B ...``: ``rayinit run IMAGES -o OUT --features A`` (auto mode, all outputs) for
+  each, side by side, split into extraction, matching, verification, mapping and the rest (start-up,
+  imports, the learned fallback where SfM leaves images out, refinement, outputs), and the ratio to the
+  first conf's run.
 
 Wall-clock seconds include process start and imports (about 2-3 s). The accuracy of the poses is not
 measured here (see ``rayinit benchmark``).
@@ -66,7 +71,20 @@ def _child(which: str, images: str, work: Path, env: dict) -> tuple[dict, dict]:
     return run, next((json.loads(x) for x in run["tail"] if x.startswith("{")), {})
 
 
-def main(scene: Path, ns: list[int], threads: int, rays: bool = True) -> list[dict]:
+def run_features(images: str, out: Path, name: str, env: dict) -> dict:
+    """``rayinit run IMAGES --features NAME`` (auto mode), timed, with its stage split from the report."""
+    cmd = [sys.executable, "-m", "rayinit.cli", "run", images, "-o", str(out), "--features", name, "-q"]
+    res = timed(cmd, env)
+    report = json.loads((out / "report.json").read_text()) if res["rc"] == 0 else {}
+    sfm = report.get("sfm", {}).get("timings", {})
+    split = {"extraction": sfm.get("features", 0.0), "matching": sfm.get("matching", 0.0),
+             "verification": sfm.get("verification", 0.0), "mapping": sfm.get("mapping", 0.0)}
+    split["rest"] = res["seconds"] - sum(split.values())
+    return {**res, "split": split, "sfm_registered": report.get("sfm", {}).get("registered")}
+
+
+def main(scene: Path, ns: list[int], threads: int, rays: bool = True, features: list[str] | None = None
+         ) -> list[dict]:
     import numpy as np
 
     from rayinit.io import read_scene
@@ -93,6 +111,8 @@ def main(scene: Path, ns: list[int], threads: int, rays: bool = True) -> list[di
                 row["rays_stages"] = report.get("timings", {})
             row["colmap"], reg = _child("colmap", images, tmp / "w", env)
             row["auto"], auto = _child("auto", images, tmp / "a", env)
+            row["features"] = {name: run_features(images, tmp / f"run_{name}", name, env)
+                               for name in features or []}
         row |= {"colmap_registered": reg.get("registered"), "auto_registered": auto.get("registered"),
                 "auto_strategy": auto.get("strategy"), "auto_timings": auto.get("timings", {})}
         rows.append(row)
@@ -108,10 +128,30 @@ def main(scene: Path, ns: list[int], threads: int, rays: bool = True) -> list[di
               f"{row['colmap_registered']}/{row['n']} | sfm auto {auto['seconds']:6.1f} s "
               f"({auto['seconds'] / colmap['seconds']:.2f}x), posed {row['auto_registered']}/"
               f"{row['n']} by {row['auto_strategy']} (mapping s: {mapping})", flush=True)
-        for name in ("rays", "colmap", "auto"):
-            if name in row and row[name]["rc"] != 0:
-                print(f"  {name} failed (exit {row[name]['rc']}): {' | '.join(row[name]['tail'])}")
+        for name, res in row["features"].items():
+            split = ", ".join(f"{k} {v:.1f}" for k, v in res["split"].items())
+            print(f"  rayinit run --features {name}: {res['seconds']:.1f} s, SfM posed "
+                  f"{res['sfm_registered']}/{row['n']} ({split})", flush=True)
+        runs = [(k, row[k]) for k in ("rays", "colmap", "auto") if k in row] + list(row["features"].items())
+        for name, res in runs:
+            if res["rc"] != 0:
+                print(f"  {name} failed (exit {res['rc']}): {' | '.join(res['tail'])}")
     return rows
+
+
+def features_table(rows: list[dict]) -> str:
+    """``rayinit run`` by features conf: seconds, ratio to the first conf, the split, SfM-posed images."""
+    lines = ["| N | features | run s | x first | extraction s | matching s | verification s | mapping s | "
+             "rest s | SfM posed |", "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        first = next(iter(r["features"].values()), None)
+        for name, res in r["features"].items():
+            s = res["split"]
+            cells = [r["n"], name, f"{res['seconds']:.1f}", f"{res['seconds'] / first['seconds']:.2f}",
+                     *(f"{s[k]:.1f}" for k in ("extraction", "matching", "verification", "mapping", "rest")),
+                     f"{res['sfm_registered']}/{r['n']}"]
+            lines.append("| " + " | ".join(map(str, cells)) + " |")
+    return "\n".join(lines)
 
 
 def table(rows: list[dict]) -> str:
@@ -175,13 +215,17 @@ if __name__ == "__main__":
     parser.add_argument("--n", type=int, nargs="+", default=[2, 4, 8, 16, 32, 43])
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the children (default 1)")
     parser.add_argument("--no-rays", action="store_true", help="only COLMAP alone and the SfM auto stage")
+    parser.add_argument("--features", nargs="+", default=None, metavar="NAME",
+                        help="also rayinit run (auto) with each of these features confs, side by side")
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "run_scaling.json")
     parser.add_argument("--plot", type=Path, default=REPO / "runs" / "run_scaling.png")
     args = parser.parse_args()
     import platform
 
-    result = main(args.scene, args.n, args.threads, rays=not args.no_rays)
+    result = main(args.scene, args.n, args.threads, rays=not args.no_rays, features=args.features)
     print(table(result))
+    if args.features:
+        print(features_table(result))
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"scene": str(args.scene), "threads": args.threads,
                                      "machine": platform.processor() or platform.machine(),

@@ -7,6 +7,8 @@ refined by bundle adjustment on the workspace's matches. The workspace is only r
 Without a model under WORKSPACE/sparse, incremental mapping is run on the database first. Image names
 in the database must be plain file names in WORKSPACE/images (COLMAP's default layout); keypoints are
 used as COLMAP stored them, so the images are read as they are (no EXIF rotation, no downscaling).
+The workspace's own features and matches are used, whatever made them (COLMAP's SIFT, or learned ones
+written by hloc or ``rayinit.features``): this recipe extracts none, so it has no --features option.
 """
 
 from __future__ import annotations

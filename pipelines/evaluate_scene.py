@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rayinit import run
+from rayinit import features, run
 from rayinit.benchmark import read_posed, stage_views
 from rayinit.data.scene_dataset import masks_beside
 from rayinit.io import read_scene
@@ -68,8 +68,9 @@ if __name__ == "__main__":
     parser.add_argument("--model", default="default")
     parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--samples", type=int, default=1)
+    parser.add_argument("--features", choices=features.NAMES, default=None, help=features.HELP)
     parser.add_argument("--output", type=Path, default=None, help="keep the outputs here")
     args = parser.parse_args()
     run.setup_logging(quiet=True)
     main(args.scene, args.views, args.stride, args.start, args.output, mode=args.mode, model=args.model,
-         refine_poses=args.refine, samples=args.samples)
+         refine_poses=args.refine, samples=args.samples, features=args.features)

@@ -2,6 +2,7 @@
 bundle adjustment where the photos match.
 
     .venv/bin/python pipelines/nerfstudio_from_photos.py PHOTOS_DIR OUT_DIR [--model PATH] [--bboxes FILE]
+        [--features NAME]
     ns-train splatfacto --data OUT_DIR          # or: ns-train nerfacto --data OUT_DIR
 
 The same as ``rayinit run PHOTOS_DIR -o OUT_DIR``, written out stage by stage.
@@ -13,15 +14,16 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from rayinit import align, export, images, refine, run, sfm
+from rayinit import align, export, features, images, refine, run, sfm
 
 
 def main(photos: Path, out: Path, model: str = "default", bboxes: Path | None = None,
-         overwrite: bool = False) -> align.Solution:
+         overwrite: bool = False, features_name: str | None = None) -> align.Solution:
     with tempfile.TemporaryDirectory(prefix="rayinit-") as tmp:
         work = Path(tmp)
         image_set = images.main(images.confs["default"], photos, work / "images", bboxes=bboxes)
-        result = sfm.main(sfm.confs["default"], image_set, work / "sfm")  # features, matches, mapping
+        conf = {**sfm.confs["default"], "features": features_name or features.default_for(len(image_set))}
+        result = sfm.main(conf, image_set, work / "sfm")  # features, matches, mapping
         solution = result.solution
         if not result.complete:  # place the rest from the learned prediction, then refine them
             predictions = run.predict(image_set, model=model)
@@ -39,10 +41,11 @@ if __name__ == "__main__":
     parser.add_argument("out", type=Path)
     parser.add_argument("--model", default="default", help="learned model name or file (default: default)")
     parser.add_argument("--bboxes", type=Path, default=None, help="object boxes (see rayinit run --help)")
+    parser.add_argument("--features", choices=features.NAMES, default=None, help=features.HELP)
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     run.setup_logging()
-    sol = main(args.photos, args.out, args.model, args.bboxes, args.overwrite)
+    sol = main(args.photos, args.out, args.model, args.bboxes, args.overwrite, args.features)
     counts = {s: sol.sources.count(s) for s in ("sfm", "rays+ba", "rays")}
     sources = ", ".join(f"{c} {s}" for s, c in counts.items() if c)
     print(f"{len(sol)} images ({sources}), {len(sol.points)} points -> {args.out}")

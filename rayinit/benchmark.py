@@ -9,7 +9,8 @@ accuracy @0.05/0.1/0.2 of the scene scale after the optimal similarity, and both
 every pair it is in and as a centre failure (as the paper counts COLMAP). Per draw also: whether every
 image got a pose, and seconds.
 
-Methods (``[LABEL=]KIND[+GUIDANCE][@MODEL]``; MODEL is anything ``rayinit.load_model`` takes):
+Methods (``[LABEL=]KIND[+GUIDANCE][:FEATURES][@MODEL]``; MODEL is anything ``rayinit.load_model``
+takes; FEATURES a ``rayinit.features`` conf for the kinds that match images: colmap, sfm, auto, rays):
   diffusion   the ray diffusion model (deterministic DDPM to the model's stop step); default model "default"
   regression  ray regression (default model "default_regression")
   rt          the R+T regression baseline (default model "default_rt")
@@ -29,6 +30,10 @@ Methods (``[LABEL=]KIND[+GUIDANCE][@MODEL]``; MODEL is anything ``rayinit.load_m
               sampler without the matcher
   +GUIDANCE   after auto, rays or exact: ``rayinit run --guidance GUIDANCE`` (final, sampler or off),
               e.g. ``rays+off``; without it the run's default
+  :FEATURES   after colmap, sfm, auto or rays: the features and matcher (``rayinit run --features``),
+              e.g. ``colmap:xfeat-lighterglue`` (COLMAP's mapper on learned matches, as hloc does) or
+              ``auto:xfeat-mnn``; without it ``sift`` for colmap and sfm, the run's default for auto
+              and rays
   constant    the no-information answer: one rotation and one centre for every image (its rotation
               scores are those of "all relative rotations are identity"; its centres all land on the
               true centroid). A model below it has learned nothing usable
@@ -77,6 +82,10 @@ SFM_METHODS = ["colmap", "sfm@incremental_fewview", "sfm@global", "sfm@global_fe
 GUIDED_METHODS = ["rays+off", "rays", "rays+sampler", "auto+off", "auto", "colmap", "constant"]
 PIPELINE_KINDS = ("auto", "rays")  # methods that run the whole ``rayinit run`` pipeline in that mode
 GUIDED_KINDS = (*PIPELINE_KINDS, "exact")  # methods that take +GUIDANCE
+MATCHING_KINDS = ("colmap", "sfm", *PIPELINE_KINDS)  # methods that take :FEATURES
+# learned features against SIFT, for COLMAP alone, the checked SfM stage and the whole pipeline
+FEATURE_METHODS = ["colmap", "colmap:xfeat-mnn", "colmap:xfeat-lighterglue", "auto:sift", "auto:xfeat-mnn",
+                   "auto:xfeat-lighterglue", "constant"]
 ALL_METHODS = ("diffusion", "regression", "rt", "colmap", "auto", "constant")
 confs = {
     # the paper's protocol on the held-out synthetic split and the two real scenes of shared/data
@@ -115,6 +124,15 @@ confs = {
                      "methods": ["exact+off", "exact", "exact+sampler", "constant"], "run_conf": "default",
                      "sfm_threads": 1},
     # the same methods on fox, ethiopian_head and the synthetic split rendered at 512 px
+    # learned features against SIFT (issue: learned matching), COLMAP alone and the whole pipeline, on
+    # the real validation split and on fox, ethiopian_head and the 512-px synthetic split (one SfM thread)
+    "features_real_val": {"synthetic": None, "scenes": [], "split": "train_real", "n_views": [3, 5, 8],
+                          "draws": 3, "seed": 0, "methods": FEATURE_METHODS, "run_conf": "default",
+                          "sfm_threads": 1},
+    "features_other": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 512},
+                       "scenes": ["../shared/data/fox", "../shared/data/ethiopian_head"], "split": None,
+                       "n_views": [3, 5, 8], "draws": 2, "seed": 0, "methods": FEATURE_METHODS,
+                       "run_conf": "default", "sfm_threads": 1},
     "sfm_other": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 512},
                   "scenes": ["../shared/data/fox", "../shared/data/ethiopian_head"], "split": None,
                   "n_views": [3, 5, 8], "draws": 3, "seed": 0, "methods": SFM_METHODS, "run_conf": "default",
@@ -132,16 +150,26 @@ class Method:
     model: str | None = None
     func: Callable | None = None
     guidance: str | None = None  # pipeline kinds: ``rayinit run --guidance``; None: the run's default
+    features: str | None = None  # matching kinds: ``rayinit run --features``; None: sift / the run's default
 
 
 def parse_method(spec: str | Method) -> Method:
-    """``[LABEL=]KIND[+GUIDANCE][@MODEL]`` -> Method (e.g. ``mixed=diffusion@runs/mixed_cpu/latest``,
-    ``rays+off``: the pipeline in --mode rays without match guidance)."""
+    """``[LABEL=]KIND[+GUIDANCE][:FEATURES][@MODEL]`` -> Method (e.g.
+    ``mixed=diffusion@runs/mixed_cpu/latest``, ``rays+off``: the pipeline in --mode rays without match
+    guidance, ``colmap:xfeat-lighterglue``: COLMAP's mapper on XFeat + LighterGlue matches)."""
     if isinstance(spec, Method):
         return spec
     label, _, rest = spec.rpartition("=")
     kind, _, model = rest.partition("@")
+    kind, _, features = kind.partition(":")
     kind, _, guidance = kind.partition("+")
+    if features:
+        from rayinit.features import NAMES
+
+        if kind not in MATCHING_KINDS:
+            raise ValueError(f"method {spec!r}: only {', '.join(MATCHING_KINDS)} take :FEATURES")
+        if features not in NAMES:
+            raise ValueError(f"method {spec!r}: unknown features {features!r} ({', '.join(NAMES)})")
     if guidance:
         from rayinit.run import GUIDANCE_NAMES
 
@@ -159,11 +187,17 @@ def parse_method(spec: str | Method) -> Method:
 
         if model not in STRATEGY_NAMES:
             raise ValueError(f"method {spec!r}: unknown SfM strategy {model!r} ({', '.join(STRATEGY_NAMES)})")
-        return Method(label or f"SfM {model}{' (checked)' if model == 'auto' else ''}", kind, model)
+        default_label = f"SfM {model}{' (checked)' if model == 'auto' else ''}"
+        return Method(label or default_label + (f", {features}" if features else ""), kind, model,
+                      features=features or None)
     default_label = LABELS[kind] if model == DEFAULT_MODELS.get(kind) else f"{LABELS[kind]} [{model}]"
+    if kind == "colmap" and features:
+        default_label = f"COLMAP ({features})"
+    elif features:
+        default_label += f", {features}"
     if guidance:
         default_label += ", unguided" if guidance == "off" else f", guidance {guidance}"
-    return Method(label or default_label, kind, model, guidance=guidance or None)
+    return Method(label or default_label, kind, model, guidance=guidance or None, features=features or None)
 
 
 @dataclass
@@ -303,25 +337,33 @@ def _exact(method: Method, bench: BenchScene, ids: list[int], image_set, run_con
 
 
 def _database(image_set, work: Path, conf: dict, shared: dict) -> tuple[Path, float]:
-    """A copy of the draw's SfM database for ``conf`` (features extracted once per feature setting, then
-    matched once per verification setting; ``shared`` holds them) and the seconds it took to make."""
+    """A copy of the draw's SfM database for ``conf`` (features extracted and, for learned features,
+    matched once per features setting, then verified once per verification setting; ``shared`` holds
+    them) and the seconds it took to make."""
+    from rayinit import features as stage
     from rayinit import sfm
 
     sfm.quiet_logs()
-    features = json.dumps([conf[k] for k in ("max_num_features", "max_image_size", "first_octave",
-                                             "camera_model", "single_camera")])
-    matched = features + json.dumps(conf["two_view"], sort_keys=True)
+    name = conf.get("features", "sift")
+    learned = stage.spec(name)["kind"] != "sift"
+    keys = ("camera_model", "single_camera") if learned else (
+        "max_num_features", "max_image_size", "first_octave", "camera_model", "single_camera")
+    extracted = json.dumps([name] + [conf[k] for k in keys])
+    matched = extracted + json.dumps(conf["two_view"], sort_keys=True)
     if matched not in shared:
-        if features not in shared:
+        if extracted not in shared:
             path = work / f"features{len(shared)}.db"
             t0 = time.perf_counter()
-            sfm.extract_features(conf, image_set, path)
-            shared[features] = (path, time.perf_counter() - t0)
+            if learned:
+                stage.learned_matches(name, conf, image_set, path)
+            else:
+                stage.extract_sift(conf, image_set, path)
+            shared[extracted] = (path, time.perf_counter() - t0)
         path = work / f"matches{len(shared)}.db"
-        shutil.copyfile(shared[features][0], path)
+        shutil.copyfile(shared[extracted][0], path)
         t0 = time.perf_counter()
-        sfm.match_features(conf, path)
-        shared[matched] = (path, shared[features][1] + time.perf_counter() - t0)
+        (stage.verify if learned else stage.match_sift)(conf, path)
+        shared[matched] = (path, shared[extracted][1] + time.perf_counter() - t0)
     path, seconds = shared[matched]
     copy_path = work / f"db{len(list(work.glob('db*')))}"
     copy_path.mkdir()
@@ -335,7 +377,7 @@ def sfm_conf(method: Method, run_conf: dict, seed: int, threads: int | None) -> 
     for ``auto``)."""
     from rayinit import sfm
 
-    conf = {**run_conf["sfm"], "seed": seed}
+    conf = {**run_conf["sfm"], "seed": seed, "features": method.features or "sift"}
     if threads:
         conf["num_threads"] = threads
     if method.kind == "colmap":
@@ -381,7 +423,8 @@ def _pipeline(method: Method, images_dir: Path, masks_dir: Path | None, work: Pa
     out = work / f"run_{method.kind}_{len(list(work.glob('run_*')))}"
     # every pose scored; "supported" says which have support
     report = run.main(images_dir, out, mode=method.kind, masks=masks_dir, model=method.model, seed=seed,
-                      unsupported="keep", guidance=method.guidance or "final", conf=conf)
+                      unsupported="keep", guidance=method.guidance or "final", features=method.features,
+                      conf=conf)
     names = sorted(p.name for p in images_dir.iterdir())
     R, t, valid = read_posed(out, names)
     source = {r["name"]: r["source"] for r in report["images"]}
@@ -389,23 +432,26 @@ def _pipeline(method: Method, images_dir: Path, masks_dir: Path | None, work: Pa
     sources = list(source.values())
     return R, t, valid, {"sources": {s: sources.count(s) for s in sorted(set(sources))},
                          "strategy": report.get("sfm", {}).get("strategy"),
+                         "features": report["options"]["features"],
                          "supported": [level.get(name) not in (None, "unsupported") for name in names]}
 
 
 def registered_scores(R: np.ndarray, t: np.ndarray, gt_R: np.ndarray, gt_t: np.ndarray, posed: np.ndarray,
                       registered: np.ndarray) -> dict:
     """Scores of a method's own poses (world-to-camera OpenCV): ``n_wrong``, how many posed images are
-    > 15 deg off (per-image median relative-rotation error to the other posed images); ``cc@0.1 reg``,
-    the share of the ``registered`` images (SfM-posed or refined on matches; = posed for SfM methods)
-    within 0.1 of the scene scale after a similarity fitted on them alone (None with fewer than 3)."""
+    > 15 deg off (per-image median relative-rotation error to the other posed images), and
+    ``n_wrong_supported`` how many of the ``registered`` ones; ``cc@0.1 reg``, the share of the
+    ``registered`` images (SfM-posed or refined on matches; = posed for SfM methods) within 0.1 of the
+    scene scale after a similarity fitted on them alone (None with fewer than 3)."""
     from rayinit.metrics import camera_center_errors, per_image_rotation_errors
 
     errors = per_image_rotation_errors(R, gt_R, valid=posed)
-    wrong = int(np.sum(errors[posed] > 15.0)) if posed.sum() >= 2 else 0
+    wrong = errors > 15.0 if posed.sum() >= 2 else np.zeros(len(posed), bool)
     cc = None
     if registered.sum() >= 3:
         cc = float(np.mean(camera_center_errors(R, t, gt_R, gt_t, valid=registered)[registered] < 0.1))
-    return {"n_wrong": wrong, "cc@0.1 reg": cc}
+    return {"n_wrong": int(np.sum(wrong & posed)), "cc@0.1 reg": cc,
+            "n_wrong_supported": int(np.sum(wrong & posed & registered))}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -615,7 +661,11 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "guided_real_val (rays and auto with and without match guidance, COLMAP alone and "
                         "the no-information answer on the real validation split, 3 draws), guided_other "
                         "(the same on fox, ethiopian_head and 512-px synthetic scenes), guided_exact "
-                        "(the guided sampler on exact correspondences of the synthetic split)")
+                        "(the guided sampler on exact correspondences of the synthetic split), "
+                        "features_real_val "
+                        "(COLMAP alone and the pipeline with SIFT and each fast learned matcher on the real "
+                        "validation split, 3 draws), features_other (the same on fox, ethiopian_head and "
+                        "512-px synthetic scenes, 2 draws)")
     parser.add_argument("--quick", action="store_true", help="same as --conf quick")
     parser.add_argument("--scenes", nargs="*", default=None, metavar="DIR",
                         help="scene folders with known cameras (replace the conf's real scenes)")
@@ -626,7 +676,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--n-views", type=int, nargs="+", default=None, metavar="N", help="values of N")
     parser.add_argument("--draws", type=int, default=None, help="draws per scene and N")
     parser.add_argument("--seed", type=int, default=None, help="draw seed (default 0)")
-    parser.add_argument("--method", action="append", default=None, metavar="[LABEL=]KIND[+GUIDANCE][@MODEL]",
+    parser.add_argument("--method", action="append", default=None,
+                        metavar="[LABEL=]KIND[+GUIDANCE][:FEATURES][@MODEL]",
                         help=f"a method (repeat; default: the conf's): KIND in {', '.join(KINDS)}")
     parser.add_argument("--fast-run", action="store_true", help="rayinit run's --fast settings for SfM and "
                         "the auto pipeline (smaller processing copies)")

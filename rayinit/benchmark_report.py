@@ -54,15 +54,28 @@ def _kind(r: dict) -> str:
     return r.get("kind_of_scene") or r["group"]
 
 
-def _wrong_share(rows: list[dict]) -> float:
-    posed = sum(r["n_posed"] for r in rows)
-    return sum(r.get("n_wrong", 0) for r in rows) / posed if posed else float("nan")
+def _wrong_share(rows: list[dict], among: str = "posed") -> float:
+    """Pooled share of the posed (or supported: SfM, refined or guided) images more than 15 deg off."""
+    wrong, count = ("n_wrong", "n_posed") if among == "posed" else ("n_wrong_supported", "n_supported")
+    if any(wrong not in r for r in rows):
+        return float("nan")  # records of a version that did not count it
+    total = sum(r[count] for r in rows)
+    return sum(r[wrong] for r in rows) / total if total else float("nan")
+
+
+def _value(r: dict, metric: str) -> float | None:
+    """A per-draw metric of a record; ``all_supported``: every image posed with support (SfM, refined or
+    guided; the SfM methods support every image they pose)."""
+    if metric == "all_supported":
+        return float(r.get("n_supported", r["n_posed"]) == r["n"])
+    return None if r.get(metric) is None else float(r[metric])
 
 
 def by_kind(records: list[dict], labels: list[str]) -> dict:
     """{kind: {method: {metric: value}}} pooled over the draws of every scene of a kind (and kind "all");
-    metrics: rot@15, cc@0.1, cc@0.1 reg (mean over draws where defined), all_posed, posed (share of
-    images with a pose), wrong (share of posed images > 15 deg off, pooled), seconds, draws."""
+    metrics: rot@15, cc@0.1, cc@0.1 reg (mean over draws where defined), all_posed, all_supported, posed
+    (share of images with a pose), wrong (share of posed images > 15 deg off, pooled), wrong_supported
+    (the same among the supported images), seconds, draws."""
     kinds = sorted({_kind(r) for r in records})
     out: dict = {}
     for kind in [*kinds, "all"]:
@@ -74,12 +87,14 @@ def by_kind(records: list[dict], labels: list[str]) -> dict:
                 continue
             out[kind][label] = {
                 **{k: _mean(rows, k) for k in ("rot@15", "cc@0.1", "cc@0.1 reg", "all_posed", "seconds")},
+                "all_supported": float(np.mean([_value(r, "all_supported") for r in rows])),
                 "posed": sum(r["n_posed"] for r in rows) / sum(r["n"] for r in rows),
-                "wrong": _wrong_share(rows), "draws": len(rows)}
+                "wrong": _wrong_share(rows), "wrong_supported": _wrong_share(rows, "supported"),
+                "draws": len(rows)}
     return out
 
 
-PAIRED = ("rot@15", "cc@0.1", "cc@0.1 reg", "all_posed", "wrong")
+PAIRED = ("rot@15", "cc@0.1", "cc@0.1 reg", "all_posed", "all_supported", "wrong")
 
 
 def paired(records: list[dict], labels: list[str], baseline: str, resamples: int = 10_000,
@@ -111,8 +126,8 @@ def paired(records: list[dict], labels: list[str], baseline: str, resamples: int
                         with np.errstate(invalid="ignore", divide="ignore"):
                             return s[..., 0] / s[..., 1] - s[..., 2] / s[..., 3]
                 else:
-                    a = np.array([[float(r[metric]) - float(b[metric])] for r, b in pairs
-                                  if r.get(metric) is not None and b.get(metric) is not None])
+                    a = np.array([[_value(r, metric) - _value(b, metric)] for r, b in pairs
+                                  if _value(r, metric) is not None and _value(b, metric) is not None])
 
                     def stat(x: np.ndarray) -> np.ndarray:
                         return x[..., 0].mean(axis=-1)
@@ -140,23 +155,28 @@ def kind_markdown(records: list[dict], labels: list[str], baseline: str | None) 
     lines = ["## By scene kind (all groups pooled)", "",
              "rot@15 and cc@0.1 as the paper counts them (unposed images fail); cc@0.1 reg: centre accuracy "
              "of the images the method registered (SfM-posed or refined on matches), similarity fitted on "
-             "them alone, draws with >= 3 such images; posed: share of images with a pose; wrong: share of "
-             "posed images more than 15 deg off (median relative-rotation error to the other posed images).",
+             "them alone, draws with >= 3 such images; all supported: draws where every image was posed "
+             "with support (SfM, refined or guided: what --unsupported drop writes); posed: share of images "
+             "with a pose; wrong: share of posed images more than 15 deg off (median relative-rotation error "
+             "to the other posed images); wrong supp.: the same among the supported images.",
              "",
-             "| kind | method | rot@15 | cc@0.1 | cc@0.1 reg | all posed | posed | wrong | s/draw | draws |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| kind | method | rot@15 | cc@0.1 | cc@0.1 reg | all posed | all supported | posed | wrong | "
+             "wrong supp. | s/draw | draws |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for kind, methods in table.items():
         for label in (x for x in labels if x in methods):
             v = methods[label]
             lines.append(f"| {kind} | {label} | {_pct(v['rot@15'])} | {_pct(v['cc@0.1'])} | "
-                         f"{_pct(v['cc@0.1 reg'])} | {_pct(v['all_posed'])} | {_pct(v['posed'])} | "
-                         f"{_pct(v['wrong'])} | {v['seconds']:.2f} | {v['draws']} |")
+                         f"{_pct(v['cc@0.1 reg'])} | {_pct(v['all_posed'])} | {_pct(v['all_supported'])} | "
+                         f"{_pct(v['posed'])} | {_pct(v['wrong'])} | {_pct(v['wrong_supported'])} | "
+                         f"{v['seconds']:.2f} | {v['draws']} |")
     if baseline and any(r["method"] == baseline for r in records):
         diffs = paired(records, labels, baseline)
         lines += ["", f"Paired differences against {baseline} (same draws; percentage points, mean "
                   "[95 % bootstrap interval over draws]):", "",
-                  "| kind | method | rot@15 | cc@0.1 | cc@0.1 reg | all posed | wrong | draws |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|"]
+                  "| kind | method | rot@15 | cc@0.1 | cc@0.1 reg | all posed | all supported | wrong | "
+                  "draws |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
         for kind, methods in diffs.items():
             for label in (x for x in labels if x in methods):
                 v = methods[label]

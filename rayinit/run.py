@@ -88,6 +88,7 @@ from pathlib import Path
 import numpy as np
 
 from rayinit import __version__, align, confidence, export, images, refine, sfm
+from rayinit import features as features_stage
 from rayinit.io import check_writable
 from rayinit.io.atomic import remove_leftovers, remove_stale_work_folders, work_folder
 from rayinit.io.colmap import check_text_names
@@ -192,7 +193,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
          bboxes: str | Path | None = None, masks: str | Path | None = None, model: str = "default",
          method: str = "diffusion", samples: int = 1, device: str = "cpu", seed: int = 0, text: bool = False,
          overwrite: bool = False, unsupported: str = "drop", guidance: str = "final",
-         steps: int | None = None, conf: str | dict = "default") -> dict:
+         steps: int | None = None, features: str | None = None, conf: str | dict = "default") -> dict:
     """The whole pipeline (module docstring) from IMAGES_DIR to OUT_DIR. Returns the report (as written to
     report.json). Raises ValueError / FileNotFoundError / FileExistsError with a one-line message."""
     if mode not in MODES:
@@ -206,6 +207,8 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
     if unsupported not in confidence.POLICIES:
         raise ValueError(f"--unsupported must be one of {', '.join(confidence.POLICIES)}, "
                          f"got {unsupported!r}")
+    if features is not None:
+        features_stage.spec(features)  # ValueError naming the choices
     conf = _merge_conf(conf)
     conf["sfm"]["seed"] = seed
     if steps is not None:
@@ -239,7 +242,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                                 "masks": str(masks) if masks else None, "model": str(model),
                                 "method": method, "samples": samples, "device": device, "seed": seed,
                                 "unsupported": unsupported, "guidance": guidance,
-                                "steps": conf["predict"]["steps"]}}
+                                "steps": conf["predict"]["steps"], "features": features}}
     with work_folder() as tmp:
         work = Path(tmp)
         t0 = time.perf_counter()
@@ -252,9 +255,12 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
         log.info("[images] %d images%s%s%s", n, f", {skipped} skipped" if skipped else "",
                  f", {resized} downscaled for processing" if resized else "",
                  f", {rotated} EXIF-rotated" if rotated else "")
+        chosen = features or features_stage.default_for(n)
+        conf["sfm"]["features"] = conf["matches"]["features"] = chosen
+        report["options"]["features"] = chosen
         result = None
         if mode in ("auto", "sfm"):
-            log.info("[sfm] SIFT features, exhaustive matching, mapping (strategy %s) ...",
+            log.info("[sfm] %s features, matching every pair, mapping (strategy %s) ...", chosen,
                      conf["sfm"]["strategy"])
             t0 = time.perf_counter()
             result = sfm.main(conf["sfm"], image_set, work / "sfm")
@@ -326,7 +332,8 @@ def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, 
     guided = GUIDANCE[guidance]["final"] is not None or GUIDANCE[guidance]["sampler"] is not None
     database = result.database if result is not None else None
     if database is None and (refine_poses or samples > 1 or guided):
-        log.info("[features] SIFT features and exhaustive matching (for guidance / refinement) ...")
+        log.info("[features] %s features, matching every pair (for guidance / refinement) ...",
+                 conf["matches"]["features"])
         t0 = time.perf_counter()
         database = sfm.main(conf["matches"], image_set, work / "sfm", mapping=False).database
         timings["features"] = time.perf_counter() - t0
@@ -610,6 +617,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "fallback for what SfM misses; rays: learned prediction only; sfm: SfM only")
     parser.add_argument("--sfm", choices=sfm.STRATEGY_NAMES, default="auto",
                         help="SfM mapping strategy (default auto: the checked choice; see above)")
+    parser.add_argument("--features", choices=features_stage.NAMES, default=None,
+                        help=features_stage.HELP)
     parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                         help="bundle-adjust predicted poses on the matches (default: on)")
     boxes = parser.add_mutually_exclusive_group()
@@ -667,7 +676,7 @@ def run(args: argparse.Namespace) -> int:
                       masks=args.masks, model=args.model, method=args.method, samples=args.samples,
                       device=args.device, seed=args.seed, text=args.text, overwrite=args.overwrite,
                       unsupported=args.unsupported, guidance=args.guidance, steps=args.steps,
-                      conf="fast" if args.fast else "default")
+                      features=args.features, conf="fast" if args.fast else "default")
     except (RuntimeError, OSError) as err:
         if isinstance(err, (FileNotFoundError, FileExistsError)):
             raise

@@ -1,7 +1,8 @@
-"""Stage 2: structure from motion with pycolmap: SIFT features, exhaustive matching, incremental mapping.
+"""Stage 2b: structure from motion with pycolmap on the features stage's database (``rayinit.features``).
 
 CPU only, ``num_threads`` threads (2 on the target machine), pycolmap logging quiet (errors only).
-One camera per image (COLMAP's default camera mode: photos may differ in size and zoom), model
+``features`` names the features conf (``rayinit.features.confs``; default ``sift``). One camera per
+image (COLMAP's default camera mode: photos may differ in size and zoom), model
 ``SIMPLE_RADIAL``, focal prior from the EXIF 35 mm equivalent of the input file where it has one
 (also for rotated / downscaled processing copies), else COLMAP's 1.2 x the longer side. The largest
 model is kept; ``SfMResult.complete`` tells whether it holds every image.
@@ -21,11 +22,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pycolmap
 
-from rayinit import sfm_checks
+from rayinit import features, sfm_checks
 from rayinit.align import Solution
+from rayinit.features import set_option
 from rayinit.images import ImageSet
 
 log = logging.getLogger("rayinit")
@@ -54,7 +55,7 @@ _BASE = {"camera_model": "SIMPLE_RADIAL", "single_camera": False, "num_threads":
          "two_view": {"min_num_inliers": 10},
          "strategy": "auto", "verify": True, "checks": sfm_checks.confs["default"],
          # min_observations: a registered image seeing fewer 3-D points is not trusted
-         "min_observations": 30, "max_image_size": 3200, "first_octave": -1}
+         "min_observations": 30, "max_image_size": 3200, "first_octave": -1, "features": "sift"}
 confs = {
     "default": {**_BASE, "max_num_features": 8192},
     "fast": {**_BASE, "max_num_features": 4096},
@@ -104,66 +105,6 @@ class SfMResult:
         return bool(self.solution.posed.all())
 
 
-def extract_features(conf: dict, image_set: ImageSet, database: str | os.PathLike) -> None:
-    """SIFT features of the processing copies into ``database`` (created), one camera per image."""
-    conf = {**confs["default"], **conf}
-    options = pycolmap.FeatureExtractionOptions()
-    options.num_threads = conf["num_threads"]
-    options.sift.max_num_features = conf["max_num_features"]
-    options.max_image_size = conf["max_image_size"]
-    options.sift.first_octave = conf["first_octave"]
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = conf["camera_model"]
-    mode = pycolmap.CameraMode.SINGLE if conf["single_camera"] else pycolmap.CameraMode.AUTO
-    pycolmap.extract_features(database, image_set.work_dir, image_names=image_set.work_names,
-                              camera_mode=mode, reader_options=reader, extraction_options=options,
-                              device=pycolmap.Device.cpu)
-    set_exif_focals(database, image_set)
-
-
-def set_exif_focals(database: str | os.PathLike, image_set: ImageSet) -> None:
-    """Give each database camera the EXIF focal of its image (processing copies lose EXIF), as a prior."""
-    db = pycolmap.Database.open(str(database))
-    try:
-        for im in db.read_all_images():
-            if im.name not in image_set.work_names:
-                continue
-            focal = image_set[image_set.index(im.name)].exif_focal
-            camera = db.read_camera(im.camera_id)
-            if focal is None or camera.has_prior_focal_length:
-                continue
-            params = np.array(camera.params, dtype=np.float64)
-            params[list(camera.focal_length_idxs())] = focal
-            camera.params = params
-            camera.has_prior_focal_length = True
-            db.update_camera(camera)
-    finally:
-        db.close()
-
-
-def match_features(conf: dict, database: str | os.PathLike) -> None:
-    """Exhaustive SIFT matching with geometric verification (two-view geometries) in ``database``."""
-    conf = {**confs["default"], **conf}
-    options = pycolmap.FeatureMatchingOptions()
-    options.num_threads = conf["num_threads"]
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.ransac.random_seed = conf["seed"]
-    for key, value in conf["two_view"].items():
-        _set_option(verification, key, value)
-    pycolmap.match_exhaustive(database, matching_options=options, verification_options=verification,
-                              device=pycolmap.Device.cpu)
-
-
-def _set_option(options, key: str, value) -> None:
-    """Set a (dotted, nested) pycolmap option; an unknown name is an error, not silently ignored."""
-    *path, name = key.split(".")
-    for part in path:
-        options = getattr(options, part)
-    if not hasattr(options, name):
-        raise ValueError(f"unknown pycolmap option {key!r} for {type(options).__name__}")
-    setattr(options, name, value)
-
-
 def mapper_options(strategy: str, conf: dict):
     """pycolmap pipeline options of a strategy (``strategies``) with the threads and seed of ``conf``."""
     if strategy not in strategies:
@@ -175,7 +116,7 @@ def mapper_options(strategy: str, conf: dict):
         target.num_threads = conf["num_threads"]
         target.random_seed = conf["seed"]
     for key, value in spec["options"].items():
-        _set_option(options, key, value)
+        set_option(options, key, value)
     return options
 
 
@@ -210,13 +151,9 @@ def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: 
     work_dir.mkdir(parents=True, exist_ok=True)
     database = work_dir / "database.db"
     database.unlink(missing_ok=True)
-    timings = {}
-    t0 = time.perf_counter()
-    extract_features(conf, image_set, database)
-    timings["features"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    match_features(conf, database)
-    timings["matching"] = time.perf_counter() - t0
+    steps = features.main(conf, image_set, database)
+    # "features" extraction, "matching" (SIFT: with verification), "verification" (learned features)
+    timings = {"features": steps.pop("extraction"), **steps}
     if not mapping:
         return SfMResult(database, None, Solution.empty(len(image_set)), 0, timings)
     return map_database(conf, image_set, database, work_dir, timings)

@@ -17,11 +17,13 @@ if [ ! -x .venv/bin/python ]; then
 fi
 
 stamp=.venv/.rayinit-installed
-want=$(cat requirements.txt pyproject.toml | sha1sum | cut -d' ' -f1)
+want=$(cat requirements.txt requirements-nodeps.txt pyproject.toml | sha1sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "[setup] installing Python packages (first run: a few minutes)" >&2
   # pip warns once per package about this machine's extra local index folders: drop only those lines
   .venv/bin/python -m pip install -q -r requirements.txt 2> >(grep -v "is ignored: it is neither a file" >&2)
+  .venv/bin/python -m pip install -q --no-deps -r requirements-nodeps.txt \
+    2> >(grep -v "is ignored: it is neither a file" >&2)
   .venv/bin/python -m pip install -q --no-deps -e .
   echo "$want" > "$stamp"
 fi

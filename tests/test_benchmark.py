@@ -43,6 +43,17 @@ def test_parse_method_specs():
         parse_method("diffusion+off")
     with pytest.raises(ValueError, match="unknown guidance 'lots'"):
         parse_method("rays+lots")
+    m = parse_method("colmap:xfeat-lighterglue")
+    assert (m.kind, m.features, m.label) == ("colmap", "xfeat-lighterglue", "COLMAP (xfeat-lighterglue)")
+    m = parse_method("auto+off:xfeat-mnn@foo")
+    assert (m.guidance, m.features, m.model) == ("off", "xfeat-mnn", "foo")
+    assert m.label == "rayinit run (auto) [foo], xfeat-mnn, unguided"
+    assert parse_method("sfm:sift@global").label == "SfM global, sift"
+    assert parse_method("auto").features is None
+    with pytest.raises(ValueError, match="take :FEATURES"):
+        parse_method("diffusion:sift")
+    with pytest.raises(ValueError, match="unknown features 'orb'"):
+        parse_method("colmap:orb")
 
 
 def test_draws_are_seeded_distinct_and_vary():
@@ -178,15 +189,17 @@ def test_registered_scores_count_wrong_images_and_fit_centres_on_registered_ones
 def test_paired_differences_and_bootstrap_intervals():
     from rayinit.benchmark_report import by_kind, paired
 
-    def rec(method, scene, draw, rot15, wrong, posed=4):
+    def rec(method, scene, draw, rot15, wrong, posed=4, supported=None):
+        supported = posed if supported is None else supported
         return {"method": method, "scene": scene, "group": "real", "kind_of_scene": f"k{scene}", "n": 4,
                 "draw": draw, "rot@15": rot15, "cc@0.1": 0.5, "cc@0.1 reg": None, "all_posed": posed == 4,
-                "n_posed": posed, "n_wrong": wrong, "seconds": 1.0}
+                "n_posed": posed, "n_wrong": wrong, "n_supported": supported,
+                "n_wrong_supported": min(wrong, supported), "seconds": 1.0}
 
     recs = []
     for d in range(6):
         recs += [rec("base", "a", d, 0.2 * (d % 3), 1), rec("better", "a", d, 0.2 * (d % 3) + 0.25, 0),
-                 rec("base", "b", d, 0.5, 0, posed=2), rec("better", "b", d, 0.5 + 0.05 * d, 0)]
+                 rec("base", "b", d, 0.5, 0, posed=2), rec("better", "b", d, 0.5 + 0.05 * d, 0, supported=3)]
     diffs = paired(recs, ["base", "better"], "base", resamples=2000)
     mean, lo, hi = diffs["ka"]["better"]["rot@15"]
     assert mean == pytest.approx(0.25) and lo == pytest.approx(0.25) and hi == pytest.approx(0.25)
@@ -194,19 +207,24 @@ def test_paired_differences_and_bootstrap_intervals():
     assert mean == pytest.approx(0.125) and lo < mean < hi and lo > 0
     assert diffs["ka"]["better"]["wrong"][0] == pytest.approx(-0.25)  # 6 of 24 posed -> 0 of 24
     assert diffs["all"]["better"]["all_posed"][0] == pytest.approx(0.5)
+    # "better" poses every image of scene b but supports only 3 of 4: all posed +1, all supported 0 there
+    assert diffs["kb"]["better"]["all_posed"][0] == pytest.approx(1.0)
+    assert diffs["kb"]["better"]["all_supported"][0] == pytest.approx(0.0)
     assert diffs["all"]["better"]["draws"] == 12
     assert "cc@0.1 reg" not in diffs["all"]["better"]  # never defined
     table = by_kind(recs, ["base", "better"])
     assert table["kb"]["base"]["posed"] == pytest.approx(0.5)
     assert table["all"]["base"]["wrong"] == pytest.approx(6 / 36)
+    assert table["ka"]["base"]["wrong_supported"] == pytest.approx(6 / 24)
+    assert table["kb"]["better"]["all_supported"] == 0.0
 
 
 def test_sfm_methods_share_one_database_per_draw(tmp_path, monkeypatch):
-    from rayinit import sfm
+    from rayinit import features
 
     calls = []
-    real = sfm.extract_features
-    monkeypatch.setattr(sfm, "extract_features", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = features.extract_sift
+    monkeypatch.setattr(features, "extract_sift", lambda *a, **k: calls.append(1) or real(*a, **k))
     conf = {**SMALL, "synthetic": {**SMALL["synthetic"], "size": 256}, "n_views": [3], "draws": 1,
             "methods": ["colmap", "sfm@incremental", "sfm@global", "sfm@auto"], "sfm_threads": 1}
     benchmark.main(conf, tmp_path / "b", cache=tmp_path / "cache", progress=False)
@@ -217,3 +235,30 @@ def test_sfm_methods_share_one_database_per_draw(tmp_path, monkeypatch):
     assert all(r["seconds"] > 0 and r["error"] is None for r in recs.values())
     md = (tmp_path / "b" / "results.md").read_text()
     assert "Paired differences against COLMAP (SIFT)" in md
+
+
+def test_learned_features_are_matched_once_per_draw_and_verified_per_setting(tmp_path, monkeypatch):
+    from rayinit import features
+
+    calls = {"learned": 0, "verify": 0}
+    real_learned, real_verify = features.learned_matches, features.verify
+
+    def learned(*a, **k):
+        calls["learned"] += 1
+        return real_learned(*a, **k)
+
+    def verify(*a, **k):
+        calls["verify"] += 1
+        return real_verify(*a, **k)
+
+    monkeypatch.setattr(features, "learned_matches", learned)
+    monkeypatch.setattr(features, "verify", verify)
+    conf = {**SMALL, "synthetic": {**SMALL["synthetic"], "size": 256}, "n_views": [3], "draws": 1,
+            "methods": ["colmap:xfeat-mnn", "sfm:xfeat-mnn@incremental", "sfm:xfeat-mnn@global"],
+            "sfm_threads": 1}
+    benchmark.main(conf, tmp_path / "b", cache=tmp_path / "cache", progress=False)
+    recs = [json.loads(x) for x in (tmp_path / "b" / "draws.jsonl").read_text().splitlines()]
+    assert calls == {"learned": 1, "verify": 2}  # COLMAP's two-view thresholds differ from rayinit's
+    assert {r["method"] for r in recs} == {"COLMAP (xfeat-mnn)", "SfM incremental, xfeat-mnn",
+                                           "SfM global, xfeat-mnn"}
+    assert all(r["error"] is None for r in recs)

@@ -35,7 +35,7 @@ FOX4 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg"]
 # a value other than the default for every option
 OTHER = {"mode": "rays", "sfm": "global", "refine": False, "bboxes": Path("boxes.json"),
          "masks": Path("masks"), "model": "other", "method": "regression", "samples": 3, "guidance": "off",
-         "steps": 0, "device": "cuda", "seed": 7, "fast": True}
+         "steps": 0, "device": "cuda", "seed": 7, "fast": True, "features": "xfeat-mnn"}
 
 
 def photo_folder(root: Path, n: int = 3, seed: int = 0) -> Path:
@@ -75,7 +75,7 @@ def test_run_options_map_to_rayinit_run():
     assert kwargs == {"mode": "rays", "sfm_strategy": "global", "refine_poses": False,
                       "bboxes": Path("boxes.json"), "masks": Path("masks"), "model": "other",
                       "method": "regression", "samples": 3, "guidance": "off", "steps": 0, "device": "cuda",
-                      "seed": 7, "conf": "fast", "unsupported": "keep"}
+                      "seed": 7, "conf": "fast", "unsupported": "keep", "features": "xfeat-mnn"}
     assert set(kwargs) <= set(inspect.signature(run.main).parameters)
     assert RunOptions().main_kwargs()["conf"] == "default"
     with pytest.raises(AttributeError):
@@ -340,3 +340,14 @@ def test_check_nerfstudio_script(shared_data):
                             capture_output=True, text=True)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert "all nerfstudio checks passed" in result.stdout
+
+
+def test_plugin_features_choices_are_the_features_confs():
+    from rayinit import features
+
+    tree = ast.parse(PLUGIN.read_text())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "RayinitDataParserConfig")
+    node = next(n for n in cls.body if isinstance(n, ast.AnnAssign) and n.target.id == "features")
+    literal = next(n for n in ast.walk(node.annotation) if isinstance(n, ast.Subscript)
+                   and ast.unparse(n.value) == "Literal")
+    assert tuple(ast.literal_eval(literal.slice)) == features.NAMES

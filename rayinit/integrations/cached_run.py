@@ -48,6 +48,7 @@ class RunOptions:
 
     mode: str = "auto"
     sfm: str = "auto"
+    features: str | None = None
     refine: bool = True
     bboxes: Path | None = None
     masks: Path | None = None

@@ -61,6 +61,9 @@ class RayinitDataParserConfig(DataParserConfig):
     """rayinit run --mode: auto (SfM, learned fallback), rays (learned only), sfm (SfM only)."""
     sfm: Literal["auto", "incremental", "incremental_fewview", "global", "global_fewview"] = "auto"
     """rayinit run --sfm: the SfM mapping strategy (auto: the checked choice among them)."""
+    features: Literal["sift", "xfeat-lighterglue", "xfeat-mnn", "aliked-lightglue",
+                      "disk-lightglue"] | None = None
+    """rayinit run --features: local features and matcher of every image pair (None: rayinit's default)."""
     refine: bool = True
     """rayinit run --refine: bundle-adjust predicted poses on the matches."""
     bboxes: Path | None = None
