@@ -46,6 +46,7 @@ from rayinit import confidence
 from rayinit.align import Solution, colmap_camera
 from rayinit.images import ImageSet
 from rayinit.io import atomic_output, check_writable, write_transforms
+from rayinit.io.colmap import write_checked
 from rayinit.io.nerfstudio import json_default
 from rayinit.scene import Cameras, Scene
 
@@ -423,13 +424,9 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
                          ply_path=tmp / "points3D.ply")
         model_dir = tmp / "sparse" / "0"
         model_dir.mkdir(parents=True)
-        rec.write(str(model_dir))
+        write_checked(rec, model_dir)  # read back: pycolmap does not check its writes (a full disk)
         if text:
-            rec.write_text(str(model_dir))
-        check = pycolmap.Reconstruction(str(model_dir))
-        if check.num_reg_images() != len(index):
-            raise RuntimeError(f"the COLMAP model read back has {check.num_reg_images()} images, "
-                               f"not {len(index)}")
+            write_checked(rec, model_dir, text=True)
         if conf["pictures"]:
             plot_png(tmp / "cameras.png", solution, image_set, conf, write)
             plot_html(tmp / "cameras.html", solution, image_set, conf, write)

@@ -11,6 +11,7 @@ the same machine removes them once that process is gone (``remove_leftovers``,
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import os
 import re
@@ -26,6 +27,58 @@ log = logging.getLogger("rayinit")
 
 _HOST = f"{zlib.crc32(socket.gethostname().encode()) & 0xFFFF:04x}"
 _TAG = r"([0-9a-f]{4})-(\d{1,10})"  # machine, pid
+
+
+FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)  # no space, quota, a file-size limit
+
+
+def _nearest_existing(path: Path) -> Path:
+    path = Path(path).absolute()
+    while not (path.exists() or path == path.parent):
+        path = path.parent
+    return path
+
+
+def _mount_point(path: Path) -> Path:
+    path = _nearest_existing(path).resolve()
+    while not os.path.ismount(path):
+        path = path.parent
+    return path
+
+
+def free_bytes(path: str | os.PathLike) -> int:
+    """Bytes an unprivileged writer can still use on the file system holding ``path`` (or its nearest
+    existing folder)."""
+    st = os.statvfs(_nearest_existing(Path(path)))
+    return st.f_bavail * st.f_frsize
+
+
+def size_text(n: float) -> str:
+    """``n`` bytes for people: "512 B", "3.4 MB", "1.2 GB"."""
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} GB"
+
+
+class DiskFull(OSError):
+    """The disk (or a quota or file-size limit) stopped a write of ``path``; ``str`` is one line naming the
+    file system and what is left on it."""
+
+    def __init__(self, path: str | os.PathLike, code: int = errno.ENOSPC, detail: str = "") -> None:
+        super().__init__(code, os.strerror(code), str(path))
+        self.path = Path(path)
+        self.detail = detail
+        try:  # now, before the partial output is removed
+            self.where = f" ({_mount_point(self.path)}, {size_text(free_bytes(self.path))} free)"
+        except OSError:
+            self.where = ""
+
+    def __str__(self) -> str:
+        what = {errno.EDQUOT: "disk quota exceeded", errno.EFBIG: "file too large (a file-size limit)"}.get(
+            self.errno, "no space left on the disk")
+        return f"cannot write {self.path}: {what}{self.where}{self.detail}"
 
 
 def _owner() -> str:
@@ -151,7 +204,8 @@ def atomic_output(path: str | os.PathLike, overwrite: bool = False) -> Iterator[
     Raises FileExistsError up front when ``path`` exists (an empty folder does not count) and not
     ``overwrite``. If the block raises, the temporary output is removed and ``path`` is untouched. With
     ``overwrite``, the old output is replaced only once the new one is complete (files: one os.replace;
-    folders: old moved aside, new moved in, old deleted).
+    folders: old moved aside, new moved in, old deleted). A full disk (or quota, or file-size limit)
+    while the block writes raises ``DiskFull`` naming ``path`` and the file system.
     """
     for line in remove_leftovers(path):
         log.warning("%s", line)
@@ -165,6 +219,12 @@ def atomic_output(path: str | os.PathLike, overwrite: bool = False) -> Iterator[
         _fsync_path(tmp)
         check_writable(path, overwrite)
         _commit(tmp, path)
+    except OSError as err:
+        full = DiskFull(path, err.errno, getattr(err, "detail", "")) if err.errno in FULL_ERRNOS else None
+        _remove(tmp)
+        if full is not None:  # named after the output, not its temporary path
+            raise full from None
+        raise
     except BaseException:
         _remove(tmp)
         raise

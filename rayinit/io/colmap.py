@@ -5,6 +5,7 @@ Image names are paths relative to an image root folder, posix. Points are writte
 
 from __future__ import annotations
 
+import errno
 import os
 from pathlib import Path
 
@@ -12,7 +13,7 @@ import numpy as np
 import pycolmap
 
 from rayinit.conventions import intrinsics_matrix
-from rayinit.io.atomic import atomic_output, check_writable
+from rayinit.io.atomic import DiskFull, atomic_output, check_writable, free_bytes
 from rayinit.io.colmapbin import check_binary_model
 from rayinit.io.nerfstudio import check_skew
 from rayinit.scene import Cameras, Scene
@@ -184,6 +185,36 @@ def read_colmap(model_dir: str | os.PathLike, image_root: str | os.PathLike | No
     return reconstruction_to_scene(rec, image_root, what=str(model))
 
 
+def _counts(rec: pycolmap.Reconstruction) -> tuple[int, int, int]:
+    return rec.num_cameras(), rec.num_reg_images(), rec.num_points3D()
+
+
+def write_checked(rec: pycolmap.Reconstruction, folder: str | os.PathLike, text: bool = False) -> None:
+    """Write ``rec`` into the existing ``folder`` (binary, or text) and read it back: pycolmap does not
+    check its writes, so a full disk leaves truncated files behind an exit without error. Raises
+    ``DiskFull`` where what was read back differs and the disk has (next to) nothing left, else OSError."""
+    folder = Path(folder)
+    (rec.write_text if text else rec.write_binary)(str(folder))
+    problem = None
+    try:
+        if not text:
+            check_binary_model(folder)
+        back = pycolmap.Reconstruction()
+        (back.read_text if text else back.read_binary)(str(folder))
+        if _counts(back) != _counts(rec):
+            problem = f"cameras, images, points {_counts(back)} read back of {_counts(rec)} written"
+    except Exception as err:  # pycolmap raises ValueError / RuntimeError / IndexError on damaged files
+        problem = str(err).splitlines()[0] if str(err) else type(err).__name__
+    if problem is None:
+        return
+    if free_bytes(folder) < FULL_BELOW:
+        raise DiskFull(folder, errno.ENOSPC, "; the COLMAP model read back was incomplete")
+    raise OSError(errno.EIO, f"{folder}: the COLMAP model read back differs from the one written ({problem})")
+
+
+FULL_BELOW = 1 << 20  # bytes: a write that came back incomplete with less than this left met a full disk
+
+
 def write_colmap(
     scene: Scene, model_dir: str | os.PathLike, image_root: str | os.PathLike | None = None,
     text: bool = False, overwrite: bool = False,
@@ -198,5 +229,5 @@ def write_colmap(
         check_text_names(im.name for im in rec.images.values())
     with atomic_output(model_dir, overwrite=overwrite) as tmp:
         tmp.mkdir()
-        (rec.write_text if text else rec.write)(str(tmp))
+        write_checked(rec, tmp, text)
     return model_dir

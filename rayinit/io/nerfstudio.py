@@ -17,7 +17,7 @@ import numpy as np
 from PIL import Image
 
 from rayinit.conventions import from_opengl_c2w, intrinsics_matrix, to_opengl_c2w
-from rayinit.io.atomic import atomic_write_text, check_writable
+from rayinit.io.atomic import atomic_output, atomic_write_text, check_writable
 from rayinit.jsonfile import has_bool, read_json
 from rayinit.scene import Cameras, Scene
 
@@ -209,7 +209,7 @@ def _intrinsic_dicts(cameras: Cameras, distorted: bool) -> list[dict]:
     return out
 
 
-def _default_ply_name(path: Path) -> str:
+def default_ply_name(path: Path) -> str:
     return "sparse_pc.ply" if path.name == "transforms.json" else f"{path.stem}_sparse_pc.ply"
 
 
@@ -234,7 +234,7 @@ def write_transforms(
     base = path.parent
     has_points = scene.points is not None and len(scene.points) > 0
     if has_points:
-        ply_path = Path(ply_path) if ply_path is not None else base / _default_ply_name(path)
+        ply_path = Path(ply_path) if ply_path is not None else base / default_ply_name(path)
         check_writable(ply_path, overwrite)
     distorted = bool(np.any(cams.dist != 0) or "OPENCV" in cams.models)
     intr = _intrinsic_dicts(cams, distorted)
@@ -254,13 +254,16 @@ def write_transforms(
             frame.update(intr[i])
         frames.append(frame)
     meta["frames"] = frames
-    if has_points:
-        from rayinit.io import write_ply
+    if not has_points:
+        atomic_write_text(path, json.dumps(meta, indent=2, default=json_default) + "\n", overwrite=overwrite)
+        return path
+    from rayinit.io import write_ply
 
-        meta["ply_file_path"] = relative_path(ply_path, base)
-        text = json.dumps(meta, indent=2, default=json_default)  # fail before writing anything
+    meta["ply_file_path"] = relative_path(ply_path, base)
+    text = json.dumps(meta, indent=2, default=json_default)  # fail before writing anything
+    # one transaction: the json is written first and moved into place after the PLY, so a failure of
+    # either (a full disk) leaves neither behind
+    with atomic_output(path, overwrite=overwrite) as tmp:
+        tmp.write_bytes((text + "\n").encode("utf-8"))
         write_ply(ply_path, scene.points, scene.colors, overwrite=overwrite)
-    else:
-        text = json.dumps(meta, indent=2, default=json_default)
-    atomic_write_text(path, text + "\n", overwrite=overwrite)
     return path
