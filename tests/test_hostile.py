@@ -21,7 +21,14 @@ import torch
 from PIL import Image
 
 from rayinit import cli, convert, images, run, synth
-from rayinit.io import read_cameras_json, read_colmap, read_llff, read_transforms, write_colmap
+from rayinit.io import (
+    read_cameras_json,
+    read_colmap,
+    read_llff,
+    read_transforms,
+    write_colmap,
+    write_transforms,
+)
 from rayinit.io.atomic import _temp_sibling, remove_leftovers
 from rayinit.models import check_device, load_model
 from rayinit.scene import Cameras, Scene
@@ -544,3 +551,100 @@ def test_a_signal_that_a_library_turns_into_another_error_still_ends_as_one(monk
     assert cli.main(["run", "in", "-o", "out"]) == code
     assert capsys.readouterr().err.strip().splitlines()[-1] == f"rayinit run: {word}"
     assert signal.getsignal(signal.SIGTERM) is not cli._terminate
+
+
+# ----------------------------------------------------------------------------------------------------
+# convert: a destination that overlaps its source, full disks
+
+
+def workspace(folder: Path, n: int = 4, points: int = 1338) -> Path:
+    """A folder laid out as ``rayinit run`` writes it: images/, transforms.json + points3D.ply, sparse/0."""
+    photo_folder(folder / "images", names=[f"{i}.png" for i in range(n)], size=(64, 48))
+    scene = small_scene(folder / "images", [f"{i}.png" for i in range(n)])
+    for i in range(n):
+        Image.fromarray(textured(64, 48, i)).save(scene.images[i])
+    rng = np.random.default_rng(0)
+    scene.points = rng.normal(size=(points, 3)) + [0, 0, 5]
+    scene.colors = rng.integers(0, 255, (points, 3)).astype(np.uint8)
+    write_transforms(scene, folder / "transforms.json", ply_path=folder / "points3D.ply")
+    write_colmap(scene, folder / "sparse" / "0", image_root=folder / "images")
+    (folder / "report.json").write_text("{}")
+    return folder
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A factory of tmpfs folders of a given size in bytes (skips where mounting is not permitted)."""
+    mounted = []
+
+    def make(size: int, name: str = "disk") -> Path:
+        d = tmp_path / name
+        d.mkdir()
+        out = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)],
+                             capture_output=True, text=True)
+        if out.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here: {out.stderr.strip()}")
+        mounted.append(d)
+        return d
+
+    yield make
+    for d in mounted:
+        subprocess.run(["umount", str(d)], check=True)
+
+
+@pytest.mark.parametrize("src, dst", [
+    ("ws", "ws"),                                 # the source itself
+    ("ws/transforms.json", "ws"),                 # holds it
+    ("ws/transforms.json", "ws/transforms.json"),
+    ("ws", "ws/sparse/1"),                        # lies inside it
+    ("ws/sparse/0", "ws/images"),                 # would replace the images it points at
+    ("ws/sparse/0", "ws/sparse/0"),
+    ("ws/transforms.json", "ws/images/0.png"),
+    ("ws/transforms.json", "ws/points3D.ply"),    # its point file
+])
+def test_convert_refuses_a_destination_that_overlaps_its_source(tmp_path, capsys, monkeypatch, src, dst):
+    ws = workspace(tmp_path / "ws")
+    before = tree(ws)
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["convert", src, dst, "--overwrite"]) == 2
+    one_error_line(capsys.readouterr().err, "rayinit convert: error: DST", "choose another destination")
+    assert tree(ws) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ws"]
+    assert cli.main(["convert", src, "elsewhere", "--overwrite"]) == 0  # the source itself is fine
+
+
+def test_convert_to_colmap_on_a_full_disk_fails_and_leaves_nothing(tmp_path, capsys, small_disk):
+    ws = workspace(tmp_path / "ws")
+    disk = small_disk(40 << 10)  # the model needs about 70 kB
+    assert cli.main(["convert", str(ws), str(disk / "model")]) == 1
+    one_error_line(capsys.readouterr().err, "rayinit convert: error:", str(disk / "model"), "no space left",
+                   str(disk))
+    assert list(disk.iterdir()) == []
+
+
+def test_convert_to_json_on_a_full_disk_fails_and_leaves_nothing(tmp_path, capsys, small_disk):
+    ws = workspace(tmp_path / "ws", points=2000)
+    ply = (ws / "points3D.ply").stat().st_size
+    disk = small_disk(-(-ply // 4096) * 4096)  # room for the PLY, none for the json
+    for _ in range(2):  # the second time as the first: nothing was left to be "already there"
+        assert cli.main(["convert", str(ws), str(disk / "t.json")]) == 1
+        one_error_line(capsys.readouterr().err, "rayinit convert: error:", "t.json", "no space left")
+        assert list(disk.iterdir()) == []
+
+
+def test_a_disk_that_fills_while_the_colmap_model_is_written_is_one_line(tmp_path, tiny_model, capsys,
+                                                                        small_disk):
+    d = photo_folder(tmp_path / "in")
+    argv = ["run", str(d), "--mode", "rays", "--no-refine", "--model", str(tiny_model), "--fast", "-q"]
+    assert cli.main([*argv, "-o", str(tmp_path / "ok")]) == 0
+    capsys.readouterr()
+    first = [*(tmp_path / "ok" / "images").iterdir(), tmp_path / "ok" / "transforms.json"]
+    pages = sum(-(-p.stat().st_size // 4096) for p in first)  # what export writes before sparse/0
+    assert (tmp_path / "ok" / "sparse" / "0" / "images.bin").stat().st_size > 0
+    disk = small_disk((pages + 1) * 4096)
+    assert cli.main([*argv, "-o", str(disk / "out")]) == 1
+    err = capsys.readouterr().err  # after the warning that every pose is a guess, one error line
+    assert "Traceback" not in err and len([x for x in err.splitlines() if "error:" in x]) == 1, err
+    one_error_line(err.strip().splitlines()[-1], "rayinit run: error:", str(disk / "out"), "no space left",
+                   str(disk))
+    assert list(disk.iterdir()) == []
