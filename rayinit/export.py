@@ -3,8 +3,9 @@
 OUT_DIR holds
 
 - ``images/``: copies of the written input images (posed; with ``write``, those it selects), upright
-  (files without EXIF rotation byte for byte, rotated ones re-encoded without the tag: JPEG quality
-  95, 4:4:4), at their original resolution.
+  and 8-bit RGB, L or RGBA, as nerfstudio and gsplat read them (files without EXIF rotation in those
+  modes byte for byte; rotated ones re-encoded without the tag, other modes (CMYK, palette, 16-bit,
+  LA) converted to RGB as the processing copies; JPEG quality 95, 4:4:4), at their original resolution.
   transforms.json and the COLMAP model refer to these, so OUT_DIR is a self-contained nerfstudio /
   COLMAP workspace that can be moved or shared, tools that ignore EXIF see the pixels the poses
   describe, and nothing done to OUT_DIR can touch the photos (copies, not links: sparse sets are small).
@@ -44,7 +45,7 @@ from PIL import Image, ImageOps
 
 from rayinit import confidence
 from rayinit.align import Solution, colmap_camera
-from rayinit.images import ImageSet
+from rayinit.images import ImageSet, plain_8bit, to_rgb
 from rayinit.io import atomic_output, check_writable, write_transforms
 from rayinit.io.colmap import write_checked
 from rayinit.io.nerfstudio import json_default
@@ -77,8 +78,12 @@ def original_cameras(solution: Solution, image_set: ImageSet, index: np.ndarray)
 
 
 def _save_upright(src: Path, dst: Path, quality: int) -> None:
+    """Re-encode ``src`` upright (EXIF orientation applied, tag dropped) as 8-bit RGB / L / RGBA in its own
+    format (other modes converted as the processing copies: ``images.to_rgb``)."""
     with Image.open(src) as img:
         out = ImageOps.exif_transpose(img)
+        if not plain_8bit(src):
+            out = to_rgb(out)
         fmt = img.format or "PNG"
         kwargs: dict[str, Any] = {"quality": quality, "subsampling": 0} if fmt == "JPEG" else {}
         exif = out.getexif()
@@ -87,13 +92,13 @@ def _save_upright(src: Path, dst: Path, quality: int) -> None:
 
 
 def copy_images(image_set: ImageSet, index: np.ndarray, dest: Path, quality: int = 95) -> list[Path]:
-    """Upright copies of the images ``index`` in ``dest`` (byte-for-byte where nothing changes)."""
+    """Upright 8-bit copies of the images ``index`` in ``dest`` (byte-for-byte where nothing changes)."""
     dest.mkdir(parents=True, exist_ok=True)
     out = []
     for i in index:
         image = image_set[i]
         target = dest / image.name
-        if image.rotated:
+        if image.rotated or not plain_8bit(image.source):
             _save_upright(image.source, target, quality)
         else:
             shutil.copyfile(image.source, target)

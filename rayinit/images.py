@@ -10,7 +10,12 @@ Rules (each one tested):
   ones (shorter side of the processing copy under ``MIN_SIDE`` px, or every pixel the same colour:
   nothing to match, nothing for the model to see) and identical files (same bytes, keeping the first
   in name order: a duplicate adds no view and gives SfM a zero-baseline pair). Skipped files are
-  listed in ``ImageSet.skipped`` and in report.json.
+  listed in ``ImageSet.skipped`` and in report.json. A file is identified (its header) and its size
+  checked against its pixel count before it is read in full, and hashed in chunks, so a huge junk file
+  costs neither memory nor time. A file name that is not valid UTF-8 is skipped too: transforms.json
+  and COLMAP models cannot hold it.
+- Processing copies have internal names (``0003.png``, or ``0003.jpg`` for a link to the original:
+  the file's index), so no name of the folder can collide with them or make them too long.
 - EXIF orientation is applied: every stage sees the image upright, as a viewer shows it, and the
   reported poses and intrinsics are in the pixels of that upright original. Outputs hold upright
   copies (``export``), so downstream tools need not know about EXIF.
@@ -34,6 +39,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,6 +47,7 @@ import numpy as np
 from PIL import Image, ImageOps
 from tqdm import tqdm
 
+from rayinit.io.atomic import FULL_ERRNOS, DiskFull
 from rayinit.jsonfile import has_bool, read_json
 
 log = logging.getLogger("rayinit")
@@ -49,6 +56,9 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 SYMLINK_FORMATS = ("JPEG", "PNG")  # formats the SfM reader takes as they are (no copy needed)
 EXIF_ORIENTATION = 0x0112
 MIN_SIDE = 16  # px, shorter side of a processing copy
+# a file larger than its pixels at this many bytes each (RGBA, 16 bits) plus this much metadata is junk
+MAX_BYTES_PER_PIXEL = 8
+SLACK_BYTES = 64 << 20
 
 confs = {
     # max_size: longer side of the processing copies; max_pixels: refuse larger images (memory)
@@ -239,7 +249,7 @@ def _orientation(img: Image.Image) -> int:
     return value if 1 <= value <= 8 else 1
 
 
-def _to_rgb(img: Image.Image) -> Image.Image:
+def to_rgb(img: Image.Image) -> Image.Image:
     """8-bit RGB; transparency composited on white, 16-bit / float grey scaled to 0..255."""
     if img.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
         a = np.asarray(img, dtype=np.float64)
@@ -270,8 +280,42 @@ def _work_size(size: tuple[int, int], max_size: int | None) -> tuple[int, int]:
     return max(1, round(W * s)), max(1, round(H * s))
 
 
-def _load_one(path: Path, work_dir: Path, conf: dict) -> InputImage:
-    """Decode, validate and write the processing copy of one image. Raises OSError / ValueError if bad."""
+def shown_name(name: str) -> str:
+    """A file name as text that can be printed and stored: bytes that are not UTF-8 as ``\\xff``."""
+    return os.fsencode(name).decode("utf-8", "backslashreplace")
+
+
+def _identify(path: Path, conf: dict) -> None:
+    """Read the header only and refuse a file far larger than its pixels can need (junk behind a valid
+    header), before anything reads the whole file. Raises OSError / ValueError if bad."""
+    with Image.open(path) as img:
+        W, H = img.size
+        if W * H > conf["max_pixels"]:
+            raise ValueError(f"{W} x {H} pixels is more than the limit {conf['max_pixels']}")
+    size, most = path.stat().st_size, W * H * MAX_BYTES_PER_PIXEL + SLACK_BYTES
+    if size > most:
+        raise ValueError(f"the file has {size:,} bytes, more than {W} x {H} pixels can need ({most:,}): "
+                         "not a plain image file")
+
+
+def file_digest(path: Path) -> str:
+    """SHA-1 of a file, read in chunks (memory does not grow with the file)."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha1").hexdigest()
+
+
+def plain_8bit(path: Path) -> bool:
+    """True if the image file decodes as 8-bit RGB, L or RGBA, as nerfstudio's and gsplat's loaders
+    expect (CMYK, palette, 16-bit, LA, ... do not)."""
+    with Image.open(path) as img:
+        args = img.tile[0].args if img.tile else ""
+        rawmode = args[0] if isinstance(args, tuple) and args else args  # 'RGB;16B': a 16-bit PNG
+        return img.mode in ("RGB", "L", "RGBA") and "16" not in str(rawmode)
+
+
+def _load_one(path: Path, work_dir: Path, conf: dict, index: int) -> InputImage:
+    """Decode, validate and write the processing copy of one image (``index``: the file's place, its
+    internal name). Raises OSError / ValueError if bad."""
     use_exif = conf.get("exif", True)
     with Image.open(path) as img:
         stored = img.size
@@ -294,12 +338,13 @@ def _load_one(path: Path, work_dir: Path, conf: dict) -> InputImage:
             raise Unusable("featureless (every pixel has the same value)")
         keep = conf.get("link_always", False) or (work_size == upright and orientation == 1
                                                    and fmt in SYMLINK_FORMATS and mode in ("RGB", "L"))
-        work = work_dir / (path.name if keep else f"{path.name}.png")
+        internal = f"{index:04d}{path.suffix if keep else '.png'}"
+        work = work_dir / (path.name if conf.get("link_always", False) else internal)
         if keep:
             os.symlink(path.absolute(), work)
         else:
             out = ImageOps.exif_transpose(img) if orientation != 1 else img.copy()
-            out = _to_rgb(out)
+            out = to_rgb(out)
             if out.size != work_size:
                 out = out.resize(work_size, Image.Resampling.LANCZOS)
             out.save(work, format="PNG", compress_level=1)
@@ -345,21 +390,34 @@ def main(
     result = ImageSet([], Path(images_dir).absolute(), work_dir)
 
     def skip(path: Path, reason: str) -> None:
-        result.skipped.append({"name": path.name, "reason": reason})
-        result.warnings.append(f"skipped {path.name}: {reason}")
-        log.warning("skipped %s: %s", path.name, reason)
+        name = shown_name(path.name)
+        result.skipped.append({"name": name, "reason": reason})
+        result.warnings.append(f"skipped {name}: {reason}")
+        log.warning("skipped %s: %s", name, reason)
 
     digests: dict[str, str] = {}
     for k, path in enumerate(tqdm(files, desc="images", unit="img", disable=None, leave=False)):
+        if shown_name(path.name) != path.name:
+            skip(path, "the file name is not valid UTF-8 (transforms.json and COLMAP models cannot hold it): "
+                 "rename the file")
+            continue
         limit, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, conf["max_pixels"]
         try:
-            digest = hashlib.sha1(path.read_bytes()).hexdigest()  # inside: reading may fail too
-            twin = digests.get(digest) if conf["duplicates"] != "keep" else None
-            image = _load_one(path, work_dir, conf) if twin is None else None
+            with warnings.catch_warnings():  # PIL's DecompressionBombWarning: refused below, one line
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                _identify(path, conf)
+                digest = file_digest(path)
+                twin = digests.get(digest) if conf["duplicates"] != "keep" else None
+                image = _load_one(path, work_dir, conf, k) if twin is None else None
         except Unusable as err:
             skip(path, str(err))
             continue
-        except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as err:
+        except OSError as err:
+            if err.errno in FULL_ERRNOS:  # the work folder's disk, not the image
+                raise DiskFull(work_dir, err.errno) from None
+            skip(path, f"unreadable ({_first_line(err)})")
+            continue
+        except (ValueError, SyntaxError, Image.DecompressionBombError) as err:
             skip(path, f"unreadable ({_first_line(err)})")
             continue
         finally:

@@ -8,6 +8,7 @@ import os
 import resource
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -648,3 +649,99 @@ def test_a_disk_that_fills_while_the_colmap_model_is_written_is_one_line(tmp_pat
     one_error_line(err.strip().splitlines()[-1], "rayinit run: error:", str(disk / "out"), "no space left",
                    str(disk))
     assert list(disk.iterdir()) == []
+
+
+# ----------------------------------------------------------------------------------------------------
+# file names, file sizes and pixel formats
+
+
+def test_a_file_name_that_is_not_utf8_is_skipped_with_a_warning(tmp_path, tiny_model, capsys):
+    d = photo_folder(tmp_path / "in")
+    bad = os.path.join(os.fsencode(d), b"bad\xff\xfe.png")
+    Image.fromarray(textured(128, 96, 7)).save(os.fsdecode(bad), format="PNG")
+    out = tmp_path / "out"
+    assert cli.main(["run", str(d), "-o", str(out), "--fast", "--model", str(tiny_model), "-q"]) == 0
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "skipped bad\\xff\\xfe.png: the file name is not valid UTF-8" in err
+    report = json.loads((out / "report.json").read_text())
+    assert [s["name"] for s in report["skipped"]] == ["bad\\xff\\xfe.png"]
+    assert sorted(p.name for p in (out / "images").iterdir()) == ["a0.png", "a1.png", "a2.png"]
+
+
+def test_a_huge_junk_file_is_refused_before_it_is_read(tmp_path):
+    """A multi-GB file named *.jpg (a JPEG header, then nothing: a sparse file) costs no memory."""
+    d = photo_folder(tmp_path / "in")
+    header = tmp_path / "h.jpg"
+    Image.fromarray(textured(64, 48, 9)).save(header)
+    for name, head in (("junk.jpg", header.read_bytes()), ("zeros.jpg", b"")):
+        with open(d / name, "wb") as f:
+            f.write(head)
+        os.truncate(d / name, 2 << 30)
+    script = ("import json, resource; from rayinit import images; "
+              "s = images.main(images.confs['fast'], 'in', 'work'); "
+              "print(json.dumps([s.skipped, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss]))")
+    out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    skipped, peak_kb = json.loads(out.stdout.strip().splitlines()[-1])
+    assert peak_kb < 1 << 20, peak_kb  # KiB: well under the 2 GiB of each file
+    reasons = {s["name"]: s["reason"] for s in skipped}
+    assert set(reasons) == {"junk.jpg", "zeros.jpg"}
+    assert "more than 64 x 48 pixels can need" in reasons["junk.jpg"]
+
+
+@pytest.mark.parametrize("mode", ["CMYK", "P", "LA", "I;16", "RGB16"])
+def test_images_in_other_pixel_modes_are_written_as_8bit_rgb(tmp_path, tiny_model, mode):
+    """What images/ holds loads as nerfstudio and gsplat read it: 8-bit, 3 channels (or 1 / RGBA)."""
+    d = photo_folder(tmp_path / "in")
+    import cv2
+
+    rgb = textured(128, 96, 11)
+    if mode == "RGB16":  # a 48-bit PNG (PIL cannot write one)
+        cv2.imwrite(str(d / "odd.png"), rgb[:, :, ::-1].astype(np.uint16) * 257)
+    elif mode == "I;16":
+        Image.fromarray(rgb[:, :, 0].astype(np.uint16) * 257).save(d / "odd.png")
+    else:
+        img = Image.fromarray(rgb).convert(mode)
+        img.save(d / ("odd.jpg" if mode == "CMYK" else "odd.png"))
+    odd = next(d.glob("odd.*"))
+    run.main(d, tmp_path / "out", mode="rays", refine_poses=False, model=str(tiny_model), conf="fast",
+             unsupported="keep")
+    copy = tmp_path / "out" / "images" / odd.name
+    stored = cv2.imread(str(copy), cv2.IMREAD_UNCHANGED)  # as stored, no conversion (gsplat's imageio too)
+    assert stored.dtype == np.uint8 and stored.shape == (96, 128, 3), (stored.dtype, stored.shape)
+    with Image.open(copy) as written:
+        assert written.mode == "RGB"
+        pixels = np.asarray(written, dtype=np.float64)
+    with Image.open(odd) as original:
+        expected = np.asarray(images.to_rgb(original), dtype=np.float64)
+    assert np.abs(pixels - expected).mean() < 8  # the same colours (JPEG re-encoding of noise aside)
+    assert pixels.std() > 20
+    for name in ("a0.png", "a1.png"):  # plain files stay byte copies
+        assert (tmp_path / "out" / "images" / name).read_bytes() == (d / name).read_bytes()
+
+
+def test_processing_copy_names_neither_collide_nor_grow_too_long(tmp_path):
+    d = photo_folder(tmp_path / "in", names=("a0.png", "c.png.png"))
+    Image.fromarray(textured(128, 96, 3)).convert("P").save(d / "c.png")  # converted: once "c.png.png"
+    Image.fromarray(textured(128, 96, 4)).save(d / ("w" * 250 + ".webp"))  # 255 characters
+    s = images.main(FAST, d, tmp_path / "work")
+    assert s.skipped == []
+    assert s.names == ["a0.png", "c.png", "c.png.png", "w" * 250 + ".webp"]
+    assert len(set(s.work_names)) == 4 and all(len(name) < 16 for name in s.work_names)
+
+
+def test_a_decompression_bomb_is_one_warning_of_ours(tmp_path, caplog):
+    import zlib
+
+    d = photo_folder(tmp_path / "in")
+    data = bytearray((d / "a0.png").read_bytes())
+    data[16:24] = struct.pack(">II", 16_000, 16_000)  # 256 Mpx: over the limit, under PIL's error level
+    data[29:33] = struct.pack(">I", zlib.crc32(bytes(data[12:29])))
+    (d / "bomb.png").write_bytes(bytes(data))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        s = images.main(FAST, d, tmp_path / "work")
+    assert [w.message for w in caught if issubclass(w.category, Image.DecompressionBombWarning)] == []
+    assert [x["name"] for x in s.skipped] == ["bomb.png"] and "more than the limit" in s.skipped[0]["reason"]
+    assert [r.message for r in caplog.records if "bomb.png" in r.message] == [s.warnings[0]]
