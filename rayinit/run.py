@@ -87,7 +87,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rayinit import __version__, align, confidence, export, images, refine, sfm
+from rayinit import __version__, align, confidence, export, images, refine, sfm, workspace
 from rayinit.io import check_writable
 from rayinit.io.atomic import remove_leftovers, remove_stale_work_folders, work_folder
 from rayinit.io.colmap import check_text_names
@@ -246,6 +246,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
         image_set = images.main(conf["images"], images_dir, work / "images", bboxes=bboxes, masks=masks)
         timings["images"] = time.perf_counter() - t0
         n = len(image_set)
+        workspace.check(work, n, conf["sfm"]["max_num_features"])  # pycolmap aborts on a full disk
         resized = sum(tuple(im.work_size) != tuple(im.size) for im in image_set)
         rotated = sum(im.rotated for im in image_set)
         skipped = len(image_set.skipped)

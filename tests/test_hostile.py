@@ -2,6 +2,7 @@
 inputs and existing outputs alone and leaves nothing behind. Permission cases run in a subprocess as
 an unprivileged user (root reads everything)."""
 
+import contextlib
 import ctypes
 import json
 import os
@@ -30,9 +31,10 @@ from rayinit.io import (
     write_colmap,
     write_transforms,
 )
-from rayinit.io.atomic import _temp_sibling, remove_leftovers
+from rayinit.io.atomic import _HOST, _temp_sibling, remove_leftovers, size_text
 from rayinit.models import check_device, load_model
 from rayinit.scene import Cameras, Scene
+from rayinit.workspace import bytes_needed
 
 FAST = images.confs["fast"]
 
@@ -745,3 +747,41 @@ def test_a_decompression_bomb_is_one_warning_of_ours(tmp_path, caplog):
     assert [w.message for w in caught if issubclass(w.category, Image.DecompressionBombWarning)] == []
     assert [x["name"] for x in s.skipped] == ["bomb.png"] and "more than the limit" in s.skipped[0]["reason"]
     assert [r.message for r in caplog.records if "bomb.png" in r.message] == [s.warnings[0]]
+
+
+# ----------------------------------------------------------------------------------------------------
+# a full $TMPDIR
+
+
+def cli_with_tmpdir(args: list[str], tmpdir: Path, timeout: int = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "TMPDIR": str(tmpdir), "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "rayinit.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def test_a_tmpdir_without_room_for_sfm_is_one_line_and_leaves_nothing(tmp_path, tiny_model, small_disk):
+    d = photo_folder(tmp_path / "in")
+    tmpdir = small_disk(1 << 20)
+    out = cli_with_tmpdir(["run", str(d), "-o", str(tmp_path / "out"), "--fast", "--model", str(tiny_model)],
+                          tmpdir)
+    assert out.returncode == 1, out.stderr[-3000:]
+    line = one_error_line(out.stderr.strip().splitlines()[-1], "rayinit run: error: the work folder",
+                          "needs up to", f"disk ({tmpdir})", "TMPDIR")
+    assert "Traceback" not in out.stderr and "[sfm]" not in out.stderr, out.stderr
+    assert f"needs up to {size_text(bytes_needed(3, 4096))} for 3 images" in line  # --fast: 4096 features
+    assert list(tmpdir.iterdir()) == [] and not (tmp_path / "out").exists()
+
+
+def test_the_work_folder_a_killed_run_left_on_a_full_tmpdir_is_removed(tmp_path, tiny_model, small_disk):
+    d = photo_folder(tmp_path / "in")
+    tmpdir = small_disk(48 << 20)
+    stale = tmpdir / f"rayinit-{_HOST}-{dead_pid()}-abc123"  # this machine, a process that is gone
+    stale.mkdir()
+    with open(stale / "database.db", "wb") as f, contextlib.suppress(OSError):
+        while True:  # fill the disk, as a run that pycolmap aborted does
+            f.write(b"\0" * (1 << 20))
+    out = cli_with_tmpdir(["run", str(d), "-o", str(tmp_path / "out"), "--mode", "rays", "--no-refine",
+                           "--fast", "--model", str(tiny_model), "-q"], tmpdir)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert f"removed {stale}, the work folder of a run that was killed" in out.stderr
+    assert list(tmpdir.iterdir()) == []

@@ -39,7 +39,8 @@ def _nearest_existing(path: Path) -> Path:
     return path
 
 
-def _mount_point(path: Path) -> Path:
+def mount_point(path: Path) -> Path:
+    """The mount point of the file system holding ``path`` (or its nearest existing folder)."""
     path = _nearest_existing(path).resolve()
     while not os.path.ismount(path):
         path = path.parent
@@ -71,7 +72,7 @@ class DiskFull(OSError):
         self.path = Path(path)
         self.detail = detail
         try:  # now, before the partial output is removed
-            self.where = f" ({_mount_point(self.path)}, {size_text(free_bytes(self.path))} free)"
+            self.where = f" ({mount_point(self.path)}, {size_text(free_bytes(self.path))} free)"
         except OSError:
             self.where = ""
 
@@ -132,16 +133,29 @@ def work_folder(prefix: str = "rayinit") -> tempfile.TemporaryDirectory:
     return tempfile.TemporaryDirectory(prefix=f"{prefix}-{_owner()}-")
 
 
+def _temp_folders() -> list[Path]:
+    """Where work folders go: $TMPDIR / $TEMP / $TMP as set, and the folder ``tempfile`` chose (which
+    passes over a $TMPDIR it cannot write a byte into: a full disk)."""
+    named = [os.environ[k] for k in ("TMPDIR", "TEMP", "TMP") if os.environ.get(k)]
+    out: list[Path] = []
+    for p in (*named, tempfile.gettempdir()):
+        with contextlib.suppress(OSError):
+            if Path(p).is_dir() and Path(p).resolve() not in [q.resolve() for q in out]:
+                out.append(Path(p))
+    return out
+
+
 def remove_stale_work_folders(prefix: str = "rayinit") -> list[str]:
     """Remove the work folders (``work_folder``) of killed processes of this machine; one line each."""
     pattern = re.compile(rf"{re.escape(prefix)}-{_TAG}-[a-z0-9_]+")
     done = []
-    with contextlib.suppress(OSError):
-        for p in sorted(Path(tempfile.gettempdir()).iterdir()):
-            m = pattern.fullmatch(p.name)
-            if m and p.is_dir() and not p.is_symlink() and _gone(m[1], m[2]):
-                shutil.rmtree(p, ignore_errors=True)
-                done.append(f"removed {p}, the work folder of a run that was killed (pid {m[2]})")
+    for folder in _temp_folders():
+        with contextlib.suppress(OSError):
+            for p in sorted(folder.iterdir()):
+                m = pattern.fullmatch(p.name)
+                if m and p.is_dir() and not p.is_symlink() and _gone(m[1], m[2]):
+                    shutil.rmtree(p, ignore_errors=True)
+                    done.append(f"removed {p}, the work folder of a run that was killed (pid {m[2]})")
     return done
 
 

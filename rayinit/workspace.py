@@ -1,0 +1,35 @@
+"""Room for a run's work folder, checked before SfM starts: pycolmap aborts the whole process (exit 134,
+no clean-up) when its SQLite database meets a full disk.
+
+The estimate is an upper bound from the number of images and the SIFT feature limit: each image's
+keypoints (6 float32) and descriptors (128 bytes) in two databases (SfM, and the matches the learned
+path and the refinement use), its keypoints again in each SfM strategy's model, two match lists per
+pair (matches and verified inliers, 8 bytes a match), and room for SQLite's journal and small files.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from rayinit.io.atomic import free_bytes, mount_point, size_text
+
+FEATURE_BYTES = 152 * 2 + 24 * 4  # per feature of an image: two databases, four strategies' models
+MATCH_BYTES = 16  # per feature of a pair: matches and verified inliers
+SLACK_BYTES = 16 << 20
+
+
+def bytes_needed(n_images: int, max_features: int) -> int:
+    """Upper bound of what SfM, matching and refinement write into the work folder for ``n_images``."""
+    pairs = n_images * (n_images - 1) // 2
+    return n_images * max_features * FEATURE_BYTES + pairs * max_features * MATCH_BYTES + SLACK_BYTES
+
+
+def check(work: str | os.PathLike, n_images: int, max_features: int) -> None:
+    """OSError (one line: what is needed, what is free, where) when the disk holding ``work`` has less
+    room than ``bytes_needed``."""
+    need, free = bytes_needed(n_images, max_features), free_bytes(work)
+    if free < need:
+        raise OSError(f"the work folder {work} needs up to {size_text(need)} for {n_images} images but its "
+                      f"disk ({mount_point(Path(work))}) has {size_text(free)} free: free some space or set "
+                      "TMPDIR to a folder on another disk")
