@@ -491,7 +491,22 @@ def start_run(tmp_path: Path, tiny_model: Path, out: Path, mode: str = "auto") -
     # SIGINT back to its default: a shell's background job (e.g. CI started with `&`) ignores it, and a
     # Python started with SIGINT ignored installs no KeyboardInterrupt handler
     return subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=default_signals)
+
+
+def default_signals() -> None:
+    """SIGINT and SIGTERM at their defaults, whatever the suite was started with."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+@pytest.fixture
+def ctrl_c_raises():
+    """SIGINT raising KeyboardInterrupt in this process, as in a Python started from a terminal, also
+    where the suite was started with SIGINT ignored (a background job, nohup); restored afterwards."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
 
 
 def interrupt_at(proc: subprocess.Popen, marker: str, sig: int) -> tuple[int, str]:
@@ -539,8 +554,8 @@ def test_after_sigkill_the_next_run_removes_the_leftovers(tmp_path, tiny_model):
 
 @pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted"),
                                              (signal.SIGTERM, 143, "terminated")])
-def test_a_signal_that_a_library_turns_into_another_error_still_ends_as_one(monkeypatch, capsys, sig, code,
-                                                                             word):
+def test_a_signal_that_a_library_turns_into_another_error_still_ends_as_one(monkeypatch, capsys,
+                                                                             ctrl_c_raises, sig, code, word):
     """A signal that arrives while a pybind11 call converts its arguments reaches Python as a TypeError
     ("incompatible function arguments"); the command still ends as interrupted / terminated."""
 
