@@ -228,9 +228,10 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
     if text:
         check_text_names(p.name for p in images.list_images(images_dir))
     if mode != "sfm":
-        from rayinit.models import check_device
+        from rayinit.models import check_device, check_model
 
         check_device(device)
+        check_model(model)  # a damaged file found now, not after SfM
     timings: dict[str, float] = {}
     t_run = time.perf_counter()
     report: dict = {"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),

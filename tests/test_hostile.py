@@ -208,6 +208,19 @@ def test_garbage_and_truncated_model_files_are_one_line(tmp_path, tiny_model, ca
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("damage", ["garbage", "cut", "config"])
+def test_a_damaged_model_is_found_before_any_stage(tmp_path, tiny_model, capsys, damage):
+    bad = tmp_path / "bad.safetensors"
+    data = tiny_model.read_bytes()
+    bad.write_bytes({"garbage": os.urandom(300), "cut": data[: len(data) // 2], "config": data}[damage])
+    meta = tiny_model.with_suffix(".json").read_text()
+    bad.with_suffix(".json").write_text(meta if damage != "config" else '{"training": {}}')
+    d = photo_folder(tmp_path / "in")
+    assert cli.main(["run", str(d), "-o", str(tmp_path / "out"), "--model", str(bad)]) == 2  # auto mode
+    one_error_line(capsys.readouterr().err, "rayinit run: error:", "bad.")  # no stage line before it
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
 def test_a_device_this_machine_lacks_is_bad_input(tmp_path, capsys):
     d = photo_folder(tmp_path / "in")

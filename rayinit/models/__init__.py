@@ -8,7 +8,7 @@
 from rayinit.models.backbones import DinoV2, SmallCNN, load_dinov2_state_dict
 from rayinit.models.diffusion import NoiseScheduler, ddim_sample, ddpm_sample
 from rayinit.models.dit import RayDiT
-from rayinit.models.loading import check_device, load_model, predict_cameras
+from rayinit.models.loading import check_device, check_model, load_model, predict_cameras
 from rayinit.models.raymodel import (
     RayModel,
     build_model,
@@ -29,6 +29,7 @@ __all__ = [
     "SmallCNN",
     "build_model",
     "check_device",
+    "check_model",
     "count_parameters",
     "ddim_sample",
     "ddpm_sample",
