@@ -31,7 +31,8 @@ Rules (each one tested):
   same stem) are given in the pixels of the file as stored, before EXIF orientation (the format of
   the RayDiffusion example files, whose masks are stored that way too); they are rotated with the
   image. A mask already the size of the upright image is used as it is. A box must overlap its
-  image and reach at most one image size beyond it.
+  image and reach at most one image size beyond it, and be at least ``MIN_BOX_SIDE`` px on each side.
+  A mask that is not a readable image is bad input (an error, as a bad bbox file).
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 SYMLINK_FORMATS = ("JPEG", "PNG")  # formats the SfM reader takes as they are (no copy needed)
 EXIF_ORIENTATION = 0x0112
 MIN_SIDE = 16  # px, shorter side of a processing copy
+MIN_BOX_SIDE = 4  # px of the stored image, shorter side of an object box (--bboxes)
 # a file larger than its pixels at this many bytes each (RGBA, 16 bits) plus this much metadata is junk
 MAX_BYTES_PER_PIXEL = 8
 SLACK_BYTES = 64 << 20
@@ -176,6 +178,8 @@ def read_bboxes(path: str | os.PathLike, files: list[Path]) -> list[np.ndarray]:
     """Boxes from a JSON file: a list with one [x0, y0, x1, y1] per image file in sorted name order, or an
     object {file name: box}. Pixels of the stored file (before EXIF orientation)."""
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"bbox file {path} is a folder: --bboxes takes a JSON file (--masks a folder)")
     if not path.is_file():
         raise FileNotFoundError(f"bbox file {path} does not exist")
     data = read_json(path, "bbox file")
@@ -200,6 +204,9 @@ def read_bboxes(path: str | os.PathLike, files: list[Path]) -> list[np.ndarray]:
         if b.shape != (4,) or not np.isfinite(b).all() or b[2] <= b[0] or b[3] <= b[1]:
             raise ValueError(f"bbox file {path}: box {i} ({f.name}) must be [x0, y0, x1, y1] with x1 > x0, "
                              f"y1 > y0; got {box!r}")
+        if min(b[2] - b[0], b[3] - b[1]) < MIN_BOX_SIDE:
+            raise ValueError(f"bbox file {path}: box {i} ({f.name}) is {b[2] - b[0]:.3g} x {b[3] - b[1]:.3g} "
+                             f"pixels; a box needs at least {MIN_BOX_SIDE} px on each side")
         boxes.append(b)
     return boxes
 
@@ -356,10 +363,13 @@ def _mask_box(mask_path: Path, image: InputImage, stored: tuple[int, int]) -> np
     """The object box of a mask, in work pixels (None for an empty mask)."""
     from rayinit.data.crops import bbox_from_mask
 
-    with Image.open(mask_path) as m:
-        m.load()
-        size = m.size
-        arr = np.asarray(m.convert("L"))
+    try:
+        with Image.open(mask_path) as m:
+            m.load()
+            size = m.size
+            arr = np.asarray(m.convert("L"))
+    except (OSError, SyntaxError, Image.DecompressionBombError) as err:  # bad input, not a failed run
+        raise ValueError(f"mask {mask_path} is not a readable image ({_first_line(err)})") from None
     if size == stored and image.rotated:
         box = bbox_from_mask(arr)
         box = None if box is None else orient_box(box, image.orientation, stored)
@@ -383,6 +393,9 @@ def main(
     files = list_images(images_dir)
     boxes = read_bboxes(bboxes, files) if bboxes is not None else None
     masks_dir = Path(masks) if masks is not None else None
+    if masks_dir is not None and masks_dir.exists() and not masks_dir.is_dir():
+        raise ValueError(f"masks folder {masks_dir} is a file: --masks takes the folder holding one mask per "
+                         "image (--bboxes a JSON file)")
     if masks_dir is not None and not masks_dir.is_dir():
         raise FileNotFoundError(f"masks folder {masks_dir} does not exist")
     work_dir = Path(work_dir)

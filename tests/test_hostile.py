@@ -291,6 +291,41 @@ def test_boxes_far_outside_the_image_are_refused(tmp_path, capsys):
     one_error_line(capsys.readouterr().err, "bbox of a1.png", "more than one image size beyond")
 
 
+@pytest.mark.parametrize("width", [0.001, 1e-7, 3.9])
+def test_boxes_a_few_pixels_wide_are_refused(tmp_path, capsys, width):
+    d = photo_folder(tmp_path / "in")
+    boxes = tmp_path / "b.json"
+    boxes.write_text(json.dumps([[0, 0, 50, 50], [10, 10, 10 + width, 60], [0, 0, 50, 50]]))
+    argv = ["run", str(d), "-o", str(tmp_path / "out"), "--mode", "rays", "--bboxes", str(boxes)]
+    assert cli.main(argv) == 2
+    one_error_line(capsys.readouterr().err, "box 1 (a1.png)", "at least 4 px")
+    boxes.write_text(json.dumps([[0, 0, 50, 50], [10, 10, 14, 60], [0, 0, 50, 50]]))
+    assert len(images.read_bboxes(boxes, sorted(d.iterdir()))) == 3  # 4 px is enough
+
+
+def masks_with_text(folder: Path, name: str) -> None:
+    """Masks for a0..a2.png, ``name`` a text file."""
+    folder.mkdir()
+    for i in range(3):
+        Image.fromarray(np.full((96, 128), 255, np.uint8)).save(folder / f"a{i}.png")
+    (folder / name).write_text("not a mask")
+
+
+@pytest.mark.parametrize("option, make, words", [
+    ("--bboxes", lambda p: p.mkdir(), "is a folder: --bboxes takes a JSON file"),
+    ("--masks", lambda p: p.write_text("[]"), "is a file: --masks takes the folder"),
+    ("--masks", lambda p: masks_with_text(p, "a1.png"), "mask"),
+])
+def test_a_folder_where_a_file_is_expected_and_the_reverse(tmp_path, capsys, option, make, words):
+    d = photo_folder(tmp_path / "in")
+    make(tmp_path / "given")
+    argv = ["run", str(d), "-o", str(tmp_path / "out"), "--mode", "rays", option, str(tmp_path / "given")]
+    assert cli.main(argv) == 2
+    line = one_error_line(capsys.readouterr().err, "rayinit run: error:", str(tmp_path / "given"), words)
+    assert "does not exist" not in line
+    assert not (tmp_path / "out").exists()
+
+
 # ----------------------------------------------------------------------------------------------------
 # COLMAP binary models
 
