@@ -848,3 +848,37 @@ def test_the_work_folder_a_killed_run_left_on_a_full_tmpdir_is_removed(tmp_path,
     assert out.returncode == 0, out.stderr[-3000:]
     assert f"removed {stale}, the work folder of a run that was killed" in out.stderr
     assert list(tmpdir.iterdir()) == []
+
+
+# ----------------------------------------------------------------------------------------------------
+# output names and links
+
+
+def test_a_long_legal_output_name_works(tmp_path, tiny_model, capsys):
+    d = photo_folder(tmp_path / "in")
+    out = tmp_path / ("o" * 240)
+    argv = ["run", str(d), "-o", str(out), "--mode", "rays", "--no-refine", "--model", str(tiny_model), "-q"]
+    assert cli.main(argv) == 0, capsys.readouterr().err
+    assert (out / "transforms.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["in", out.name])
+    assert all(len(_temp_sibling(out, tag).name) <= 255 for tag in ("tmp", "old", "probe"))
+    pid = dead_pid()
+    left = tmp_path / _temp_sibling(out, "tmp").name.replace(f"-{os.getpid()}-", f"-{pid}-")
+    left.mkdir()
+    assert remove_leftovers(out) and not left.exists()  # what a killed run left is still found
+
+
+def test_an_output_that_is_a_link_to_an_empty_folder_is_written_through(tmp_path, tiny_model, capsys):
+    d = photo_folder(tmp_path / "in")
+    (tmp_path / "target").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "target")
+    argv = ["run", str(d), "-o", str(tmp_path / "link"), "--mode", "rays", "--no-refine", "--model",
+            str(tiny_model), "-q"]
+    assert cli.main(argv) == 0, capsys.readouterr().err
+    assert (tmp_path / "link").is_symlink() and (tmp_path / "target" / "transforms.json").is_file()
+    scene = workspace(tmp_path / "ws")
+    (tmp_path / "model").mkdir()
+    (tmp_path / "mlink").symlink_to(tmp_path / "model")
+    assert cli.main(["convert", str(scene), str(tmp_path / "mlink")]) == 0
+    assert (tmp_path / "mlink").is_symlink() and (tmp_path / "model" / "cameras.bin").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "link", "mlink", "model", "target", "ws"]

@@ -86,10 +86,31 @@ def _owner() -> str:
     return f"{_HOST}-{os.getpid()}"
 
 
+def _temp_parts(path: Path) -> tuple[str, str]:
+    """The name and suffix temporary siblings of ``path`` carry: the name itself, or where a temporary
+    name on it would pass the 255 bytes a file name may have, its start and a hash of it; the suffix
+    where it is short."""
+    name, suffix = path.name, path.suffix if len(os.fsencode(path.suffix)) <= 16 else ""
+    if len(os.fsencode(name)) > 200:
+        head = name
+        while len(os.fsencode(head)) > 160:
+            head = head[:-1]
+        name = f"{head}~{zlib.crc32(os.fsencode(name)):08x}"
+    return name, suffix
+
+
 def _temp_sibling(path: Path, tag: str) -> Path:
     """A hidden path beside ``path`` in the same folder, keeping its suffix (some writers need it), named
     after this process."""
-    return path.parent / f".{path.name}.{_owner()}-{uuid.uuid4().hex[:6]}.{tag}{path.suffix}"
+    name, suffix = _temp_parts(path)
+    return path.parent / f".{name}.{_owner()}-{uuid.uuid4().hex[:6]}.{tag}{suffix}"
+
+
+def through_links(path: str | os.PathLike) -> Path:
+    """``path``, or where it is a symlink, the path it points to: outputs are written through a link,
+    never over it (the user's link stays)."""
+    path = Path(path)
+    return Path(os.path.realpath(path)) if path.is_symlink() else path
 
 
 def _gone(host: str, pid: str) -> bool:
@@ -109,8 +130,8 @@ def remove_leftovers(path: str | os.PathLike) -> list[str]:
     """Remove the temporary siblings of ``path`` that killed processes of this machine left; where one
     had moved the old ``path`` aside and died before the new one was in, move the old one back. Returns
     one line per action."""
-    path = Path(path).absolute()
-    name, suffix = re.escape(path.name), re.escape(path.suffix)
+    path = through_links(path).absolute()
+    name, suffix = (re.escape(part) for part in _temp_parts(path))
     pattern = re.compile(rf"\.{name}\.{_TAG}-[0-9a-f]{{6}}\.(tmp|old|probe){suffix}")
     if not path.parent.is_dir():
         return []
@@ -195,7 +216,7 @@ def check_writable(path: str | os.PathLike, overwrite: bool = False) -> Path:
     """Raise FileExistsError if ``path`` exists (an empty folder does not count) and not ``overwrite``;
     ValueError if nothing can be created beside it (its nearest existing folder is read-only, or a file),
     checked by creating and removing a hidden folder there."""
-    path = Path(path)
+    path = through_links(path)
     if (path.exists() or path.is_symlink()) and not overwrite and not _is_empty_dir(path):
         raise FileExistsError(f"{path} already exists; pass --overwrite (overwrite=True) to replace it")
     parent = path.absolute().parent
@@ -216,11 +237,13 @@ def atomic_output(path: str | os.PathLike, overwrite: bool = False) -> Iterator[
     """Yield a temporary path (the block creates a file or a folder there) moved to ``path`` on success.
 
     Raises FileExistsError up front when ``path`` exists (an empty folder does not count) and not
-    ``overwrite``. If the block raises, the temporary output is removed and ``path`` is untouched. With
+    ``overwrite`` (a symlink: written through, at the path it points to, so the link stays). If the block
+    raises, the temporary output is removed and ``path`` is untouched. With
     ``overwrite``, the old output is replaced only once the new one is complete (files: one os.replace;
     folders: old moved aside, new moved in, old deleted). A full disk (or quota, or file-size limit)
     while the block writes raises ``DiskFull`` naming ``path`` and the file system.
     """
+    path = through_links(path)
     for line in remove_leftovers(path):
         log.warning("%s", line)
     path = check_writable(path, overwrite)
