@@ -241,7 +241,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                                 "method": method, "samples": samples, "device": device, "seed": seed,
                                 "unsupported": unsupported, "guidance": guidance,
                                 "steps": conf["predict"]["steps"]}}
-    with work_folder() as tmp:
+    with work_folder() as tmp, workspace.no_empty_torch_cache():
         work = Path(tmp)
         t0 = time.perf_counter()
         image_set = images.main(conf["images"], images_dir, work / "images", bboxes=bboxes, masks=masks)

@@ -1,5 +1,6 @@
-"""Room for a run's work folder, checked before SfM starts: pycolmap aborts the whole process (exit 134,
-no clean-up) when its SQLite database meets a full disk.
+"""The work folder's surroundings: room for it, checked before SfM starts (pycolmap aborts the whole
+process, exit 134, no clean-up, when its SQLite database meets a full disk), and no empty folder of
+torch's left beside it.
 
 The estimate is an upper bound from the number of images and the SIFT feature limit: each image's
 keypoints (6 float32) and descriptors (128 bytes) in two databases (SfM, and the matches the learned
@@ -9,7 +10,12 @@ pair (matches and verified inliers, 8 bytes a match), and room for SQLite's jour
 
 from __future__ import annotations
 
+import contextlib
+import getpass
 import os
+import re
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 from rayinit.io.atomic import free_bytes, mount_point, size_text
@@ -33,3 +39,30 @@ def check(work: str | os.PathLike, n_images: int, max_features: int) -> None:
         raise OSError(f"the work folder {work} needs up to {size_text(need)} for {n_images} images but its "
                       f"disk ({mount_point(Path(work))}) has {size_text(free)} free: free some space or set "
                       "TMPDIR to a folder on another disk")
+
+
+def torch_cache_dir() -> Path:
+    """Where torch puts its inductor cache by default (``torch._inductor.runtime.cache_dir_utils``, whose
+    import alone makes the folder, so named here as torch names it)."""
+    try:
+        user = getpass.getuser()
+    except (KeyError, ModuleNotFoundError, OSError):
+        user = f"uid_{os.getuid()}"
+    return Path(tempfile.gettempdir()) / ("torchinductor_" + re.sub(r'[\\/:*?"<>|]', "_", user))
+
+
+@contextlib.contextmanager
+def no_empty_torch_cache() -> Iterator[None]:
+    """Remove the empty ``$TMPDIR/torchinductor_<user>`` folder that torch makes at the first optimiser
+    step (guidance), unless it was there before or ``TORCHINDUCTOR_CACHE_DIR`` names the user's own."""
+    given = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    path = torch_cache_dir()
+    existed = path.exists()
+    try:
+        yield
+    finally:
+        if given is None and not existed:
+            with contextlib.suppress(OSError):
+                path.rmdir()  # only where empty: a cache torch filled stays
+            if os.environ.get("TORCHINDUCTOR_CACHE_DIR") == str(path):  # set by torch on the way
+                del os.environ["TORCHINDUCTOR_CACHE_DIR"]

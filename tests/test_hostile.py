@@ -882,3 +882,16 @@ def test_an_output_that_is_a_link_to_an_empty_folder_is_written_through(tmp_path
     assert cli.main(["convert", str(scene), str(tmp_path / "mlink")]) == 0
     assert (tmp_path / "mlink").is_symlink() and (tmp_path / "model" / "cameras.bin").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "link", "mlink", "model", "target", "ws"]
+
+
+def test_a_run_with_guidance_leaves_no_empty_torch_folder_in_tmpdir(tmp_path, tiny_model, shared_data):
+    d = tmp_path / "in"
+    d.mkdir()
+    for name in ("0001.jpg", "0002.jpg", "0003.jpg"):  # matches: guidance takes optimiser steps
+        shutil.copy(shared_data / "fox" / "images" / name, d / name)
+    (tmp_path / "tmp").mkdir()
+    argv = ["run", str(d), "-o", str(tmp_path / "out"), "--mode", "rays", "--fast", "--no-refine", "--model",
+            str(tiny_model), "-q"]
+    out = cli_with_tmpdir(argv, tmp_path / "tmp")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert list((tmp_path / "tmp").iterdir()) == []
