@@ -679,6 +679,14 @@ def test_convert_refuses_a_destination_that_overlaps_its_source(tmp_path, capsys
     assert cli.main(["convert", src, "elsewhere", "--overwrite"]) == 0  # the source itself is fine
 
 
+def test_a_destination_named_through_dot_dot_is_where_it_points(tmp_path, capsys, monkeypatch):
+    workspace(tmp_path / "ws")
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["convert", "ws", "model/missing/.."]) == 0, capsys.readouterr().err  # was EBUSY
+    assert (tmp_path / "model" / "cameras.bin").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model", "ws"]
+
+
 def test_convert_to_colmap_on_a_full_disk_fails_and_leaves_nothing(tmp_path, capsys, small_disk):
     ws = workspace(tmp_path / "ws")
     disk = small_disk(40 << 10)  # the model needs about 70 kB

@@ -107,10 +107,10 @@ def _temp_sibling(path: Path, tag: str) -> Path:
 
 
 def through_links(path: str | os.PathLike) -> Path:
-    """``path``, or where it is a symlink, the path it points to: outputs are written through a link,
-    never over it (the user's link stays)."""
+    """``path``, or where it is a symlink (or holds ".."), the path it stands for: outputs are written
+    through a link, never over it (the user's link stays), and never at a name like ``a/b/..``."""
     path = Path(path)
-    return Path(os.path.realpath(path)) if path.is_symlink() else path
+    return Path(os.path.realpath(path)) if path.is_symlink() or ".." in path.parts else path
 
 
 def _gone(host: str, pid: str) -> bool:
@@ -216,9 +216,9 @@ def check_writable(path: str | os.PathLike, overwrite: bool = False) -> Path:
     """Raise FileExistsError if ``path`` exists (an empty folder does not count) and not ``overwrite``;
     ValueError if nothing can be created beside it (its nearest existing folder is read-only, or a file),
     checked by creating and removing a hidden folder there."""
-    path = through_links(path)
+    given, path = path, through_links(path)
     if (path.exists() or path.is_symlink()) and not overwrite and not _is_empty_dir(path):
-        raise FileExistsError(f"{path} already exists; pass --overwrite (overwrite=True) to replace it")
+        raise FileExistsError(f"{given} already exists; pass --overwrite (overwrite=True) to replace it")
     parent = path.absolute().parent
     while not (parent.exists() or parent.is_symlink()):
         parent = parent.parent
@@ -227,7 +227,7 @@ def check_writable(path: str | os.PathLike, overwrite: bool = False) -> Path:
         probe.mkdir()
         probe.rmdir()
     except OSError as err:
-        raise ValueError(f"cannot write {path}: {parent} is not a writable folder "
+        raise ValueError(f"cannot write {given}: {parent} is not a writable folder "
                          f"({err.strerror or type(err).__name__})") from None
     return path
 
