@@ -309,6 +309,81 @@ def test_image_stage(tmp_path_factory, kinds, seed):
     assert {"good0.png", "good1.png"} <= set(s.names)
 
 
+def textured_image(seed: int, size=(64, 48)) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 255, (size[1], size[0], 3), dtype=np.uint8)
+
+
+def good_pair(d: Path) -> None:
+    for i in range(2):
+        Image.fromarray(textured_image(100 + i)).save(d / f"good{i}.png")
+
+
+name_bytes = st.binary(min_size=1, max_size=40).map(lambda b: b.replace(b"/", b"_").replace(b"\0", b"_"))
+
+
+@FUZZ
+@given(names=st.lists(name_bytes, min_size=1, max_size=3, unique=True),
+       suffix=st.sampled_from([b".png", b".JPG", b".webp"]))
+def test_image_stage_file_names_as_bytes(tmp_path_factory, names, suffix):
+    """Any bytes as a file name (not UTF-8, control characters, spaces, very long): each image is loaded
+    or skipped with a reason, nothing raises, and the good images stay."""
+    d = tmp_path_factory.mktemp("names")
+    good_pair(d)
+    made = []
+    for k, raw in enumerate(names):
+        name = raw[: 255 - len(suffix)] + suffix
+        if name.startswith(b".") or name in (b"good0.png", b"good1.png"):
+            continue
+        fmt = {b".png": "PNG", b".JPG": "JPEG", b".webp": "WEBP"}[suffix]
+        Image.fromarray(textured_image(k)).save(os.fsdecode(os.path.join(os.fsencode(d), name)), format=fmt)
+        made.append(os.fsdecode(name))
+    s = images.main(images.confs["fast"], d, tmp_path_factory.mktemp("work"))
+    assert {"good0.png", "good1.png"} <= set(s.names)
+    shown = {images.shown_name(n) for n in made}
+    assert set(s.names) | {x["name"] for x in s.skipped} == shown | {"good0.png", "good1.png"}
+    for name in s.names:
+        name.encode("utf-8")  # what is loaded can be written to transforms.json and COLMAP
+    assert len(set(s.work_names)) == len(s) and all(len(w) < 32 for w in s.work_names)
+
+
+PIXEL_MODES = ["1", "L", "P", "PA", "RGB", "RGBA", "CMYK", "YCbCr", "LA", "I;16", "I", "F", "RGBX"]
+FORMATS = {"PNG": ".png", "JPEG": ".jpg", "TIFF": ".tif", "WEBP": ".webp", "BMP": ".bmp"}
+
+
+@FUZZ
+@given(mode=st.sampled_from(PIXEL_MODES), fmt=st.sampled_from(sorted(FORMATS)), seed=st.integers(0, 100))
+def test_pixel_modes(tmp_path_factory, mode, fmt, seed):
+    """An image in any mode a format stores: processing copies are 8-bit RGB (or links to 8-bit RGB / L
+    originals), and the copy written to images/ is 8-bit 1 / 3 / 4 channels as nerfstudio and gsplat
+    read it."""
+    import cv2
+
+    from rayinit.export import copy_images
+
+    d = tmp_path_factory.mktemp("modes")
+    good_pair(d)
+    rgb = textured_image(seed, (80, 60))
+    img = Image.fromarray(rgb[:, :, 0].astype(np.int32) * 200).convert(mode) if mode in ("I", "I;16", "F") \
+        else Image.fromarray(rgb).convert(mode)
+    target = d / f"odd{FORMATS[fmt]}"
+    try:
+        img.save(target, format=fmt)
+    except (OSError, ValueError, KeyError):  # this format cannot hold this mode
+        return
+    s = images.main(images.confs["fast"], d, tmp_path_factory.mktemp("work"))
+    if target.name not in s.names:  # e.g. a mode-1 image that came out of one colour
+        assert [x["name"] for x in s.skipped] == [target.name]
+        return
+    for image in s:
+        with Image.open(image.work) as work:  # 8-bit RGB, or a link to an 8-bit RGB / grey original
+            assert work.mode in ("RGB", "L") and images.plain_8bit(image.work), (mode, fmt, work.mode)
+    dest = tmp_path_factory.mktemp("copies")
+    for copy in copy_images(s, np.arange(len(s)), dest):
+        stored = cv2.imread(str(copy), cv2.IMREAD_UNCHANGED)
+        assert stored is not None and stored.dtype == np.uint8, (mode, fmt, copy)
+        assert stored.ndim == 2 or stored.shape[2] in (3, 4), (mode, fmt, stored.shape)
+
+
 # ----------------------------------------------------------------------------------------------------
 # the commands
 
@@ -328,6 +403,90 @@ def test_synth_options(tmp_path_factory, capsys, scenes, views, seed, size, phot
         assert not out.exists()
     else:
         assert len(list(out.iterdir())) == scenes
+
+
+def files_of(folder: Path) -> dict[str, bytes]:
+    return {str(q.relative_to(folder)): q.read_bytes() for q in sorted(folder.rglob("*")) if q.is_file()}
+
+
+@pytest.fixture(scope="module")
+def convert_ws(tmp_path_factory) -> Path:
+    from test_hostile import workspace
+
+    return workspace(tmp_path_factory.mktemp("convert") / "ws", points=300)
+
+
+PARTS = ["ws", "images", "0.png", "sparse", "0", "transforms.json", "points3D.ply", "new", "new.json", ".."]
+SOURCES = ["ws", "ws/transforms.json", "ws/sparse/0", "ws/sparse/0/cameras.bin"]
+
+
+@FUZZ
+@given(src=st.sampled_from(SOURCES), parts=st.lists(st.sampled_from(PARTS), min_size=1, max_size=4),
+       text=st.booleans())
+def test_convert_source_and_destination_overlaps(convert_ws, capsys, monkeypatch, src, parts, text):
+    """Any DST built from the names of a workspace, with --overwrite: exit 0 or 2 (one line), and every
+    file the source had is still there, byte for byte, and reads as before."""
+    from rayinit.io import read_scene
+
+    root = convert_ws.parent
+    monkeypatch.chdir(root)
+    before, scene = files_of(convert_ws), read_scene(root / src)
+    dst = os.path.join(*parts)
+    rc = cli.main(["convert", src, dst, "--overwrite", *(["--text"] if text else [])])
+    err = capsys.readouterr().err
+    assert rc in (0, 2), err
+    if rc == 2:
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    after = files_of(convert_ws)
+    assert {k: after.get(k) for k in before} == before, (src, dst)
+    assert np.allclose(read_scene(root / src).cameras.R, scene.cameras.R)
+    for name in set(os.listdir(root)) - {"ws"}:  # what a successful convert wrote beside the workspace
+        (root / name).unlink() if (root / name).is_file() else __import__("shutil").rmtree(root / name)
+    for name in set(after) - set(before):  # ... or inside it, where that is allowed
+        (convert_ws / name).unlink()
+
+
+@pytest.fixture(scope="module")
+def tmpfs_factory(tmp_path_factory):
+    mounted = []
+
+    def make(size: int) -> Path:
+        d = tmp_path_factory.mktemp("disk")
+        out = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)],
+                             capture_output=True, text=True)
+        if out.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here: {out.stderr.strip()}")
+        mounted.append(d)
+        return d
+
+    yield make
+    for d in mounted:
+        subprocess.run(["umount", str(d)], check=True)
+
+
+@settings(FUZZ, max_examples=25)
+@given(pages=st.integers(1, 40), points=st.integers(0, 3000), kind=st.sampled_from(["model", "t.json"]),
+       text=st.booleans())
+def test_convert_onto_a_full_filesystem(tmp_path_factory, tmpfs_factory, capsys, pages, points, kind, text):
+    """convert onto a disk of 1-40 pages: exit 0 and an output that reads back, or exit 1 with one line
+    naming the full disk and nothing left on it."""
+    from test_hostile import workspace
+
+    from rayinit.io import read_scene
+
+    ws = workspace(tmp_path_factory.mktemp("full") / "ws", points=points)
+    disk = tmpfs_factory(pages * 4096)
+    rc = cli.main(["convert", str(ws), str(disk / kind), *(["--text"] if text else [])])
+    err = capsys.readouterr().err
+    if rc == 1:
+        assert len(err.strip().splitlines()) == 1 and "no space left" in err and str(disk) in err, err
+        assert list(disk.iterdir()) == []
+    else:
+        assert rc == 0, err
+        back = read_scene(disk / kind)
+        assert len(back) == 4 and (back.points is None if points == 0 else len(back.points) == points)
+    subprocess.run(["umount", str(disk)], check=True)
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4k", "tmpfs", str(disk)], check=True)  # for teardown
 
 
 def digest(folder: Path) -> str:
