@@ -231,7 +231,11 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
         from rayinit.models import check_device, check_model
 
         check_device(device)
-        check_model(model)  # a damaged file found now, not after SfM
+        try:  # a missing or damaged file found now, not after SfM
+            check_model(model)
+        except (FileNotFoundError, ValueError) as err:
+            hint = "; --mode sfm runs without the learned model" if mode == "auto" else ""
+            raise type(err)(f"{err}{hint}") from None
     timings: dict[str, float] = {}
     t_run = time.perf_counter()
     report: dict = {"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),

@@ -335,7 +335,7 @@ def test_fallback_when_sfm_fails(tmp_path, monkeypatch):
 def test_partial_registration_places_the_rest_by_similarity(tmp_path, monkeypatch):
     """6 fox views + 1 unrelated image: SfM registers the fox views (kept as they are), the unrelated image
     is placed from the (oracle) prediction through the similarity fitted on the 6 common views. Without
-    a model the run says how to proceed."""
+    a model the run says how to proceed, before it starts."""
     base = need_shared("fox")
     d = tmp_path / "in"
     d.mkdir()
@@ -354,9 +354,10 @@ def test_partial_registration_places_the_rest_by_similarity(tmp_path, monkeypatc
     gt.cameras.sizes = np.concatenate([gt.cameras.sizes, gt.cameras.sizes[i0:i0 + 1]])
     gt.cameras.dist = np.concatenate([gt.cameras.dist, gt.cameras.dist[i0:i0 + 1]])
     gt.cameras.models = [*gt.cameras.models, gt.cameras.models[i0]]
-    with pytest.raises(FileNotFoundError, match="SfM registered 6 of 7 images.*--mode sfm"):
+    with pytest.raises(FileNotFoundError, match="missing.safetensors.*--mode sfm"):  # before any stage
         run.main(d, tmp_path / "nomodel", mode="auto", model=str(tmp_path / "missing.safetensors"),
                  conf="fast")
+    assert not (tmp_path / "nomodel").exists()
     sfm_only = run.main(d, tmp_path / "sfm_only", mode="sfm", conf="fast")  # leaves the image out
     assert [r["source"] for r in sfm_only["images"]] == ["sfm"] * 6 + ["none"]
     validate_outputs(tmp_path / "sfm_only", FOX6)
