@@ -204,9 +204,6 @@ def read_bboxes(path: str | os.PathLike, files: list[Path]) -> list[np.ndarray]:
         if b.shape != (4,) or not np.isfinite(b).all() or b[2] <= b[0] or b[3] <= b[1]:
             raise ValueError(f"bbox file {path}: box {i} ({f.name}) must be [x0, y0, x1, y1] with x1 > x0, "
                              f"y1 > y0; got {box!r}")
-        if min(b[2] - b[0], b[3] - b[1]) < MIN_BOX_SIDE:
-            raise ValueError(f"bbox file {path}: box {i} ({f.name}) is {b[2] - b[0]:.3g} x {b[3] - b[1]:.3g} "
-                             f"pixels; a box needs at least {MIN_BOX_SIDE} px on each side")
         boxes.append(b)
     return boxes
 
@@ -453,6 +450,9 @@ def main(
             if box[0] < -W or box[1] < -H or box[2] > 2 * W or box[3] > 2 * H:
                 raise ValueError(f"bbox of {path.name} {boxes[k].tolist()} reaches more than one image size "
                                  f"beyond the {stored[0]} x {stored[1]} image")
+            if min(box[2] - box[0], box[3] - box[1]) < MIN_BOX_SIDE:
+                raise ValueError(f"bbox of {path.name} {boxes[k].tolist()} is {box[2] - box[0]:.3g} x "
+                                 f"{box[3] - box[1]:.3g} px; a box needs at least {MIN_BOX_SIDE} px a side")
             image.box = box / np.tile(image.scale, 2)
         elif masks_dir is not None:
             mask_path = _find_mask(masks_dir, path)

@@ -298,9 +298,9 @@ def test_boxes_a_few_pixels_wide_are_refused(tmp_path, capsys, width):
     boxes.write_text(json.dumps([[0, 0, 50, 50], [10, 10, 10 + width, 60], [0, 0, 50, 50]]))
     argv = ["run", str(d), "-o", str(tmp_path / "out"), "--mode", "rays", "--bboxes", str(boxes)]
     assert cli.main(argv) == 2
-    one_error_line(capsys.readouterr().err, "box 1 (a1.png)", "at least 4 px")
+    one_error_line(capsys.readouterr().err, "bbox of a1.png", "at least 4 px")
     boxes.write_text(json.dumps([[0, 0, 50, 50], [10, 10, 14, 60], [0, 0, 50, 50]]))
-    assert len(images.read_bboxes(boxes, sorted(d.iterdir()))) == 3  # 4 px is enough
+    assert images.main(FAST, d, tmp_path / "work", bboxes=boxes)[1].box is not None  # 4 px is enough
 
 
 def masks_with_text(folder: Path, name: str) -> None:
@@ -750,9 +750,12 @@ def test_a_huge_junk_file_is_refused_before_it_is_read(tmp_path):
         with open(d / name, "wb") as f:
             f.write(head)
         os.truncate(d / name, 2 << 30)
-    script = ("import json, resource; from rayinit import images; "
+    # peak memory from VmHWM: ru_maxrss of a child keeps the high-water mark of the (pytest) process it
+    # was forked from
+    script = ("import json, re; from rayinit import images; "
               "s = images.main(images.confs['fast'], 'in', 'work'); "
-              "print(json.dumps([s.skipped, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss]))")
+              "peak = int(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read())[1]); "
+              "print(json.dumps([s.skipped, peak]))")
     out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True,
                          timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert out.returncode == 0, out.stderr[-2000:]
