@@ -8,6 +8,7 @@ runs and the signal sweep are marked slow."""
 import hashlib
 import json
 import os
+import shutil
 import signal
 import struct
 import subprocess
@@ -441,7 +442,10 @@ def test_convert_source_and_destination_overlaps(convert_ws, capsys, monkeypatch
     assert {k: after.get(k) for k in before} == before, (src, dst)
     assert np.allclose(read_scene(root / src).cameras.R, scene.cameras.R)
     for name in set(os.listdir(root)) - {"ws"}:  # what a successful convert wrote beside the workspace
-        (root / name).unlink() if (root / name).is_file() else __import__("shutil").rmtree(root / name)
+        if (root / name).is_dir():
+            shutil.rmtree(root / name)
+        else:
+            (root / name).unlink()
     for name in set(after) - set(before):  # ... or inside it, where that is allowed
         (convert_ws / name).unlink()
 
