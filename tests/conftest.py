@@ -1,6 +1,8 @@
 """Test-wide settings: no network, deterministic threads, and where the shared data lives."""
 
 import os
+import subprocess
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -34,3 +36,25 @@ def tiny_model(tmp_path_factory) -> Path:
         p.data.add_(0.3 * torch.randn_like(p))
     weights, _ = save_model(model, tmp_path_factory.mktemp("model") / "tiny")
     return weights
+
+
+@pytest.fixture
+def small_disk():
+    """A factory of small file systems (tmpfs folders of a given size in bytes), unmounted after the test;
+    skips where mounting is not permitted (not root, or no tmpfs)."""
+    mounted = []
+
+    def make(size: int) -> Path:
+        d = Path(tempfile.mkdtemp(prefix="disk-"))
+        out = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)],
+                             capture_output=True, text=True)
+        if out.returncode != 0:
+            d.rmdir()
+            pytest.skip(f"cannot mount a tmpfs here: {out.stderr.strip() or out.returncode}")
+        mounted.append(d)
+        return d
+
+    yield make
+    for d in mounted:
+        subprocess.run(["umount", str(d)], check=True)
+        d.rmdir()

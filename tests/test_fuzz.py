@@ -450,28 +450,10 @@ def test_convert_source_and_destination_overlaps(convert_ws, capsys, monkeypatch
         (convert_ws / name).unlink()
 
 
-@pytest.fixture(scope="module")
-def tmpfs_factory(tmp_path_factory):
-    mounted = []
-
-    def make(size: int) -> Path:
-        d = tmp_path_factory.mktemp("disk")
-        out = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)],
-                             capture_output=True, text=True)
-        if out.returncode != 0:
-            pytest.skip(f"cannot mount a tmpfs here: {out.stderr.strip()}")
-        mounted.append(d)
-        return d
-
-    yield make
-    for d in mounted:
-        subprocess.run(["umount", str(d)], check=True)
-
-
 @settings(FUZZ, max_examples=25)
 @given(pages=st.integers(1, 40), points=st.integers(0, 3000), kind=st.sampled_from(["model", "t.json"]),
        text=st.booleans())
-def test_convert_onto_a_full_filesystem(tmp_path_factory, tmpfs_factory, capsys, pages, points, kind, text):
+def test_convert_onto_a_full_filesystem(tmp_path_factory, small_disk, capsys, pages, points, kind, text):
     """convert onto a disk of 1-40 pages: exit 0 and an output that reads back, or exit 1 with one line
     naming the full disk and nothing left on it."""
     from test_hostile import workspace
@@ -479,7 +461,7 @@ def test_convert_onto_a_full_filesystem(tmp_path_factory, tmpfs_factory, capsys,
     from rayinit.io import read_scene
 
     ws = workspace(tmp_path_factory.mktemp("full") / "ws", points=points)
-    disk = tmpfs_factory(pages * 4096)
+    disk = small_disk(pages * 4096)
     rc = cli.main(["convert", str(ws), str(disk / kind), *(["--text"] if text else [])])
     err = capsys.readouterr().err
     if rc == 1:
@@ -489,8 +471,6 @@ def test_convert_onto_a_full_filesystem(tmp_path_factory, tmpfs_factory, capsys,
         assert rc == 0, err
         back = read_scene(disk / kind)
         assert len(back) == 4 and (back.points is None if points == 0 else len(back.points) == points)
-    subprocess.run(["umount", str(disk)], check=True)
-    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4k", "tmpfs", str(disk)], check=True)  # for teardown
 
 
 def digest(folder: Path) -> str:

@@ -638,26 +638,6 @@ def workspace(folder: Path, n: int = 4, points: int = 1338) -> Path:
     return folder
 
 
-@pytest.fixture
-def small_disk(tmp_path):
-    """A factory of tmpfs folders of a given size in bytes (skips where mounting is not permitted)."""
-    mounted = []
-
-    def make(size: int, name: str = "disk") -> Path:
-        d = tmp_path / name
-        d.mkdir()
-        out = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)],
-                             capture_output=True, text=True)
-        if out.returncode != 0:
-            pytest.skip(f"cannot mount a tmpfs here: {out.stderr.strip()}")
-        mounted.append(d)
-        return d
-
-    yield make
-    for d in mounted:
-        subprocess.run(["umount", str(d)], check=True)
-
-
 @pytest.mark.parametrize("src, dst", [
     ("ws", "ws"),                                 # the source itself
     ("ws/transforms.json", "ws"),                 # holds it
