@@ -87,7 +87,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rayinit import __version__, align, confidence, export, images, refine, sfm
+from rayinit import __version__, align, confidence, export, images, refine, sfm, workspace
 from rayinit import features as features_stage
 from rayinit.io import check_writable
 from rayinit.io.atomic import remove_leftovers, remove_stale_work_folders, work_folder
@@ -231,9 +231,14 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
     if text:
         check_text_names(p.name for p in images.list_images(images_dir))
     if mode != "sfm":
-        from rayinit.models import check_device
+        from rayinit.models import check_device, check_model
 
         check_device(device)
+        try:  # a missing or damaged file found now, not after SfM
+            check_model(model)
+        except (FileNotFoundError, ValueError) as err:
+            hint = "; --mode sfm runs without the learned model" if mode == "auto" else ""
+            raise type(err)(f"{err}{hint}") from None
     timings: dict[str, float] = {}
     t_run = time.perf_counter()
     report: dict = {"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),
@@ -243,12 +248,13 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                                 "method": method, "samples": samples, "device": device, "seed": seed,
                                 "unsupported": unsupported, "guidance": guidance,
                                 "steps": conf["predict"]["steps"], "features": features}}
-    with work_folder() as tmp:
+    with work_folder() as tmp, workspace.no_empty_torch_cache():
         work = Path(tmp)
         t0 = time.perf_counter()
         image_set = images.main(conf["images"], images_dir, work / "images", bboxes=bboxes, masks=masks)
         timings["images"] = time.perf_counter() - t0
         n = len(image_set)
+        workspace.check(work, n, conf["sfm"]["max_num_features"])  # pycolmap aborts on a full disk
         resized = sum(tuple(im.work_size) != tuple(im.size) for im in image_set)
         rotated = sum(im.rotated for im in image_set)
         skipped = len(image_set.skipped)

@@ -2,12 +2,14 @@
 inputs and existing outputs alone and leaves nothing behind. Permission cases run in a subprocess as
 an unprivileged user (root reads everything)."""
 
+import contextlib
 import ctypes
 import json
 import os
 import resource
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -21,10 +23,18 @@ import torch
 from PIL import Image
 
 from rayinit import cli, convert, images, run, synth
-from rayinit.io import read_cameras_json, read_colmap, read_llff, read_transforms, write_colmap
-from rayinit.io.atomic import _temp_sibling, remove_leftovers
+from rayinit.io import (
+    read_cameras_json,
+    read_colmap,
+    read_llff,
+    read_transforms,
+    write_colmap,
+    write_transforms,
+)
+from rayinit.io.atomic import _HOST, _temp_sibling, remove_leftovers, size_text
 from rayinit.models import check_device, load_model
 from rayinit.scene import Cameras, Scene
+from rayinit.workspace import bytes_needed
 
 FAST = images.confs["fast"]
 
@@ -198,6 +208,19 @@ def test_garbage_and_truncated_model_files_are_one_line(tmp_path, tiny_model, ca
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("damage", ["garbage", "cut", "config"])
+def test_a_damaged_model_is_found_before_any_stage(tmp_path, tiny_model, capsys, damage):
+    bad = tmp_path / "bad.safetensors"
+    data = tiny_model.read_bytes()
+    bad.write_bytes({"garbage": os.urandom(300), "cut": data[: len(data) // 2], "config": data}[damage])
+    meta = tiny_model.with_suffix(".json").read_text()
+    bad.with_suffix(".json").write_text(meta if damage != "config" else '{"training": {}}')
+    d = photo_folder(tmp_path / "in")
+    assert cli.main(["run", str(d), "-o", str(tmp_path / "out"), "--model", str(bad)]) == 2  # auto mode
+    one_error_line(capsys.readouterr().err, "rayinit run: error:", "bad.")  # no stage line before it
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
 def test_a_device_this_machine_lacks_is_bad_input(tmp_path, capsys):
     d = photo_folder(tmp_path / "in")
@@ -266,6 +289,41 @@ def test_boxes_far_outside_the_image_are_refused(tmp_path, capsys):
             str(tmp_path / "b.json")]
     assert cli.main(argv) == 2
     one_error_line(capsys.readouterr().err, "bbox of a1.png", "more than one image size beyond")
+
+
+@pytest.mark.parametrize("width", [0.001, 1e-7, 3.9])
+def test_boxes_a_few_pixels_wide_are_refused(tmp_path, capsys, width):
+    d = photo_folder(tmp_path / "in")
+    boxes = tmp_path / "b.json"
+    boxes.write_text(json.dumps([[0, 0, 50, 50], [10, 10, 10 + width, 60], [0, 0, 50, 50]]))
+    argv = ["run", str(d), "-o", str(tmp_path / "out"), "--mode", "rays", "--bboxes", str(boxes)]
+    assert cli.main(argv) == 2
+    one_error_line(capsys.readouterr().err, "bbox of a1.png", "at least 4 px")
+    boxes.write_text(json.dumps([[0, 0, 50, 50], [10, 10, 14, 60], [0, 0, 50, 50]]))
+    assert images.main(FAST, d, tmp_path / "work", bboxes=boxes)[1].box is not None  # 4 px is enough
+
+
+def masks_with_text(folder: Path, name: str) -> None:
+    """Masks for a0..a2.png, ``name`` a text file."""
+    folder.mkdir()
+    for i in range(3):
+        Image.fromarray(np.full((96, 128), 255, np.uint8)).save(folder / f"a{i}.png")
+    (folder / name).write_text("not a mask")
+
+
+@pytest.mark.parametrize("option, make, words", [
+    ("--bboxes", lambda p: p.mkdir(), "is a folder: --bboxes takes a JSON file"),
+    ("--masks", lambda p: p.write_text("[]"), "is a file: --masks takes the folder"),
+    ("--masks", lambda p: masks_with_text(p, "a1.png"), "mask"),
+])
+def test_a_folder_where_a_file_is_expected_and_the_reverse(tmp_path, capsys, option, make, words):
+    d = photo_folder(tmp_path / "in")
+    make(tmp_path / "given")
+    argv = ["run", str(d), "-o", str(tmp_path / "out"), "--mode", "rays", option, str(tmp_path / "given")]
+    assert cli.main(argv) == 2
+    line = one_error_line(capsys.readouterr().err, "rayinit run: error:", str(tmp_path / "given"), words)
+    assert "does not exist" not in line
+    assert not (tmp_path / "out").exists()
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -481,7 +539,22 @@ def start_run(tmp_path: Path, tiny_model: Path, out: Path, mode: str = "auto") -
     # SIGINT back to its default: a shell's background job (e.g. CI started with `&`) ignores it, and a
     # Python started with SIGINT ignored installs no KeyboardInterrupt handler
     return subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=default_signals)
+
+
+def default_signals() -> None:
+    """SIGINT and SIGTERM at their defaults, whatever the suite was started with."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+@pytest.fixture
+def ctrl_c_raises():
+    """SIGINT raising KeyboardInterrupt in this process, as in a Python started from a terminal, also
+    where the suite was started with SIGINT ignored (a background job, nohup); restored afterwards."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
 
 
 def interrupt_at(proc: subprocess.Popen, marker: str, sig: int) -> tuple[int, str]:
@@ -529,8 +602,8 @@ def test_after_sigkill_the_next_run_removes_the_leftovers(tmp_path, tiny_model):
 
 @pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted"),
                                              (signal.SIGTERM, 143, "terminated")])
-def test_a_signal_that_a_library_turns_into_another_error_still_ends_as_one(monkeypatch, capsys, sig, code,
-                                                                             word):
+def test_a_signal_that_a_library_turns_into_another_error_still_ends_as_one(monkeypatch, capsys,
+                                                                             ctrl_c_raises, sig, code, word):
     """A signal that arrives while a pybind11 call converts its arguments reaches Python as a TypeError
     ("incompatible function arguments"); the command still ends as interrupted / terminated."""
 
@@ -544,3 +617,272 @@ def test_a_signal_that_a_library_turns_into_another_error_still_ends_as_one(monk
     assert cli.main(["run", "in", "-o", "out"]) == code
     assert capsys.readouterr().err.strip().splitlines()[-1] == f"rayinit run: {word}"
     assert signal.getsignal(signal.SIGTERM) is not cli._terminate
+
+
+# ----------------------------------------------------------------------------------------------------
+# convert: a destination that overlaps its source, full disks
+
+
+def workspace(folder: Path, n: int = 4, points: int = 1338) -> Path:
+    """A folder laid out as ``rayinit run`` writes it: images/, transforms.json + points3D.ply, sparse/0."""
+    photo_folder(folder / "images", names=[f"{i}.png" for i in range(n)], size=(64, 48))
+    scene = small_scene(folder / "images", [f"{i}.png" for i in range(n)])
+    for i in range(n):
+        Image.fromarray(textured(64, 48, i)).save(scene.images[i])
+    rng = np.random.default_rng(0)
+    scene.points = rng.normal(size=(points, 3)) + [0, 0, 5]
+    scene.colors = rng.integers(0, 255, (points, 3)).astype(np.uint8)
+    write_transforms(scene, folder / "transforms.json", ply_path=folder / "points3D.ply")
+    write_colmap(scene, folder / "sparse" / "0", image_root=folder / "images")
+    (folder / "report.json").write_text("{}")
+    return folder
+
+
+@pytest.mark.parametrize("src, dst", [
+    ("ws", "ws"),                                 # the source itself
+    ("ws/transforms.json", "ws"),                 # holds it
+    ("ws/transforms.json", "ws/transforms.json"),
+    ("ws", "ws/sparse/1"),                        # lies inside it
+    ("ws/sparse/0", "ws/images"),                 # would replace the images it points at
+    ("ws/sparse/0", "ws/sparse/0"),
+    ("ws/transforms.json", "ws/images/0.png"),
+    ("ws/transforms.json", "ws/points3D.ply"),    # its point file
+])
+def test_convert_refuses_a_destination_that_overlaps_its_source(tmp_path, capsys, monkeypatch, src, dst):
+    ws = workspace(tmp_path / "ws")
+    before = tree(ws)
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["convert", src, dst, "--overwrite"]) == 2
+    one_error_line(capsys.readouterr().err, "rayinit convert: error: DST", "choose another destination")
+    assert tree(ws) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ws"]
+    assert cli.main(["convert", src, "elsewhere", "--overwrite"]) == 0  # the source itself is fine
+
+
+def test_a_destination_named_through_dot_dot_is_where_it_points(tmp_path, capsys, monkeypatch):
+    workspace(tmp_path / "ws")
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["convert", "ws", "model/missing/.."]) == 0, capsys.readouterr().err  # was EBUSY
+    assert (tmp_path / "model" / "cameras.bin").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model", "ws"]
+
+
+def test_convert_to_colmap_on_a_full_disk_fails_and_leaves_nothing(tmp_path, capsys, small_disk):
+    ws = workspace(tmp_path / "ws")
+    disk = small_disk(40 << 10)  # the model needs about 70 kB
+    assert cli.main(["convert", str(ws), str(disk / "model")]) == 1
+    one_error_line(capsys.readouterr().err, "rayinit convert: error:", str(disk / "model"), "no space left",
+                   str(disk))
+    assert list(disk.iterdir()) == []
+
+
+def test_convert_to_json_on_a_full_disk_fails_and_leaves_nothing(tmp_path, capsys, small_disk):
+    ws = workspace(tmp_path / "ws", points=2000)
+    ply = (ws / "points3D.ply").stat().st_size
+    disk = small_disk(-(-ply // 4096) * 4096)  # room for the PLY, none for the json
+    for _ in range(2):  # the second time as the first: nothing was left to be "already there"
+        assert cli.main(["convert", str(ws), str(disk / "t.json")]) == 1
+        one_error_line(capsys.readouterr().err, "rayinit convert: error:", "t.json", "no space left")
+        assert list(disk.iterdir()) == []
+
+
+def test_a_disk_that_fills_while_the_colmap_model_is_written_is_one_line(tmp_path, tiny_model, capsys,
+                                                                        small_disk):
+    d = photo_folder(tmp_path / "in")
+    argv = ["run", str(d), "--mode", "rays", "--no-refine", "--model", str(tiny_model), "--fast", "-q"]
+    assert cli.main([*argv, "-o", str(tmp_path / "ok")]) == 0
+    capsys.readouterr()
+    first = [*(tmp_path / "ok" / "images").iterdir(), tmp_path / "ok" / "transforms.json"]
+    pages = sum(-(-p.stat().st_size // 4096) for p in first)  # what export writes before sparse/0
+    assert (tmp_path / "ok" / "sparse" / "0" / "images.bin").stat().st_size > 0
+    disk = small_disk((pages + 1) * 4096)
+    assert cli.main([*argv, "-o", str(disk / "out")]) == 1
+    err = capsys.readouterr().err  # after the warning that every pose is a guess, one error line
+    assert "Traceback" not in err and len([x for x in err.splitlines() if "error:" in x]) == 1, err
+    one_error_line(err.strip().splitlines()[-1], "rayinit run: error:", str(disk / "out"), "no space left",
+                   str(disk))
+    assert list(disk.iterdir()) == []
+
+
+# ----------------------------------------------------------------------------------------------------
+# file names, file sizes and pixel formats
+
+
+def test_a_file_name_that_is_not_utf8_is_skipped_with_a_warning(tmp_path, tiny_model, capsys):
+    d = photo_folder(tmp_path / "in")
+    bad = os.path.join(os.fsencode(d), b"bad\xff\xfe.png")
+    Image.fromarray(textured(128, 96, 7)).save(os.fsdecode(bad), format="PNG")
+    out = tmp_path / "out"
+    assert cli.main(["run", str(d), "-o", str(out), "--fast", "--model", str(tiny_model), "-q"]) == 0
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "skipped bad\\xff\\xfe.png: the file name is not valid UTF-8" in err
+    report = json.loads((out / "report.json").read_text())
+    assert [s["name"] for s in report["skipped"]] == ["bad\\xff\\xfe.png"]
+    assert sorted(p.name for p in (out / "images").iterdir()) == ["a0.png", "a1.png", "a2.png"]
+
+
+def test_a_huge_junk_file_is_refused_before_it_is_read(tmp_path):
+    """A multi-GB file named *.jpg (a JPEG header, then nothing: a sparse file) costs no memory."""
+    d = photo_folder(tmp_path / "in")
+    header = tmp_path / "h.jpg"
+    Image.fromarray(textured(64, 48, 9)).save(header)
+    for name, head in (("junk.jpg", header.read_bytes()), ("zeros.jpg", b"")):
+        with open(d / name, "wb") as f:
+            f.write(head)
+        os.truncate(d / name, 2 << 30)
+    # peak memory from VmHWM: ru_maxrss of a child keeps the high-water mark of the (pytest) process it
+    # was forked from
+    script = ("import json, re; from rayinit import images; "
+              "s = images.main(images.confs['fast'], 'in', 'work'); "
+              "peak = int(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read())[1]); "
+              "print(json.dumps([s.skipped, peak]))")
+    out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    skipped, peak_kb = json.loads(out.stdout.strip().splitlines()[-1])
+    assert peak_kb < 1 << 20, peak_kb  # KiB: well under the 2 GiB of each file
+    reasons = {s["name"]: s["reason"] for s in skipped}
+    assert set(reasons) == {"junk.jpg", "zeros.jpg"}
+    assert "more than 64 x 48 pixels can need" in reasons["junk.jpg"]
+
+
+@pytest.mark.parametrize("mode", ["CMYK", "P", "LA", "I;16", "RGB16"])
+def test_images_in_other_pixel_modes_are_written_as_8bit_rgb(tmp_path, tiny_model, mode):
+    """What images/ holds loads as nerfstudio and gsplat read it: 8-bit, 3 channels (or 1 / RGBA)."""
+    d = photo_folder(tmp_path / "in")
+    import cv2
+
+    rgb = textured(128, 96, 11)
+    if mode == "RGB16":  # a 48-bit PNG (PIL cannot write one)
+        cv2.imwrite(str(d / "odd.png"), rgb[:, :, ::-1].astype(np.uint16) * 257)
+    elif mode == "I;16":
+        Image.fromarray(rgb[:, :, 0].astype(np.uint16) * 257).save(d / "odd.png")
+    else:
+        img = Image.fromarray(rgb).convert(mode)
+        img.save(d / ("odd.jpg" if mode == "CMYK" else "odd.png"))
+    odd = next(d.glob("odd.*"))
+    run.main(d, tmp_path / "out", mode="rays", refine_poses=False, model=str(tiny_model), conf="fast",
+             unsupported="keep")
+    copy = tmp_path / "out" / "images" / odd.name
+    stored = cv2.imread(str(copy), cv2.IMREAD_UNCHANGED)  # as stored, no conversion (gsplat's imageio too)
+    assert stored.dtype == np.uint8 and stored.shape == (96, 128, 3), (stored.dtype, stored.shape)
+    with Image.open(copy) as written:
+        assert written.mode == "RGB"
+        pixels = np.asarray(written, dtype=np.float64)
+    with Image.open(odd) as original:
+        expected = np.asarray(images.to_rgb(original), dtype=np.float64)
+    assert np.abs(pixels - expected).mean() < 8  # the same colours (JPEG re-encoding of noise aside)
+    assert pixels.std() > 20
+    for name in ("a0.png", "a1.png"):  # plain files stay byte copies
+        assert (tmp_path / "out" / "images" / name).read_bytes() == (d / name).read_bytes()
+
+
+def test_processing_copy_names_neither_collide_nor_grow_too_long(tmp_path):
+    d = photo_folder(tmp_path / "in", names=("a0.png", "c.png.png"))
+    Image.fromarray(textured(128, 96, 3)).convert("P").save(d / "c.png")  # converted: once "c.png.png"
+    Image.fromarray(textured(128, 96, 4)).save(d / ("w" * 250 + ".webp"))  # 255 characters
+    s = images.main(FAST, d, tmp_path / "work")
+    assert s.skipped == []
+    assert s.names == ["a0.png", "c.png", "c.png.png", "w" * 250 + ".webp"]
+    assert len(set(s.work_names)) == 4 and all(len(name) < 16 for name in s.work_names)
+
+
+def test_a_decompression_bomb_is_one_warning_of_ours(tmp_path, caplog):
+    import zlib
+
+    d = photo_folder(tmp_path / "in")
+    data = bytearray((d / "a0.png").read_bytes())
+    data[16:24] = struct.pack(">II", 16_000, 16_000)  # 256 Mpx: over the limit, under PIL's error level
+    data[29:33] = struct.pack(">I", zlib.crc32(bytes(data[12:29])))
+    (d / "bomb.png").write_bytes(bytes(data))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        s = images.main(FAST, d, tmp_path / "work")
+    assert [w.message for w in caught if issubclass(w.category, Image.DecompressionBombWarning)] == []
+    assert [x["name"] for x in s.skipped] == ["bomb.png"] and "more than the limit" in s.skipped[0]["reason"]
+    assert [r.message for r in caplog.records if "bomb.png" in r.message] == [s.warnings[0]]
+
+
+# ----------------------------------------------------------------------------------------------------
+# a full $TMPDIR
+
+
+def cli_with_tmpdir(args: list[str], tmpdir: Path, timeout: int = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "TMPDIR": str(tmpdir), "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "rayinit.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def test_a_tmpdir_without_room_for_sfm_is_one_line_and_leaves_nothing(tmp_path, tiny_model, small_disk):
+    d = photo_folder(tmp_path / "in")
+    tmpdir = small_disk(1 << 20)
+    out = cli_with_tmpdir(["run", str(d), "-o", str(tmp_path / "out"), "--fast", "--model", str(tiny_model)],
+                          tmpdir)
+    assert out.returncode == 1, out.stderr[-3000:]
+    line = one_error_line(out.stderr.strip().splitlines()[-1], "rayinit run: error: the work folder",
+                          "needs up to", f"disk ({tmpdir})", "TMPDIR")
+    assert "Traceback" not in out.stderr and "[sfm]" not in out.stderr, out.stderr
+    assert f"needs up to {size_text(bytes_needed(3, 4096))} for 3 images" in line  # --fast: 4096 features
+    assert list(tmpdir.iterdir()) == [] and not (tmp_path / "out").exists()
+
+
+def test_the_work_folder_a_killed_run_left_on_a_full_tmpdir_is_removed(tmp_path, tiny_model, small_disk):
+    d = photo_folder(tmp_path / "in")
+    tmpdir = small_disk(48 << 20)
+    stale = tmpdir / f"rayinit-{_HOST}-{dead_pid()}-abc123"  # this machine, a process that is gone
+    stale.mkdir()
+    with open(stale / "database.db", "wb") as f, contextlib.suppress(OSError):
+        while True:  # fill the disk, as a run that pycolmap aborted does
+            f.write(b"\0" * (1 << 20))
+    out = cli_with_tmpdir(["run", str(d), "-o", str(tmp_path / "out"), "--mode", "rays", "--no-refine",
+                           "--fast", "--model", str(tiny_model), "-q"], tmpdir)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert f"removed {stale}, the work folder of a run that was killed" in out.stderr
+    assert list(tmpdir.iterdir()) == []
+
+
+# ----------------------------------------------------------------------------------------------------
+# output names and links
+
+
+def test_a_long_legal_output_name_works(tmp_path, tiny_model, capsys):
+    d = photo_folder(tmp_path / "in")
+    out = tmp_path / ("o" * 240)
+    argv = ["run", str(d), "-o", str(out), "--mode", "rays", "--no-refine", "--model", str(tiny_model), "-q"]
+    assert cli.main(argv) == 0, capsys.readouterr().err
+    assert (out / "transforms.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["in", out.name])
+    assert all(len(_temp_sibling(out, tag).name) <= 255 for tag in ("tmp", "old", "probe"))
+    pid = dead_pid()
+    left = tmp_path / _temp_sibling(out, "tmp").name.replace(f"-{os.getpid()}-", f"-{pid}-")
+    left.mkdir()
+    assert remove_leftovers(out) and not left.exists()  # what a killed run left is still found
+
+
+def test_an_output_that_is_a_link_to_an_empty_folder_is_written_through(tmp_path, tiny_model, capsys):
+    d = photo_folder(tmp_path / "in")
+    (tmp_path / "target").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "target")
+    argv = ["run", str(d), "-o", str(tmp_path / "link"), "--mode", "rays", "--no-refine", "--model",
+            str(tiny_model), "-q"]
+    assert cli.main(argv) == 0, capsys.readouterr().err
+    assert (tmp_path / "link").is_symlink() and (tmp_path / "target" / "transforms.json").is_file()
+    scene = workspace(tmp_path / "ws")
+    (tmp_path / "model").mkdir()
+    (tmp_path / "mlink").symlink_to(tmp_path / "model")
+    assert cli.main(["convert", str(scene), str(tmp_path / "mlink")]) == 0
+    assert (tmp_path / "mlink").is_symlink() and (tmp_path / "model" / "cameras.bin").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "link", "mlink", "model", "target", "ws"]
+
+
+def test_a_run_with_guidance_leaves_no_empty_torch_folder_in_tmpdir(tmp_path, tiny_model, shared_data):
+    d = tmp_path / "in"
+    d.mkdir()
+    for name in ("0001.jpg", "0002.jpg", "0003.jpg"):  # matches: guidance takes optimiser steps
+        shutil.copy(shared_data / "fox" / "images" / name, d / name)
+    (tmp_path / "tmp").mkdir()
+    argv = ["run", str(d), "-o", str(tmp_path / "out"), "--mode", "rays", "--fast", "--no-refine", "--model",
+            str(tiny_model), "-q"]
+    out = cli_with_tmpdir(argv, tmp_path / "tmp")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert list((tmp_path / "tmp").iterdir()) == []

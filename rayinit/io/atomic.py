@@ -11,6 +11,7 @@ the same machine removes them once that process is gone (``remove_leftovers``,
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import os
 import re
@@ -28,14 +29,88 @@ _HOST = f"{zlib.crc32(socket.gethostname().encode()) & 0xFFFF:04x}"
 _TAG = r"([0-9a-f]{4})-(\d{1,10})"  # machine, pid
 
 
+FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)  # no space, quota, a file-size limit
+
+
+def _nearest_existing(path: Path) -> Path:
+    path = Path(path).absolute()
+    while not (path.exists() or path == path.parent):
+        path = path.parent
+    return path
+
+
+def mount_point(path: Path) -> Path:
+    """The mount point of the file system holding ``path`` (or its nearest existing folder)."""
+    path = _nearest_existing(path).resolve()
+    while not os.path.ismount(path):
+        path = path.parent
+    return path
+
+
+def free_bytes(path: str | os.PathLike) -> int:
+    """Bytes an unprivileged writer can still use on the file system holding ``path`` (or its nearest
+    existing folder)."""
+    st = os.statvfs(_nearest_existing(Path(path)))
+    return st.f_bavail * st.f_frsize
+
+
+def size_text(n: float) -> str:
+    """``n`` bytes for people: "512 B", "3.4 MB", "1.2 GB"."""
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} GB"
+
+
+class DiskFull(OSError):
+    """The disk (or a quota or file-size limit) stopped a write of ``path``; ``str`` is one line naming the
+    file system and what is left on it."""
+
+    def __init__(self, path: str | os.PathLike, code: int = errno.ENOSPC, detail: str = "") -> None:
+        super().__init__(code, os.strerror(code), str(path))
+        self.path = Path(path)
+        self.detail = detail
+        try:  # now, before the partial output is removed
+            self.where = f" ({mount_point(self.path)}, {size_text(free_bytes(self.path))} free)"
+        except OSError:
+            self.where = ""
+
+    def __str__(self) -> str:
+        what = {errno.EDQUOT: "disk quota exceeded", errno.EFBIG: "file too large (a file-size limit)"}.get(
+            self.errno, "no space left on the disk")
+        return f"cannot write {self.path}: {what}{self.where}{self.detail}"
+
+
 def _owner() -> str:
     return f"{_HOST}-{os.getpid()}"
+
+
+def _temp_parts(path: Path) -> tuple[str, str]:
+    """The name and suffix temporary siblings of ``path`` carry: the name itself, or where a temporary
+    name on it would pass the 255 bytes a file name may have, its start and a hash of it; the suffix
+    where it is short."""
+    name, suffix = path.name, path.suffix if len(os.fsencode(path.suffix)) <= 16 else ""
+    if len(os.fsencode(name)) > 200:
+        head = name
+        while len(os.fsencode(head)) > 160:
+            head = head[:-1]
+        name = f"{head}~{zlib.crc32(os.fsencode(name)):08x}"
+    return name, suffix
 
 
 def _temp_sibling(path: Path, tag: str) -> Path:
     """A hidden path beside ``path`` in the same folder, keeping its suffix (some writers need it), named
     after this process."""
-    return path.parent / f".{path.name}.{_owner()}-{uuid.uuid4().hex[:6]}.{tag}{path.suffix}"
+    name, suffix = _temp_parts(path)
+    return path.parent / f".{name}.{_owner()}-{uuid.uuid4().hex[:6]}.{tag}{suffix}"
+
+
+def through_links(path: str | os.PathLike) -> Path:
+    """``path``, or where it is a symlink (or holds ".."), the path it stands for: outputs are written
+    through a link, never over it (the user's link stays), and never at a name like ``a/b/..``."""
+    path = Path(path)
+    return Path(os.path.realpath(path)) if path.is_symlink() or ".." in path.parts else path
 
 
 def _gone(host: str, pid: str) -> bool:
@@ -55,8 +130,8 @@ def remove_leftovers(path: str | os.PathLike) -> list[str]:
     """Remove the temporary siblings of ``path`` that killed processes of this machine left; where one
     had moved the old ``path`` aside and died before the new one was in, move the old one back. Returns
     one line per action."""
-    path = Path(path).absolute()
-    name, suffix = re.escape(path.name), re.escape(path.suffix)
+    path = through_links(path).absolute()
+    name, suffix = (re.escape(part) for part in _temp_parts(path))
     pattern = re.compile(rf"\.{name}\.{_TAG}-[0-9a-f]{{6}}\.(tmp|old|probe){suffix}")
     if not path.parent.is_dir():
         return []
@@ -79,16 +154,29 @@ def work_folder(prefix: str = "rayinit") -> tempfile.TemporaryDirectory:
     return tempfile.TemporaryDirectory(prefix=f"{prefix}-{_owner()}-")
 
 
+def _temp_folders() -> list[Path]:
+    """Where work folders go: $TMPDIR / $TEMP / $TMP as set, and the folder ``tempfile`` chose (which
+    passes over a $TMPDIR it cannot write a byte into: a full disk)."""
+    named = [os.environ[k] for k in ("TMPDIR", "TEMP", "TMP") if os.environ.get(k)]
+    out: list[Path] = []
+    for p in (*named, tempfile.gettempdir()):
+        with contextlib.suppress(OSError):
+            if Path(p).is_dir() and Path(p).resolve() not in [q.resolve() for q in out]:
+                out.append(Path(p))
+    return out
+
+
 def remove_stale_work_folders(prefix: str = "rayinit") -> list[str]:
     """Remove the work folders (``work_folder``) of killed processes of this machine; one line each."""
     pattern = re.compile(rf"{re.escape(prefix)}-{_TAG}-[a-z0-9_]+")
     done = []
-    with contextlib.suppress(OSError):
-        for p in sorted(Path(tempfile.gettempdir()).iterdir()):
-            m = pattern.fullmatch(p.name)
-            if m and p.is_dir() and not p.is_symlink() and _gone(m[1], m[2]):
-                shutil.rmtree(p, ignore_errors=True)
-                done.append(f"removed {p}, the work folder of a run that was killed (pid {m[2]})")
+    for folder in _temp_folders():
+        with contextlib.suppress(OSError):
+            for p in sorted(folder.iterdir()):
+                m = pattern.fullmatch(p.name)
+                if m and p.is_dir() and not p.is_symlink() and _gone(m[1], m[2]):
+                    shutil.rmtree(p, ignore_errors=True)
+                    done.append(f"removed {p}, the work folder of a run that was killed (pid {m[2]})")
     return done
 
 
@@ -128,9 +216,9 @@ def check_writable(path: str | os.PathLike, overwrite: bool = False) -> Path:
     """Raise FileExistsError if ``path`` exists (an empty folder does not count) and not ``overwrite``;
     ValueError if nothing can be created beside it (its nearest existing folder is read-only, or a file),
     checked by creating and removing a hidden folder there."""
-    path = Path(path)
+    given, path = path, through_links(path)
     if (path.exists() or path.is_symlink()) and not overwrite and not _is_empty_dir(path):
-        raise FileExistsError(f"{path} already exists; pass --overwrite (overwrite=True) to replace it")
+        raise FileExistsError(f"{given} already exists; pass --overwrite (overwrite=True) to replace it")
     parent = path.absolute().parent
     while not (parent.exists() or parent.is_symlink()):
         parent = parent.parent
@@ -139,7 +227,7 @@ def check_writable(path: str | os.PathLike, overwrite: bool = False) -> Path:
         probe.mkdir()
         probe.rmdir()
     except OSError as err:
-        raise ValueError(f"cannot write {path}: {parent} is not a writable folder "
+        raise ValueError(f"cannot write {given}: {parent} is not a writable folder "
                          f"({err.strerror or type(err).__name__})") from None
     return path
 
@@ -149,10 +237,13 @@ def atomic_output(path: str | os.PathLike, overwrite: bool = False) -> Iterator[
     """Yield a temporary path (the block creates a file or a folder there) moved to ``path`` on success.
 
     Raises FileExistsError up front when ``path`` exists (an empty folder does not count) and not
-    ``overwrite``. If the block raises, the temporary output is removed and ``path`` is untouched. With
+    ``overwrite`` (a symlink: written through, at the path it points to, so the link stays). If the block
+    raises, the temporary output is removed and ``path`` is untouched. With
     ``overwrite``, the old output is replaced only once the new one is complete (files: one os.replace;
-    folders: old moved aside, new moved in, old deleted).
+    folders: old moved aside, new moved in, old deleted). A full disk (or quota, or file-size limit)
+    while the block writes raises ``DiskFull`` naming ``path`` and the file system.
     """
+    path = through_links(path)
     for line in remove_leftovers(path):
         log.warning("%s", line)
     path = check_writable(path, overwrite)
@@ -165,6 +256,12 @@ def atomic_output(path: str | os.PathLike, overwrite: bool = False) -> Iterator[
         _fsync_path(tmp)
         check_writable(path, overwrite)
         _commit(tmp, path)
+    except OSError as err:
+        full = DiskFull(path, err.errno, getattr(err, "detail", "")) if err.errno in FULL_ERRNOS else None
+        _remove(tmp)
+        if full is not None:  # named after the output, not its temporary path
+            raise full from None
+        raise
     except BaseException:
         _remove(tmp)
         raise
