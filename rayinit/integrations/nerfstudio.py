@@ -85,7 +85,7 @@ class RayinitDataParserConfig(DataParserConfig):
     seed: int = 0
     """rayinit run --seed."""
     fast: bool = False
-    """rayinit run --fast: smaller processing copies, fewer features."""
+    """rayinit run --fast: smaller processing copies, SIFT with fewer features (unless --features)."""
     scale_factor: float = 1.0
     """How much to scale the camera origins by (as nerfstudio-data)."""
     scene_scale: float = 1.0

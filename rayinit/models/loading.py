@@ -29,9 +29,9 @@ from rayinit.models.reference import load_reference
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
 
-def _load_safetensors_model(weights: Path, device: str | torch.device) -> RayModel:
-    from safetensors.torch import load_file
-
+def _model_info(weights: Path) -> dict:
+    """The JSON beside a .safetensors model (its ``config`` checked); FileNotFoundError / ValueError naming
+    what is missing or wrong."""
     meta = weights.with_suffix(".json")
     if not weights.is_file():
         raise FileNotFoundError(f"model weights not found: {weights}")
@@ -40,10 +40,18 @@ def _load_safetensors_model(weights: Path, device: str | torch.device) -> RayMod
     info = read_json(meta, "model config")
     if not isinstance(info, dict) or not isinstance(info.get("config"), dict):
         raise ValueError(f"{meta}: no 'config' entry; not a rayinit model file")
+    return info
+
+
+def _load_safetensors_model(weights: Path, device: str | torch.device) -> RayModel:
+    from safetensors.torch import load_file
+
+    info = _model_info(weights)
     try:
         model = RayModel(info["config"])
     except (TypeError, KeyError, RuntimeError) as err:  # ValueError already names the entry
-        raise ValueError(f"{meta}: invalid model config ({type(err).__name__}: {err})") from None
+        raise ValueError(f"{weights.with_suffix('.json')}: invalid model config ({type(err).__name__}: {err})"
+                         ) from None
     try:
         state = load_file(str(weights))
     except Exception as err:  # safetensors raises SafetensorError (or OSError) for damaged files
@@ -98,14 +106,7 @@ def check_model(name_or_path: str | Path | RayModel = "default") -> None:
         return
     from safetensors import safe_open
 
-    meta = weights.with_suffix(".json")
-    if not weights.is_file():
-        raise FileNotFoundError(f"model weights not found: {weights}")
-    if not meta.is_file():
-        raise FileNotFoundError(f"model config not found: {meta} (written beside the weights by save_model)")
-    info = read_json(meta, "model config")
-    if not isinstance(info, dict) or not isinstance(info.get("config"), dict):
-        raise ValueError(f"{meta}: no 'config' entry; not a rayinit model file")
+    _model_info(weights)
     try:
         with safe_open(str(weights), "pt") as f:
             f.keys()
