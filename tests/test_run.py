@@ -314,8 +314,9 @@ def test_inthewild_all_scenes_both_modes(tmp_path, tiny_model):
 
 
 def test_fallback_when_sfm_fails(tmp_path, monkeypatch):
-    """3 wide-baseline turntable views: SfM gives nothing trusted, so every pose is the prediction's (here
-    the known cameras + 5 deg noise); the output is in the prediction's world and as accurate as it."""
+    """3 wide-baseline turntable views: SfM on SIFT gives nothing trusted, so every pose is the
+    prediction's (here the known cameras + 5 deg noise); the output is in the prediction's world and as
+    accurate as it. (XFeat + LighterGlue matches pose this triple, wrongly: README, "Which features".)"""
     base = need_shared("ethiopian_head")
     d = tmp_path / "in"
     d.mkdir()
@@ -323,7 +324,7 @@ def test_fallback_when_sfm_fails(tmp_path, monkeypatch):
         (d / name).symlink_to(base / "images" / name)
     gt = read_scene(base)
     monkeypatch.setattr(run, "predict", oracle(gt, deg=5.0))
-    report = run.main(d, tmp_path / "out", mode="auto")
+    report = run.main(d, tmp_path / "out", mode="auto", features="sift")
     assert report["sfm"]["registered"] == 0
     assert {r["source"] for r in report["images"]} <= {"rays", "rays+ba"}
     out = read_transforms(tmp_path / "out" / "transforms.json")

@@ -189,15 +189,16 @@ def test_fox_auto_mode_registers_all_by_sfm(tmp_path):
 
 
 def test_turntable_triple_gives_no_trusted_model(tmp_path):
-    """Three views 60-125 degrees apart on a turntable: the mapper may register them on the static
-    background with a handful of points; the trust rule rejects that, and --mode sfm fails clearly."""
+    """Three views 60-125 degrees apart on a turntable: on SIFT matches the mapper may register them on
+    the static background with a handful of points; the trust rule rejects that, and --mode sfm fails
+    clearly."""
     d = subset(tmp_path, "ethiopian_head", HEAD3)
     image_set = images.main(images.confs["default"], d, tmp_path / "work")
     result = sfm.main(sfm.confs["default"], image_set, tmp_path / "sfm")
     assert result.reconstruction is None and result.n_registered == 0 and not result.complete
     assert result.database.is_file()
     with pytest.raises(run.RunError, match="SfM built no usable model"):
-        run.main(d, tmp_path / "out", mode="sfm")
+        run.main(d, tmp_path / "out", mode="sfm", features="sift")
     assert not (tmp_path / "out").exists()
 
 
