@@ -55,8 +55,8 @@ def measure(label: str, image_set, work: Path, threads: int) -> dict | None:
     if base not in features.confs:
         return None
     kind = features.confs[base]["kind"]
-    if kind != "sift" and not all(features._importable(p) for p in features.PACKAGES[kind]):
-        return {"label": label, "skipped": f"needs {', '.join(features.PACKAGES[kind])}"}
+    if missing := features.missing_packages(base):
+        return {"label": label, "skipped": f"needs {', '.join(missing)}"}
     conf = {**sfm.confs["default"], "num_threads": threads, "features": base}
     db = work / f"{len(list(work.glob('*.db')))}.db"
     n_pairs = len(image_set) * (len(image_set) - 1) // 2

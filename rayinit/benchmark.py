@@ -344,25 +344,18 @@ def _database(image_set, work: Path, conf: dict, shared: dict) -> tuple[Path, fl
     from rayinit import sfm
 
     sfm.quiet_logs()
-    name = conf.get("features", "sift")
-    learned = stage.spec(name)["kind"] != "sift"
-    keys = ("camera_model", "single_camera") if learned else (
-        "max_num_features", "max_image_size", "first_octave", "camera_model", "single_camera")
-    extracted = json.dumps([name] + [conf[k] for k in keys])
+    extracted = stage.extraction_key(conf)
     matched = extracted + json.dumps(conf["two_view"], sort_keys=True)
     if matched not in shared:
         if extracted not in shared:
             path = work / f"features{len(shared)}.db"
             t0 = time.perf_counter()
-            if learned:
-                stage.learned_matches(name, conf, image_set, path)
-            else:
-                stage.extract_sift(conf, image_set, path)
+            stage.extract(conf, image_set, path)
             shared[extracted] = (path, time.perf_counter() - t0)
         path = work / f"matches{len(shared)}.db"
         shutil.copyfile(shared[extracted][0], path)
         t0 = time.perf_counter()
-        (stage.verify if learned else stage.match_sift)(conf, path)
+        stage.verified(conf, path)
         shared[matched] = (path, shared[extracted][1] + time.perf_counter() - t0)
     path, seconds = shared[matched]
     copy_path = work / f"db{len(list(work.glob('db*')))}"

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import json
 import os
 import time
 from pathlib import Path
@@ -78,21 +79,39 @@ def main(conf: dict, image_set: ImageSet, database: str | os.PathLike) -> dict[s
     """Features (``conf["features"]``, a name in ``confs``), matches and two-view verification of
     ``image_set`` into ``database`` (created); ``conf`` is an SfM conf (``rayinit.sfm.confs``: camera
     model, threads, seed, two-view options, SIFT settings). Returns seconds per step."""
-    name = conf.get("features", "sift")
-    timings: dict[str, float] = {}
+    return extract(conf, image_set, database) | verified(conf, database)
+
+
+def _learned(conf: dict) -> bool:
+    return spec(conf.get("features", "sift"))["kind"] != "sift"
+
+
+def extract(conf: dict, image_set: ImageSet, database: str | os.PathLike) -> dict[str, float]:
+    """The first half of ``main``, what depends on ``extraction_key`` alone: SIFT's extraction, or a
+    learned conf's extraction and raw matching of every pair. Returns seconds per step."""
+    if _learned(conf):
+        return learned_matches(conf["features"], conf, image_set, database)
     t0 = time.perf_counter()
-    if spec(name)["kind"] == "sift":
-        extract_sift(conf, image_set, database)
-        timings["extraction"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        match_sift(conf, database)
-        timings["matching"] = time.perf_counter() - t0  # SIFT matching and verification in one call
-        return timings
-    timings |= learned_matches(name, conf, image_set, database)
+    extract_sift(conf, image_set, database)
+    return {"extraction": time.perf_counter() - t0}
+
+
+def verified(conf: dict, database: str | os.PathLike) -> dict[str, float]:
+    """The second half of ``main`` on ``extract``'s database: SIFT's matching with its verification
+    ("matching"), or the verification of a learned conf's raw matches ("verification")."""
     t0 = time.perf_counter()
-    verify(conf, database)
-    timings["verification"] = time.perf_counter() - t0
-    return timings
+    if _learned(conf):
+        verify(conf, database)
+        return {"verification": time.perf_counter() - t0}
+    match_sift(conf, database)
+    return {"matching": time.perf_counter() - t0}
+
+
+def extraction_key(conf: dict) -> str:
+    """The settings of an SfM conf that ``extract`` depends on, as a string (equal keys, equal output)."""
+    keys = ("camera_model", "single_camera") if _learned(conf) else (
+        "max_num_features", "max_image_size", "first_octave", "camera_model", "single_camera")
+    return json.dumps([conf.get("features", "sift")] + [conf[k] for k in keys])
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -290,8 +309,7 @@ def _model(name: str):
     """The extractor + matcher of a learned conf, loaded once per process."""
     if name not in _MODELS:
         c = spec(name)
-        missing = [p for p in PACKAGES[c["kind"]] if not _importable(p)]
-        if missing:
+        if missing := missing_packages(name):
             raise RuntimeError(f"features {name!r} need the Python package(s) {', '.join(missing)}, which "
                                f"{'is' if len(missing) == 1 else 'are'} not installed (README, \"Which "
                                "features\"); --features sift, xfeat-lighterglue and xfeat-mnn work with the "
@@ -300,13 +318,17 @@ def _model(name: str):
     return _MODELS[name]
 
 
-def _importable(package: str) -> bool:
+def missing_packages(name: str) -> list[str]:
+    """The Python packages the conf ``name`` needs that are not installed (none for ``sift``)."""
     import importlib.util
 
-    try:
-        return importlib.util.find_spec(package) is not None
-    except (ImportError, ValueError):
-        return False
+    def importable(package: str) -> bool:
+        try:
+            return importlib.util.find_spec(package) is not None
+        except (ImportError, ValueError):
+            return False
+
+    return [p for p in PACKAGES.get(spec(name)["kind"], ()) if not importable(p)]
 
 
 @contextlib.contextmanager

@@ -5,7 +5,6 @@ only one OpenCV build is installed."""
 from __future__ import annotations
 
 import importlib.metadata
-import importlib.util
 import itertools
 import json
 import os
@@ -27,8 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
 FOX5 = ["0014.jpg", "0019.jpg", "0022.jpg", "0026.jpg", "0029.jpg"]
 # learned confs that run with the default set-up (the others need torchvision: README, "Which features")
-RUNNABLE = [name for name in features.LEARNED
-            if all(importlib.util.find_spec(p) for p in features.PACKAGES[features.confs[name]["kind"]])]
+RUNNABLE = [name for name in features.LEARNED if not features.missing_packages(name)]
 
 
 def _fox(tmp_path: Path, names: list[str]) -> Path:
