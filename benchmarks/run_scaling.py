@@ -193,6 +193,10 @@ def plot(rows: list[dict], path: Path) -> None:
     if "rays" in rows[0]:
         axes[0].plot(ns, [r["rays_stages"].get("predict", float("nan")) for r in rows], "o--",
                      label="  of which: prediction")
+    for name in rows[0].get("features", {}):
+        for ax, key in zip(axes, ("seconds", "peak_mb"), strict=True):
+            ax.plot(ns, [r["features"][name][key] for r in rows], "s-",
+                    label=f"rayinit run --features {name}")
     axes[0].set(xlabel="N images", ylabel="seconds", title="wall-clock time")
     axes[1].set(xlabel="N images", ylabel="MB", title="peak resident memory")
     for ax in axes:
