@@ -241,9 +241,12 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
     if text:
         check_text_names(p.name for p in images.list_images(images_dir))
     if mode != "sfm":
-        from rayinit.models import check_device, check_model
+        from rayinit.models import check_model
 
-        check_device(device)
+        if device != "cpu":  # torch's import (2 s) only where the learned model runs on something else
+            from rayinit.models import check_device
+
+            check_device(device)
         try:  # a missing or damaged file found now, not after SfM
             check_model(model)
         except (FileNotFoundError, ValueError) as err:

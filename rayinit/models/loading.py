@@ -15,38 +15,23 @@ import numpy as np
 import torch
 
 from rayinit.guidance import RayGuide, refine_cameras
-from rayinit.jsonfile import read_json
+
+# WEIGHTS_DIR and check_model lived here: importable from here still
+from rayinit.models.files import WEIGHTS_DIR, check_model, model_info, safetensors_path  # noqa: F401
 from rayinit.models.raymodel import (
     INTRINSICS,
     RayModel,
     load_state_dict_strict,
     prepare_inputs,
     rays_to_prediction,
-    strip_suffix,
 )
 from rayinit.models.reference import load_reference
-
-WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
-
-
-def _model_info(weights: Path) -> dict:
-    """The JSON beside a .safetensors model (its ``config`` checked); FileNotFoundError / ValueError naming
-    what is missing or wrong."""
-    meta = weights.with_suffix(".json")
-    if not weights.is_file():
-        raise FileNotFoundError(f"model weights not found: {weights}")
-    if not meta.is_file():
-        raise FileNotFoundError(f"model config not found: {meta} (written beside the weights by save_model)")
-    info = read_json(meta, "model config")
-    if not isinstance(info, dict) or not isinstance(info.get("config"), dict):
-        raise ValueError(f"{meta}: no 'config' entry; not a rayinit model file")
-    return info
 
 
 def _load_safetensors_model(weights: Path, device: str | torch.device) -> RayModel:
     from safetensors.torch import load_file
 
-    info = _model_info(weights)
+    info = model_info(weights)
     try:
         model = RayModel(info["config"])
     except (TypeError, KeyError, RuntimeError) as err:  # ValueError already names the entry
@@ -73,47 +58,6 @@ def check_device(device: str | torch.device) -> torch.device:
     return dev
 
 
-def _safetensors_path(name_or_path: str | Path) -> Path | None:
-    """The .safetensors file ``load_model`` would read for a path or shipped name (None: a reference
-    checkpoint); FileNotFoundError for an unknown name."""
-    path = Path(name_or_path)
-    if path.suffix == ".pth" or path.is_dir():
-        return None
-    stem = strip_suffix(path)
-    weights = stem.with_name(stem.name + ".safetensors")
-    if weights.is_file() or len(path.parts) > 1 or path.suffix:
-        return weights
-    weights = WEIGHTS_DIR / f"{path.name}.safetensors"
-    if not weights.is_file():
-        shipped = ", ".join(sorted(p.stem for p in WEIGHTS_DIR.glob("*.safetensors"))) or "none"
-        raise FileNotFoundError(
-            f"no model named {path.name!r}: {weights} (+ .json) does not exist (shipped models: {shipped}). "
-            "Pass the path of a model file (.safetensors + .json) or of a reference RayDiffusion checkpoint "
-            "folder (models/co3d_diffusion), or train one (scripts/train_default.sh, rayinit train)"
-        )
-    return weights
-
-
-def check_model(name_or_path: str | Path | RayModel = "default") -> None:
-    """What ``load_model`` checks, without building the model or reading its tensors (run before any
-    stage): the file exists, its config reads and the weights' header parses and fits the file."""
-    if isinstance(name_or_path, RayModel):
-        return
-    weights = _safetensors_path(name_or_path)
-    if weights is None:
-        if not Path(name_or_path).exists():
-            raise FileNotFoundError(f"reference checkpoint not found: {name_or_path}")
-        return
-    from safetensors import safe_open
-
-    _model_info(weights)
-    try:
-        with safe_open(str(weights), "pt") as f:
-            f.keys()
-    except Exception as err:  # SafetensorError (or OSError) for damaged files
-        raise ValueError(f"{weights}: not a readable .safetensors file ({err})") from None
-
-
 def load_model(name_or_path: str | Path | RayModel = "default",
                device: str | torch.device = "cpu") -> RayModel:
     """A model for inference, in eval mode on ``device``, from:
@@ -127,7 +71,7 @@ def load_model(name_or_path: str | Path | RayModel = "default",
     device = check_device(device)
     if isinstance(name_or_path, RayModel):
         return name_or_path.to(device).eval()
-    weights = _safetensors_path(name_or_path)
+    weights = safetensors_path(name_or_path)
     if weights is None:
         return load_reference(Path(name_or_path), device=device)
     return _load_safetensors_model(weights, device)

@@ -28,6 +28,7 @@ from rayinit.config_files import read_json_config
 from rayinit.models.backbones import DinoV2, build_backbone
 from rayinit.models.diffusion import Guide, NoiseScheduler, ddim_sample, ddpm_sample, predict_x0, project_rays
 from rayinit.models.dit import RayDiT
+from rayinit.models.files import strip_suffix
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "model"
 DINOV2_ENV = "RAYINIT_DINOV2_WEIGHTS"
@@ -372,12 +373,6 @@ def build_model(config: dict | str | Path, dinov2_weights: str | Path | None = N
 
 # ----------------------------------------------------------------------------------------------
 # checkpoints
-
-
-def strip_suffix(path: str | Path) -> Path:
-    """A model file's stem: ``x.safetensors`` or ``x.json`` -> ``x``; anything else as is."""
-    path = Path(path)
-    return path.with_suffix("") if path.suffix in (".safetensors", ".json") else path
 
 
 def save_model(model: RayModel, path: str | Path, training: dict | None = None) -> tuple[Path, Path]:
