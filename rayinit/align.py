@@ -156,8 +156,8 @@ def camera_intrinsics(camera) -> tuple[np.ndarray, np.ndarray]:
 
 
 def reconstruction_stats(rec, image_set) -> tuple[np.ndarray, np.ndarray]:
-    """Per image of ``image_set``: number of 2-D points with a 3-D point in ``rec`` and their mean
-    reprojection error (pixels of the model, NaN without observations)."""
+    """Per image of ``image_set``: number of 2-D points with a 3-D point in ``rec`` in front of the camera
+    and their mean reprojection error (pixels of the model, NaN without observations)."""
     n = len(image_set)
     obs, err = np.zeros(n, dtype=np.int64), np.full(n, np.nan)
     names = {name: i for i, name in enumerate(image_set.work_names)}
@@ -165,16 +165,17 @@ def reconstruction_stats(rec, image_set) -> tuple[np.ndarray, np.ndarray]:
     for im in rec.images.values():
         if not im.has_pose or im.name not in names:
             continue
-        i = names[im.name]
-        residuals = []
-        for p2d in im.points2D:
-            if p2d.has_point3D():
-                proj = im.project_point(points[p2d.point3D_id].xyz)
-                if proj is not None:
-                    residuals.append(np.linalg.norm(np.asarray(proj) - np.asarray(p2d.xy)))
-        obs[i] = len(residuals)
-        if residuals:
-            err[i] = float(np.mean(residuals))
+        seen = im.get_observation_points2D()
+        if not len(seen):
+            continue
+        X = np.array([points[p.point3D_id].xyz for p in seen])
+        xy = np.array([p.xy for p in seen])
+        proj = rec.cameras[im.camera_id].img_from_cam(im.cam_from_world() * X)  # NaN behind the camera
+        residuals = np.linalg.norm(proj - xy, axis=1)
+        residuals = residuals[np.isfinite(residuals)]
+        obs[names[im.name]] = len(residuals)
+        if len(residuals):
+            err[names[im.name]] = float(residuals.mean())
     return obs, err
 
 

@@ -13,7 +13,6 @@ in float64 numpy. Each pair is an exact inverse (tested).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0])  # flips camera y and z axes (its own inverse)
 OPENCV_TO_PYTORCH3D = np.diag([-1.0, -1.0, 1.0])  # flips camera x and y axes (its own inverse)
@@ -84,6 +83,8 @@ def nearest_rotation(M: np.ndarray) -> np.ndarray:
 
 def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) -> unit quaternions (N, 4) in COLMAP order (qw, qx, qy, qz), qw >= 0."""
+    from scipy.spatial.transform import Rotation  # here: scipy's import costs a run that never calls it
+
     q = Rotation.from_matrix(_batch(R, 2)).as_quat()  # x, y, z, w
     q = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
     return q * np.where(q[:, :1] < 0, -1.0, 1.0)
@@ -94,6 +95,8 @@ def qvec_to_rotmat(q: np.ndarray) -> np.ndarray:
     q = _batch(q, 1)
     if (np.linalg.norm(q, axis=1) < 1e-12).any():
         raise ValueError("zero-norm quaternion")
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_quat(np.concatenate([q[:, 1:], q[:, :1]], axis=1)).as_matrix()
 
 
