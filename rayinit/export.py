@@ -35,7 +35,6 @@ import logging
 import os
 import shutil
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +42,7 @@ import numpy as np
 import pycolmap
 from PIL import Image, ImageOps
 
-from rayinit import confidence
+from rayinit import confidence, drawing
 from rayinit.align import Solution, colmap_camera
 from rayinit.images import ImageSet, plain_8bit, to_rgb
 from rayinit.io import atomic_output, check_writable, write_transforms
@@ -250,11 +249,11 @@ def _robust_points(points: np.ndarray, colors: np.ndarray, centers: np.ndarray, 
     return points, colors
 
 
-def _thumbnail(path: Path, size: int) -> np.ndarray:
+def _thumbnail(path: Path, size: int) -> Image.Image:
     with Image.open(path) as img:
         img = ImageOps.exif_transpose(img).convert("RGB")
         img.thumbnail((size, size))
-        return np.asarray(img)
+        return img
 
 
 NO_POSE = "#7f7f7f"
@@ -273,11 +272,8 @@ def _level_counts(levels: list[str | None], write: np.ndarray) -> dict[str, str]
 
 def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray) -> None:
     """cameras.png: 3-D frustums of the posed images coloured by confidence with the points (left),
-    thumbnails (right); ``write`` marks the images written to the outputs."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
-
+    thumbnails with captions (right); ``write`` marks the images written to the outputs (dashed: left
+    out). Drawn with Pillow (``rayinit.drawing``)."""
     conf_all = confidence.assess(solution, image_set.names)
     levels = [c.level if c else None for c in conf_all]
     index = np.flatnonzero(solution.posed)
@@ -285,86 +281,53 @@ def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, wr
     D = _display_frame(cams.R, cams.centers)
     centers = cams.centers @ D.T
     points, colors = _robust_points(solution.points, solution.colors, solution.centers, conf["png_points"])
-    n = len(image_set)
-    cols = int(np.ceil(np.sqrt(n * 0.75))) if n > 3 else n
-    rows = int(np.ceil(n / cols))
-    fig = Figure(figsize=(17, 9), dpi=100)
-    FigureCanvasAgg(fig)
-    grid = fig.add_gridspec(1, 2, width_ratios=[1.25, 1.0], left=0.01, right=0.99, top=0.92, bottom=0.03,
-                            wspace=0.05)
-    ax = fig.add_subplot(grid[0], projection="3d")
-    if len(points):
-        p = points @ D.T
-        ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=colors / 255.0, s=4, alpha=0.85, linewidths=0,
-                   depthshade=False)
-    everything = np.concatenate([centers, (points @ D.T) if len(points) else centers])
-    lo, hi = everything.min(axis=0), everything.max(axis=0)
-    mid, half = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, 1e-9) * 1.05
-    depth = frustum_depth(centers, points @ D.T if len(points) else None, half)
-    for k, line in enumerate(frustum_lines(cams, depth)):
-        color = confidence.COLORS[levels[index[k]]]
-        q = line @ D.T
-        ax.plot(q[:, 0], q[:, 1], q[:, 2], color=color, linewidth=1.8,
-                linestyle="-" if write[index[k]] else "--")
-        ax.text(*centers[k], f" {index[k]}", color=color, fontsize=10, fontweight="bold")
-    ax.set_xlim(mid[0] - half, mid[0] + half)
-    ax.set_ylim(mid[1] - half, mid[1] + half)
-    ax.set_zlim(mid[2] - half, mid[2] + half)
-    ax.set_box_aspect((1, 1, 1))
-    ax.view_init(elev=22, azim=_viewer_azimuth(cams.R, D))
-    ax.set_xticklabels([])
-    ax.set_yticklabels([])
-    ax.set_zticklabels([])
-    legend = _level_counts(levels, write)
-    handles = [Line2D([0], [0], color=confidence.COLORS[v], lw=3, label=text) for v, text in legend.items()]
-    ax.legend(handles=handles, loc="upper left", fontsize=11, frameon=True, title="confidence")
-    n_sk = len(image_set.skipped)
-    unposed = n - len(index)
-    fig.suptitle(f"{n} images: {int(write.sum())} written, {len(index) - int(write.sum())} left out"
-                 + (f", {unposed} without pose" if unposed else "") + f"; {len(solution.points)} points"
-                 + (f"; {n_sk} skipped" if n_sk else ""), fontsize=14)
-    sub = grid[1].subgridspec(rows, cols, wspace=0.06, hspace=0.28)
+    p = points @ D.T
+    everything = np.concatenate([centers, p]) if len(p) else centers
+    half = max(float(np.max(everything.max(axis=0) - everything.min(axis=0))) / 2, 1e-9) * 1.05
+    depth = frustum_depth(centers, p if len(p) else None, half)
+    frustums = [drawing.Frustum(int(index[k]), line @ D.T, centers[k], confidence.COLORS[levels[index[k]]],
+                                bool(write[index[k]])) for k, line in enumerate(frustum_lines(cams, depth))]
+    img = drawing.canvas()
+    legend = [(confidence.COLORS[v], text) for v, text in _level_counts(levels, write).items()]
+    drawing.draw_view(img, frustums, p, colors, _viewer_azimuth(cams.R, D), 22.0, legend)
+    n, n_sk, unposed = len(image_set), len(image_set.skipped), len(image_set) - len(index)
+    written = int(write.sum())
+    drawing.draw_title(img, f"{n} images: {written} written, {len(index) - written} left out"
+                       + (f", {unposed} without pose" if unposed else "") + f"; {len(solution.points)} points"
+                       + (f"; {n_sk} skipped" if n_sk else ""))
+    captions = []
     for i, image in enumerate(image_set):
-        tax = fig.add_subplot(sub[i // cols, i % cols])
-        tax.imshow(_thumbnail(image.work, conf["thumbnail"]))
-        color = confidence.COLORS[levels[i]] if levels[i] else NO_POSE
-        for spine in tax.spines.values():
-            spine.set_color(color)
-            spine.set_linewidth(4)
-            spine.set_linestyle("-" if write[i] else "--")
-        tax.set_xticks([])
-        tax.set_yticks([])
         err = solution.errors[i] * float(np.mean(image.scale))
         detail = f"{err:.2f} px" if np.isfinite(err) else "no points"
-        name = image.name if len(image.name) <= 22 else image.name[:9] + "..." + image.name[-10:]
-        left = "" if write[i] else " (left out)"
-        tax.set_title(f"{i}: {name}{left}\n{confidence.describe(conf_all[i])}, {detail}", fontsize=8,
-                      color=color)
-    with warnings.catch_warnings():  # names in scripts the font lacks are drawn as boxes: no warning
-        warnings.filterwarnings("ignore", message="Glyph .* missing from font", category=UserWarning)
-        fig.savefig(path, format="png")
+        captions.append((f"{i}: {image.name}" + ("" if write[i] else " (left out)"),
+                         f"{confidence.describe(conf_all[i])}, {detail}"))
+    cells = drawing.layout(captions)
+    thumbs = [_thumbnail(image.work, conf["thumbnail"]) for image in image_set]
+    drawing.draw_thumbnails(img, thumbs, cells, [confidence.COLORS[v] if v else NO_POSE for v in levels],
+                            [bool(w) for w in write])
+    drawing.save_png(img, path)
 
 
 def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray) -> None:
     """cameras.html: the same scene, interactive (plotly, JavaScript embedded: opens offline); one legend
     entry per confidence level (click to hide), hover: source, evidence, error, written or left out."""
-    import plotly.graph_objects as go
+    import plotly.io
 
     conf_all = confidence.assess(solution, image_set.names)
     levels = [c.level if c else None for c in conf_all]
     index = np.flatnonzero(solution.posed)
     cams = original_cameras(solution, image_set, index)
     D = _display_frame(cams.R, cams.centers)
-    fig = go.Figure()
+    traces = []  # plotly figure as plain dicts, written unvalidated: graph_objects' checks cost 1 s a run
     points, colors = _robust_points(solution.points, solution.colors, solution.centers, conf["html_points"])
     everything = np.concatenate([cams.centers, points]) @ D.T
     half = max(float(np.max(everything.max(axis=0) - everything.min(axis=0))) / 2, 1e-9)
     depth = frustum_depth(cams.centers @ D.T, points @ D.T if len(points) else None, half)
     if len(points):
         p = points @ D.T
-        fig.add_trace(go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="markers", name="points",
-                                   marker={"size": 1.5, "color": [f"rgb({r},{g},{b})" for r, g, b in colors]},
-                                   hoverinfo="skip"))
+        traces.append({"type": "scatter3d", "x": p[:, 0], "y": p[:, 1], "z": p[:, 2], "mode": "markers",
+                       "name": "points", "hoverinfo": "skip",
+                       "marker": {"size": 1.5, "color": [f"rgb({r},{g},{b})" for r, g, b in colors]}})
     lines = frustum_lines(cams, depth)
     for level, label in _level_counts(levels, write).items():
         ks = [k for k in range(len(index)) if levels[index[k]] == level]
@@ -374,8 +337,9 @@ def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict, w
             xyz.append(np.full((1, 3), np.nan))
         q = np.concatenate(xyz)
         color = confidence.COLORS[level]
-        fig.add_trace(go.Scatter3d(x=q[:, 0], y=q[:, 1], z=q[:, 2], mode="lines", name=label,
-                                   legendgroup=level, line={"color": color, "width": 4}, hoverinfo="skip"))
+        traces.append({"type": "scatter3d", "x": q[:, 0], "y": q[:, 1], "z": q[:, 2], "mode": "lines",
+                       "name": label, "legendgroup": level, "line": {"color": color, "width": 4},
+                       "hoverinfo": "skip"})
         c = cams.centers[ks] @ D.T
         text = []
         for k in ks:
@@ -385,16 +349,17 @@ def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict, w
                         f"{confidence.describe(conf_all[i])}<br>source {SOURCE_LABELS[solution.sources[i]]}, "
                         + (f"{err:.2f} px, {solution.observations[i]} observations" if np.isfinite(err)
                            else "no points") + ("" if write[i] else "<br>left out of the outputs"))
-        fig.add_trace(go.Scatter3d(x=c[:, 0], y=c[:, 1], z=c[:, 2], mode="markers+text", legendgroup=level,
-                                   text=[str(index[k]) for k in ks], hovertext=text, hoverinfo="text",
-                                   marker={"size": 4, "color": color}, showlegend=False))
-    fig.update_layout(title=f"rayinit: {len(index)} of {len(image_set)} images posed, {int(write.sum())} "
-                            f"written; {len(solution.points)} points",
-                      scene={"aspectmode": "data", "xaxis": {"visible": False}, "yaxis": {"visible": False},
-                             "zaxis": {"visible": False}},
-                      margin={"l": 0, "r": 0, "t": 40, "b": 0},
-                      legend={"itemsizing": "constant", "title": {"text": "confidence"}})
-    fig.write_html(str(path), include_plotlyjs=True, full_html=True)
+        traces.append({"type": "scatter3d", "x": c[:, 0], "y": c[:, 1], "z": c[:, 2], "mode": "markers+text",
+                       "legendgroup": level, "text": [str(index[k]) for k in ks], "hovertext": text,
+                       "hoverinfo": "text", "marker": {"size": 4, "color": color}, "showlegend": False})
+    layout = {"title": {"text": f"rayinit: {len(index)} of {len(image_set)} images posed, {int(write.sum())} "
+                                f"written; {len(solution.points)} points"},
+              "scene": {"aspectmode": "data", "xaxis": {"visible": False}, "yaxis": {"visible": False},
+                        "zaxis": {"visible": False}},
+              "margin": {"l": 0, "r": 0, "t": 40, "b": 0},
+              "legend": {"itemsizing": "constant", "title": {"text": "confidence"}}}
+    plotly.io.write_html({"data": traces, "layout": layout}, str(path), include_plotlyjs=True,
+                         full_html=True, validate=False)
 
 
 # ----------------------------------------------------------------------------------------------------
