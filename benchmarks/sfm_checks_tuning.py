@@ -21,10 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from rayinit import benchmark, images, sfm, sfm_checks
+from rayinit import benchmark, features, images, sfm, sfm_checks
 from rayinit.data.splits import load_split
 from rayinit.io import read_scene
+from rayinit.matches import guidance_matches
 from rayinit.metrics import per_image_rotation_errors, rotation_angle_deg
+
+# the checks before the two-view evidence (commit acc1fb4): the "before" row of every summary
+PREVIOUS = {"min_observations": 30, "small_model": 3, "min_small_model_observations": 60, "two_view_pairs": 0,
+            "two_view_veto_deg": 0.0}
 
 
 def image_errors(rot: dict[int, np.ndarray], gt_R: np.ndarray) -> dict[int, float]:
@@ -34,14 +39,15 @@ def image_errors(rot: dict[int, np.ndarray], gt_R: np.ndarray) -> dict[int, floa
     return dict(zip(ids, errors.tolist(), strict=True))
 
 
-def collect(out: Path, n_views: list[int], draws: int, seed: int) -> None:
+def collect(out: Path, n_views: list[int], draws: int, seed: int, features_name: str) -> None:
     done = set()
     if out.is_file():
         done = {(r["scene"], r["n"], r["draw"]) for r in map(json.loads, out.read_text().splitlines())}
     sfm.quiet_logs()
     scenes = load_split("train_real").train
-    with open(out, "a") as log:
-        for k, folder in enumerate(scenes):
+    with open(out, "a") as log:  # scenes in a fixed shuffled order: a partial run covers every kind
+        for k in np.random.default_rng(0).permutation(len(scenes)).tolist():
+            folder = scenes[k]
             scene = read_scene(folder)
             for n in n_views:
                 for d in range(draws):
@@ -54,15 +60,16 @@ def collect(out: Path, n_views: list[int], draws: int, seed: int) -> None:
                         image_set = images.main(images.confs["default"], images_dir, work / "work")
                         order = np.argsort([scene.images[i].name for i in ids], kind="stable")
                         gt_R = scene.cameras.subset(ids).R[order]
-                        conf = {**sfm.confs["default"], "num_threads": 1}
+                        conf = {**sfm.confs["default"], "num_threads": 1, "features": features_name}
                         result = sfm.main(conf, image_set, work / "sfm", mapping=False)
+                        pairs = [p for p in guidance_matches(result.database, image_set) if p.verified]
                         rows = []
                         for name in sfm.strategies:
                             rec, _ = sfm.reconstruct(conf, image_set, result.database, work / name, name)
                             if rec is None:
                                 rows.append({"strategy": name, "image": None})
                                 continue
-                            stats = sfm_checks.image_stats(rec, image_set)
+                            stats = sfm_checks.image_stats(rec, image_set, pairs)
                             rot = sfm_checks.rotations(rec, image_set)
                             errors = image_errors(rot, gt_R)
                             rows += [{"strategy": name, "image": i, "error_deg": errors[i], **s,
@@ -76,15 +83,14 @@ def collect(out: Path, n_views: list[int], draws: int, seed: int) -> None:
                     print(folder.name, n, d, posed, flush=True)
 
 
-def _simulate(conf: dict, draw: list[dict], n: int, min_observations: int,
-              order: tuple) -> tuple[str | None, list[int]]:
+def _simulate(conf: dict, draw: list[dict], n: int, order: tuple) -> tuple[str | None, list[int]]:
     """The strategy and images ``--sfm auto`` would keep on one draw's evidence (strategies tried in
     ``order``, stopping once every image passes)."""
     evidence = []
     for name in order:
         rows = [r for r in draw if r["strategy"] == name and r["image"] is not None]
         evidence.append((name, {r["image"]: r for r in rows}, {r["image"]: np.array(r["R"]) for r in rows}))
-        chosen, checks, _ = sfm_checks.decide(conf, evidence, min_observations)
+        chosen, checks, _ = sfm_checks.decide(conf, evidence)
         kept = [i for i, c in checks.get(chosen, {}).items() if all(c.values())]
         if len(kept) == n:
             break
@@ -118,15 +124,16 @@ def scene_kinds(index: Path) -> dict[str, str]:
     return kinds
 
 
-def summary(out: Path) -> None:
+def summary(out: Path, features_name: str) -> None:
     rows = [json.loads(line) for line in out.read_text().splitlines()]
     draws: dict = {}
     for r in rows:
         draws.setdefault((r["scene"], r["n"], r["draw"]), []).append(r)
     print(f"{len(draws)} draws of {len({k[0] for k in draws})} training scenes")
-    base = sfm_checks.confs["default"]
-    variants = {"incremental, unchecked": None, "default": {}}
-    variants |= {f"min_observations={v}": {"min_observations": v} for v in (15, 60, 100)}
+    base = sfm_checks.for_features(features_name)
+    variants = {"incremental, unchecked": None, f"default for {features_name}": {},
+                "SIFT-tuned rule before the two-view evidence": {**sfm_checks.confs["default"], **PREVIOUS}}
+    variants |= {f"min_observations={v}": {"min_observations": v} for v in (15, 60, 100, 150)}
     variants |= {f"max_disagreement_deg={v}": {"max_disagreement_deg": v} for v in (2.0, 10.0, 1e9)}
     variants |= {f"small_model={k}, min {v}": {"small_model": k, "min_small_model_observations": v}
                  for k, v in ((0, 0), (2, 60), (3, 30), (3, 100), (4, 60))}
@@ -143,33 +150,68 @@ def summary(out: Path) -> None:
     variants |= {f"min_shared_points={v}": {"min_shared_points": v} for v in sfm_checks.LINKS}
     variants |= {f"no ties rule, nearest {a}": {"ties_to_first": False, "max_nearest_angle_deg": a}
                  for a in (60.0, 90.0)}
+    variants |= {f"two-view {k} pairs <= {d} deg, >= {f} points": {"two_view_pairs": k, "two_view_deg": d,
+                                                                    "two_view_min_observations": f}
+                 for k, d, f in ((1, 5.0, 10), (2, 5.0, 10), (1, 10.0, 10), (2, 10.0, 5), (1, 5.0, 0))}
+    variants |= {f"two-view {k} pairs, >= {m} inliers": {"two_view_pairs": k, "two_view_min_inliers": m}
+                 for k, m in ((1, 15), (2, 15), (1, 60))}
+    variants |= {f"two-view veto, {d} deg": {"two_view_veto_deg": d} for d in (10.0, 20.0, 30.0)}
+    variants |= {f"two-view veto {v}, 1 pair <= {d}": {"two_view_veto_deg": v, "two_view_pairs": 1,
+                                                       "two_view_deg": d}
+                 for v, d in ((20.0, 5.0), (20.0, 10.0), (30.0, 5.0))}
+    variants |= {f"veto 20, min_obs {m}{', 1 pair' if k else ''}":
+                 {"two_view_veto_deg": 20.0, "min_observations": m, "two_view_pairs": k}
+                 for m, k in ((15, 0), (15, 1), (20, 1), (60, 1), (100, 1))}
+    variants |= {f"min_observations={m}, nearest {a}": {"min_observations": m, "max_nearest_angle_deg": a}
+                 for m in (60, 100, 150, 200, 300) for a in (45.0, 60.0)}
+    variants |= {f"min_observations={v}": {"min_observations": v} for v in (200, 300)}
+    variants |= {f"veto 20, min_obs {m}, 1 pair, no small rule":
+                 {"two_view_veto_deg": 20.0, "min_observations": m, "two_view_pairs": 1, "small_model": 0}
+                 for m in (15, 20, 30)}
+    variants |= {f"veto 20, min_obs {m}, 1 pair, nearest {a}":
+                 {"two_view_veto_deg": 20.0, "min_observations": m, "two_view_pairs": 1,
+                  "max_nearest_angle_deg": a}
+                 for m in (30, 100, 150) for a in (45.0, 60.0)}
+    variants |= {f"wide points: {w} over {a} deg": {"min_tri_angle_deg": a, "min_wide_points": w}
+                 for a, w in ((4, 10), (4, 30), (8, 10), (8, 30))}
+    variants |= {f"min_obs {m}, {w} points over {a} deg": {"min_observations": m, "min_tri_angle_deg": a,
+                                                            "min_wide_points": w}
+                 for m, a, w in ((60, 4, 30), (100, 4, 30), (100, 8, 30), (60, 8, 30))}
+    variants |= {f"linked by 50, min_obs {m}": {"min_shared_points": 50, "min_observations": m}
+                 for m in (20, 30, 60, 100)}
+    variants |= {"linked by 50, no veto": {"min_shared_points": 50, "two_view_veto_deg": 0.0},
+                 "linked by 50, no two-view rule": {"min_shared_points": 50, "two_view_pairs": 0},
+                 "linked by 50, small rule": {"min_shared_points": 50, "small_model": 3}}
+    variants |= {"veto 20, 1 pair, no small rule": {"two_view_veto_deg": 20.0, "two_view_pairs": 1,
+                                                    "small_model": 0}}
     variants |= {"incremental only": {"order": ("incremental",)},
                  "incremental + fewview": {"order": ("incremental", "incremental_fewview")},
                  "global first": {"order": ("global", "global_fewview", "incremental",
                                             "incremental_fewview")}}
     kinds = scene_kinds(load_split("train_real").root / "INDEX.md")
     names = sorted(set(kinds.values()))
-    print(f"{'variant':<34} {'rot@15':>7} {'all posed':>9} {'posed':>6} {'wrong':>6} {'wrong %':>7}  "
+    print(f"{'variant':<34} {'rot@15':>7} {'all posed':>9} {'posed':>6} {'wrong':>6} {'wrong %':>7} "
+          f"{'score':>6}  "
           + "  ".join(f"{k[:12]:>12}" for k in names) + "   (rot@15 by kind)")
     for label, change in variants.items():
         good = pairs = all_posed = posed = wrong = 0
         by_kind = {k: [0, 0] for k in names}
         change = {"unchecked": True} if change is None else dict(change)
         order = change.pop("order", sfm.AUTO_ORDER)
-        min_obs = change.pop("min_observations", sfm.confs["default"]["min_observations"])
         for (scene, n, _), draw in draws.items():
             if change.get("unchecked"):
                 chosen = "incremental"
                 kept = [r["image"] for r in draw if r["strategy"] == chosen and r["image"] is not None]
             else:
-                chosen, kept = _simulate({**base, **change}, draw, n, min_obs, order)
+                chosen, kept = _simulate({**base, **change}, draw, n, order)
             g, p, w = _score(draw, chosen, kept)
             good, pairs, posed, wrong = good + g, pairs + n * (n - 1) // 2, posed + p, wrong + w
             by_kind[kinds[scene]][0] += g
             by_kind[kinds[scene]][1] += n * (n - 1) // 2
             all_posed += p == n
-        print(f"{label:<34} {100 * good / pairs:7.1f} {100 * all_posed / len(draws):9.1f} {posed:6d} "
-              f"{wrong:6d} {100 * wrong / max(posed, 1):7.1f}  "
+        rot, wrong_share = good / pairs, wrong / max(posed, 1)
+        print(f"{label:<34} {100 * rot:7.1f} {100 * all_posed / len(draws):9.1f} {posed:6d} "
+              f"{wrong:6d} {100 * wrong_share:7.1f} {100 * (rot - wrong_share):6.1f}  "
               + "  ".join(f"{100 * g / max(t, 1):12.1f}" for g, t in by_kind.values()))
 
 
@@ -180,10 +222,13 @@ if __name__ == "__main__":
     parser.add_argument("--n-views", type=int, nargs="+", default=[3, 5, 8])
     parser.add_argument("--draws", type=int, default=1)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--features", choices=features.NAMES, default="sift",
+                        help="features conf whose matches the strategies map; with --summary, whose checks "
+                        "conf is the base of the variants (default: sift)")
     parser.add_argument("--summary", action="store_true", help="summarise an existing --out file")
     args = parser.parse_args()
     if args.summary:
-        summary(args.out)
+        summary(args.out, args.features)
     else:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        collect(args.out, args.n_views, args.draws, args.seed)
+        collect(args.out, args.n_views, args.draws, args.seed, args.features)

@@ -7,10 +7,11 @@ image (COLMAP's default camera mode: photos may differ in size and zoom), model
 (also for rotated / downscaled processing copies), else COLMAP's 1.2 x the longer side. The largest
 model is kept; ``SfMResult.complete`` tells whether it holds every image.
 
-Trust rule: an image the mapper registered while seeing fewer than ``min_observations`` 3-D points is
-treated as unregistered (COLMAP can register from two-view geometry alone, or from a degenerate
-initial pair whose points were all filtered, e.g. a static background behind a turntable); with
-fewer than two trusted images the model counts as failed. Structure-less registration is off.
+Trust rule: every registered image is checked on its own evidence (``rayinit.sfm_checks``, with the
+thresholds of the features conf): an image that fails is treated as unregistered (COLMAP can register
+from two-view geometry alone, or from a degenerate initial pair whose points were all filtered, e.g. a
+static background behind a turntable); with fewer than two trusted images the model counts as failed.
+Structure-less registration is off.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from rayinit import features, sfm_checks
 from rayinit.align import Solution
 from rayinit.features import set_option
 from rayinit.images import ImageSet
+from rayinit.matches import guidance_matches
 
 log = logging.getLogger("rayinit")
 
@@ -53,9 +55,9 @@ _BASE = {"camera_model": "SIMPLE_RADIAL", "single_camera": False, "num_threads":
          # two-view verification: 10 inliers keep the pairs few-view strategies need; the default
          # strategies still ignore pairs under their own min_num_matches (15)
          "two_view": {"min_num_inliers": 10},
-         "strategy": "auto", "verify": True, "checks": sfm_checks.confs["default"],
-         # min_observations: a registered image seeing fewer 3-D points is not trusted
-         "min_observations": 30, "max_image_size": 3200, "first_octave": -1, "features": "sift"}
+         # checks: the rayinit.sfm_checks conf (None: the one of the features conf, sfm_checks.for_features)
+         "strategy": "auto", "verify": True, "checks": None,
+         "max_image_size": 3200, "first_octave": -1, "features": "sift"}
 confs = {
     "default": {**_BASE, "max_num_features": 8192},
     "fast": {**_BASE, "max_num_features": 4096},
@@ -70,8 +72,7 @@ confs = {
 def colmap_alone(conf: dict) -> dict:
     """``conf`` turned into COLMAP alone: incremental mapping with COLMAP's two-view and mapper
     thresholds, every registered image kept (no checks, no trust rule)."""
-    return {**conf, "strategy": "incremental", "verify": False, "min_observations": 0,
-            "two_view": {"min_num_inliers": 15}}
+    return {**conf, "strategy": "incremental", "verify": False, "two_view": {"min_num_inliers": 15}}
 
 
 def quiet_logs(level: int = 3) -> None:
@@ -166,16 +167,24 @@ def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path
     timings = dict(timings or {})
     names = AUTO_ORDER if conf["strategy"] == "auto" else (conf["strategy"],)
     candidates: list[sfm_checks.Candidate] = []
+    checks = conf["checks"] or sfm_checks.for_features(conf["features"])
+    t0 = time.perf_counter()
+    pairs = None
+    if conf["verify"]:  # the verified pairs, for the checks' two-view evidence
+        pairs = [p for p in guidance_matches(database, image_set) if p.verified]
+    timings["checks"] = time.perf_counter() - t0
     for name in names:
         t0 = time.perf_counter()
         rec, n_models = reconstruct(conf, image_set, database, work_dir / name, name)
         seconds = time.perf_counter() - t0
         timings[f"mapping_{name}"] = seconds
         candidates.append(sfm_checks.Candidate(name, rec, n_models, seconds))
+        t0 = time.perf_counter()
         if conf["verify"]:
-            choice = sfm_checks.choose(conf["checks"], candidates, image_set, conf["min_observations"])
+            choice = sfm_checks.choose(checks, candidates, image_set, pairs)
         else:
             choice = sfm_checks.unchecked(candidates[-1], image_set)
+        timings["checks"] += time.perf_counter() - t0
         if choice.complete:  # auto tries the next strategy only while images are left out
             break
     timings["mapping"] = sum(c.seconds for c in candidates)

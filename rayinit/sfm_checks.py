@@ -3,7 +3,13 @@
 A candidate is the model one mapping strategy built on the shared database. Every registered image of
 a candidate is checked on its own evidence (``image_stats``, ``decide``):
 
-- ``observations``: it sees at least ``min_observations`` 3-D points;
+- ``observations``: it sees at least ``min_observations`` 3-D points, or, where it sees fewer (but at
+  least ``two_view_min_observations``), the model agrees with the two-view geometry of its pairs: at
+  least ``two_view_pairs`` of its verified pairs with another image of the model give a relative
+  rotation (essential matrix of the pair's own inliers under the model's intrinsics,
+  ``two_view_agreement``) within ``two_view_deg`` of the model's, and none is further off. Few points
+  but the pairs' own geometry confirmed is a pose that rests on evidence (a calibrated lab capture
+  whose five images see 14-25 points each was rejected by the points count alone);
 - ``reprojection``: their mean reprojection error is at most ``max_reprojection_px``;
 - ``cheirality``: at least ``min_in_front`` of them lie in front of the camera;
 - ``triangulation``: at least ``min_wide_points`` of them are triangulated from rays at least
@@ -14,6 +20,9 @@ a candidate is checked on its own evidence (``image_stats``, ``decide``):
 - ``linked``: it belongs to the largest group of images linked by pairs that share at least
   ``min_shared_points`` 3-D points (a global mapper can place two unlinked groups relative to each
   other on rotations alone, and get that wrong);
+- ``two_view``: with ``two_view_veto_deg``, no more of its verified pairs contradict the model (their
+  two-view rotation more than ``two_view_veto_deg`` off) than confirm it (a model that a mapper built
+  from a few wrong geometries contradicts the image's other pairs);
 
 A model of at most ``small_model`` passing images rests on one or a few two-view geometries: where a
 permissive mapper built it (``small_model_strategies``: the few-view and global ones, which start and
@@ -34,7 +43,9 @@ fallback. ``report`` records, per image, which strategy posed it and the outcome
 candidate how many images it registered and passed.
 
 The thresholds were set on sparse draws of the training scenes of ``configs/splits/train_real.json``
-(``benchmarks/sfm_checks_tuning.py`` replays the rule on every strategy's evidence). One exception,
+(``benchmarks/sfm_checks_tuning.py`` replays the rule on every strategy's evidence, per features conf:
+``for_features``), choosing the variant with the highest rot@15 among those with fewer wrong images
+than the rule it replaces (BENCHMARKS.md section 8). One exception,
 stated in BENCHMARKS.md section 4: ``ties_to_first`` and ``max_nearest_angle_deg`` 90 (from 60) were
 prompted by one validation draw (nerd_maryRose, N = 8: a correct COLMAP pose of a top-down view whose
 SIFT matches span 84 deg, and three mappers that all disagree); on the training evidence they are
@@ -49,19 +60,32 @@ from dataclasses import dataclass, field
 import numpy as np
 import pycolmap
 
+from rayinit import two_view
 from rayinit.align import NONE, Solution, reconstruction_stats, solution_from_reconstruction
 from rayinit.images import ImageSet
+from rayinit.matches import PairMatches
 from rayinit.metrics import rotation_angle_deg
 from rayinit.refine import linked_components
 
-confs = {
-    "default": {"max_reprojection_px": 2.0, "min_in_front": 0.99, "min_tri_angle_deg": 2.0,
-                "min_wide_points": 10, "max_nearest_angle_deg": 90.0,
-                "max_disagreement_deg": 10.0, "disagreement": "vote", "ties_to_first": True,
-                "small_model": 3, "min_small_model_observations": 60,
-                "small_model_strategies": ("incremental_fewview", "global", "global_fewview"),
-                "min_shared_points": 15},
+_SIFT = {
+    "min_observations": 20, "max_reprojection_px": 2.0, "min_in_front": 0.99, "min_tri_angle_deg": 2.0,
+    "min_wide_points": 10, "max_nearest_angle_deg": 90.0,
+    "max_disagreement_deg": 10.0, "disagreement": "vote", "ties_to_first": True,
+    # the small-model rule (off: the two-view veto below does its job on direct evidence)
+    "small_model": 0, "min_small_model_observations": 60,
+    "small_model_strategies": ("incremental_fewview", "global", "global_fewview"),
+    "min_shared_points": 15,
+    # an image seeing fewer than min_observations points passes that check where at least
+    # two_view_pairs of its pairs (>= two_view_min_inliers verified inliers) have a two-view relative
+    # rotation within two_view_deg of the model's, none is further off, and it sees at least
+    # two_view_min_observations points (0 pairs: off)
+    "two_view_pairs": 1, "two_view_deg": 5.0, "two_view_min_inliers": 30, "two_view_min_observations": 10,
+    # two_view_veto_deg: an image fails where more of its pairs are off by more than this than within
+    # it (0: off)
+    "two_view_veto_deg": 20.0,
 }
+# per features conf (rayinit.features); "default" for the others (for_features)
+confs = {"default": _SIFT, "sift": _SIFT}
 TRI_ANGLES = (1, 2, 4, 8)  # degrees: image_stats counts points triangulated at least this wide
 LINKS = (5, 15, 50)  # shared 3-D points: image_stats groups images linked by at least this many
 
@@ -92,25 +116,22 @@ class Choice:
         return bool(self.solution.posed.all())
 
 
-def image_stats(rec: pycolmap.Reconstruction, image_set: ImageSet) -> dict[int, dict]:
+def for_features(name: str) -> dict:
+    """The checks' conf for the matches of the features conf ``name`` (``confs``: its own thresholds where
+    they were tuned on its evidence, else ``default``)."""
+    return confs.get(name, confs["default"])
+
+
+def image_stats(rec: pycolmap.Reconstruction, image_set: ImageSet,
+                pairs: list[PairMatches] | None = None) -> dict[int, dict]:
     """Per registered image (index in ``image_set``): observations (2-D points with a 3-D point), their
     mean reprojection error (px), share in front of the camera, how many have a triangulation angle
     (largest angle between two of the point's viewing rays) of at least 1, 2, 4 and 8 degrees, the
     median over its points of the angle to the nearest other view of the point (the baseline across
-    which the point was matched), and the rank of its linked group (``_group_ranks``)."""
+    which the point was matched), the rank of its linked group (``_group_ranks``) and, with the
+    verified ``pairs``, its agreement with their two-view geometries (``two_view_agreement``)."""
     names = {name: i for i, name in enumerate(image_set.work_names)}
-    centers = {im.image_id: im.projection_center() for im in rec.images.values() if im.has_pose}
-    angle_of: dict[int, float] = {}
-    nearest: dict[tuple[int, int], float] = {}  # (point id, image id) -> angle to the nearest other view
-    for pid, point in rec.points3D.items():
-        ids = [el.image_id for el in point.track.elements if el.image_id in centers]
-        rays = np.array([centers[i] for i in ids]) - point.xyz
-        rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
-        angles = np.degrees(np.arccos(np.clip(rays @ rays.T, -1.0, 1.0)))
-        angle_of[pid] = float(angles.max()) if len(ids) > 1 else 0.0
-        np.fill_diagonal(angles, np.inf)
-        for k, image_id in enumerate(ids):
-            nearest[pid, image_id] = float(angles[k].min()) if len(ids) > 1 else 0.0
+    angle_of, nearest = _track_angles(rec)
     groups = {k: _group_ranks(rec, k) for k in LINKS}
     _, reprojection = reconstruction_stats(rec, image_set)
     out = {}
@@ -131,7 +152,61 @@ def image_stats(rec: pycolmap.Reconstruction, image_set: ImageSet) -> dict[int, 
             if ids else 0.0,
             **{f"group_rank_{k}": groups[k][im.image_id] for k in LINKS},
         }
+    if pairs is not None:
+        for i, found in two_view_agreement(rec, image_set, pairs).items():
+            out[i]["two_view"] = found
     return out
+
+
+def two_view_agreement(rec: pycolmap.Reconstruction, image_set: ImageSet,
+                       pairs: list[PairMatches]) -> dict[int, list[list[float]]]:
+    """Per registered image (index in ``image_set``): [angle (deg), inliers] for every verified pair with
+    another registered image whose matches give a relative pose (``two_view.relative_poses`` under the
+    model's own intrinsics, at least 15 inliers): the angle between that relative rotation and the
+    model's (world-to-camera rotations R_j R_i^T). A model that agrees with the pairs' own geometries
+    rests on them, however few of its points an image sees."""
+    names = {name: i for i, name in enumerate(image_set.work_names)}
+    K = np.tile(np.eye(3), (len(image_set), 1, 1))
+    rot = rotations(rec, image_set)
+    for im in rec.images.values():
+        if im.has_pose and im.name in names:
+            K[names[im.name]] = rec.cameras[im.camera_id].calibration_matrix()
+    usable = [p for p in pairs if p.i in rot and p.j in rot]
+    out: dict[int, list[list[float]]] = {i: [] for i in rot}
+    for r in two_view.relative_poses(usable, K, {"min_inliers": 15}):
+        angle = float(rotation_angle_deg((rot[r.j] @ rot[r.i].T) @ r.R.T))
+        for i in (r.i, r.j):
+            out[i].append([round(angle, 3), r.inliers])
+    return out
+
+
+def _track_angles(rec: pycolmap.Reconstruction) -> tuple[dict[int, float], dict[tuple[int, int], float]]:
+    """Per 3-D point: its triangulation angle (the largest angle between two of its viewing rays, deg);
+    per (point id, image id) of its track: the angle to the nearest other view of the point (0 for a
+    single view). Tracks of one length at a time, as arrays."""
+    centers = {im.image_id: im.projection_center() for im in rec.images.values() if im.has_pose}
+    tracks: dict[int, list[tuple[int, list[int]]]] = {}
+    for pid, point in rec.points3D.items():
+        ids = [el.image_id for el in point.track.elements if el.image_id in centers]
+        tracks.setdefault(len(ids), []).append((pid, ids))
+    angle_of: dict[int, float] = {}
+    nearest: dict[tuple[int, int], float] = {}
+    for length, group in tracks.items():
+        pids = [pid for pid, _ in group]
+        if length < 2:
+            angle_of |= dict.fromkeys(pids, 0.0)
+            nearest |= {(pid, i): 0.0 for pid, ids in group for i in ids}
+            continue
+        xyz = np.array([rec.points3D[pid].xyz for pid in pids])
+        rays = np.array([[centers[i] for i in ids] for _, ids in group]) - xyz[:, None]  # (P, L, 3)
+        rays /= np.maximum(np.linalg.norm(rays, axis=2, keepdims=True), 1e-12)
+        angles = np.degrees(np.arccos(np.clip(rays @ rays.transpose(0, 2, 1), -1.0, 1.0)))
+        angle_of |= dict(zip(pids, angles.max(axis=(1, 2)).tolist(), strict=True))
+        angles[:, np.arange(length), np.arange(length)] = np.inf
+        closest = angles.min(axis=2)
+        nearest |= {(pid, i): float(a) for (pid, ids), row in zip(group, closest, strict=True)
+                    for i, a in zip(ids, row, strict=True)}
+    return angle_of, nearest
 
 
 def _group_ranks(rec: pycolmap.Reconstruction, min_shared: int) -> dict[int, int]:
@@ -145,18 +220,32 @@ def _group_ranks(rec: pycolmap.Reconstruction, min_shared: int) -> dict[int, int
     return {i: rank for rank, group in enumerate(order) for i in group}
 
 
-def _passes(conf: dict, s: dict, min_observations: int) -> dict[str, bool]:
+def _passes(conf: dict, s: dict) -> dict[str, bool]:
     key = f"points_over_{conf['min_tri_angle_deg']:g}deg"
     if key not in s:
         raise ValueError(f"min_tri_angle_deg must be one of {TRI_ANGLES}, got {conf['min_tri_angle_deg']}")
     if conf["min_shared_points"] not in LINKS:
         raise ValueError(f"min_shared_points must be one of {LINKS}, got {conf['min_shared_points']}")
-    return {"observations": s["observations"] >= min_observations,
+    agree, contradict = _two_view_votes(conf, s, conf["two_view_deg"])
+    within, beyond = _two_view_votes(conf, s, conf["two_view_veto_deg"])
+    vetoed = bool(conf["two_view_veto_deg"]) and beyond > within
+    return {"observations": s["observations"] >= conf["min_observations"] or (
+                conf["two_view_pairs"] > 0 and agree >= conf["two_view_pairs"] and not contradict
+                and s["observations"] >= conf["two_view_min_observations"]),
             "reprojection": bool(s["reprojection_px"] <= conf["max_reprojection_px"]),
             "cheirality": s["in_front"] >= conf["min_in_front"],
             "triangulation": bool(s[key] >= conf["min_wide_points"]
                                   and s["median_nearest_angle_deg"] <= conf["max_nearest_angle_deg"]),
-            "linked": s[f"group_rank_{conf['min_shared_points']}"] == 0}
+            "linked": s[f"group_rank_{conf['min_shared_points']}"] == 0,
+            "two_view": not vetoed}
+
+
+def _two_view_votes(conf: dict, s: dict, max_deg: float) -> tuple[int, int]:
+    """(pairs of the image whose two-view relative rotation is within ``max_deg`` of the model's, pairs
+    further off), counting pairs of at least ``two_view_min_inliers`` inliers."""
+    found = [deg for deg, inliers in s.get("two_view", []) if inliers >= conf["two_view_min_inliers"]]
+    agree = sum(deg <= max_deg for deg in found)
+    return agree, len(found) - agree
 
 
 def rotations(rec: pycolmap.Reconstruction, image_set: ImageSet) -> dict[int, np.ndarray]:
@@ -180,13 +269,13 @@ def agreement(rot_a: dict[int, np.ndarray], rot_b: dict[int, np.ndarray]) -> dic
     return out
 
 
-def decide(conf: dict, evidence: list[tuple[str, dict[int, dict], dict[int, np.ndarray]]],
-           min_observations: int) -> tuple[str | None, dict[str, dict[int, dict]], dict]:
+def decide(conf: dict, evidence: list[tuple[str, dict[int, dict], dict[int, np.ndarray]]]
+           ) -> tuple[str | None, dict[str, dict[int, dict]], dict]:
     """The rule of the module docstring on plain evidence: per candidate, in order, (strategy, image
     index -> ``image_stats`` record, image index -> world-to-camera rotation). Returns the chosen
     strategy (None when no candidate has 2 passing images), per strategy and image the outcome of each
     check, and the disagreements found (strategy -> image -> degrees)."""
-    checks = {name: {i: {**_passes(conf, s, min_observations), "agreement": True} for i, s in stats.items()}
+    checks = {name: {i: {**_passes(conf, s), "agreement": True} for i, s in stats.items()}
               for name, stats, _ in evidence}
     rotations = {name: rot for name, _, rot in evidence}
     names = [name for name, _, _ in evidence]
@@ -231,18 +320,20 @@ def decide(conf: dict, evidence: list[tuple[str, dict[int, dict], dict[int, np.n
     return (best if best is not None and passing[best] >= 2 else None), checks, disagreements
 
 
-def choose(conf: dict, candidates: list[Candidate], image_set: ImageSet, min_observations: int) -> Choice:
+def choose(conf: dict, candidates: list[Candidate], image_set: ImageSet,
+           pairs: list[PairMatches] | None = None) -> Choice:
     """The checked choice among ``candidates`` (module docstring); the chosen model keeps only the images
-    that passed (the others are de-registered from a copy)."""
+    that passed (the others are de-registered from a copy). ``pairs``: the database's verified pairs, for
+    the two-view evidence (None: none)."""
     n = len(image_set)
     evidence = []
     for cand in candidates:
         if cand.reconstruction is None:
             continue
         if not cand.stats:
-            cand.stats = image_stats(cand.reconstruction, image_set)
+            cand.stats = image_stats(cand.reconstruction, image_set, pairs)
         evidence.append((cand.strategy, cand.stats, rotations(cand.reconstruction, image_set)))
-    chosen, checks, disagreements = decide(conf, evidence, min_observations)
+    chosen, checks, disagreements = decide(conf, evidence)
     rec, sol = None, Solution.empty(n)
     if chosen is not None:
         rec = pycolmap.Reconstruction(next(c for c in candidates if c.strategy == chosen).reconstruction)

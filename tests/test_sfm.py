@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from rayinit import images, run, sfm, sfm_checks
 from rayinit.io import read_scene, read_transforms
+from rayinit.matches import guidance_matches
 from rayinit.metrics import evaluate_cameras
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -105,7 +106,7 @@ def test_checks_reject_a_pose_turned_by_30_degrees(fox_db):
     good = sfm.map_database(conf, fox_db["images"], fox_db["db"], fox_db["tmp"] / "good").reconstruction
     name = fox_db["images"][3].work_name
     bad = sfm_checks.Candidate("incremental", _perturbed(good, name, 30.0), 1)
-    choice = sfm_checks.choose(sfm_checks.confs["default"], [bad], fox_db["images"], 30)
+    choice = sfm_checks.choose(sfm_checks.confs["default"], [bad], fox_db["images"])
     assert choice.strategy == "incremental" and choice.solution.posed.sum() == 7
     assert not choice.solution.posed[3]
     checks = choice.report["images"][3]["incremental"]["checks"]
@@ -130,30 +131,30 @@ def test_disagreeing_models_lose_the_images_they_disagree_on():
     second = {i: R @ world for i, R in turned.items()}
     evidence = [("incremental", {i: stats for i in range(4)}, rots),
                 ("global", {i: stats for i in range(4)}, second)]
-    chosen, checks, disagreements = sfm_checks.decide(sfm_checks.confs["default"], evidence, 30)
+    chosen, checks, disagreements = sfm_checks.decide(sfm_checks.confs["default"], evidence)
     assert chosen == "incremental"
     assert [all(c.values()) for c in checks["incremental"].values()] == [True, True, False, True]
     assert not checks["global"][2]["agreement"] and set(disagreements) == {"incremental", "global"}
     assert disagreements["global"][2] == pytest.approx(30.0, abs=0.5)
     same = [evidence[0], ("global", evidence[1][1], {i: R @ world for i, R in rots.items()})]
-    assert sfm_checks.decide(sfm_checks.confs["default"], same, 30)[2] == {}
+    assert sfm_checks.decide(sfm_checks.confs["default"], same)[2] == {}
     # a third candidate that agrees with the first decides the vote; "both" fails the image in the two
     # candidates of the first disagreement (pair order), and the third is left unopposed
     third = evidence + [("global_fewview", evidence[0][1], {i: R @ world.T for i, R in rots.items()})]
-    _, checks, _ = sfm_checks.decide(sfm_checks.confs["default"], third, 30)
+    _, checks, _ = sfm_checks.decide(sfm_checks.confs["default"], third)
     assert checks["incremental"][2]["agreement"] and checks["global_fewview"][2]["agreement"]
     assert not checks["global"][2]["agreement"]
-    _, checks, _ = sfm_checks.decide({**sfm_checks.confs["default"], "disagreement": "both"}, third, 30)
+    _, checks, _ = sfm_checks.decide({**sfm_checks.confs["default"], "disagreement": "both"}, third)
     assert [checks[name][2]["agreement"] for name in ("incremental", "global", "global_fewview")] == \
         [False, False, True]
     # three candidates that all disagree on image 2 (no two agree): the first (COLMAP's mapper) keeps it
     # with ties_to_first, none without
     fourth = [evidence[0], evidence[1], ("global_fewview", evidence[0][1],
               {**rots, 2: Rotation.from_rotvec([np.radians(30), 0, 0]).as_matrix() @ rots[2]})]
-    _, checks, _ = sfm_checks.decide(sfm_checks.confs["default"], fourth, 30)
+    _, checks, _ = sfm_checks.decide(sfm_checks.confs["default"], fourth)
     assert [checks[name][2]["agreement"] for name in ("incremental", "global", "global_fewview")] == \
         [True, False, False]
-    _, checks, _ = sfm_checks.decide({**sfm_checks.confs["default"], "ties_to_first": False}, fourth, 30)
+    _, checks, _ = sfm_checks.decide({**sfm_checks.confs["default"], "ties_to_first": False}, fourth)
     assert not any(checks[name][2]["agreement"] for name in ("incremental", "global", "global_fewview"))
 
 
@@ -210,5 +211,48 @@ def test_images_outside_the_largest_linked_group_fail():
     apart = {**linked, "group_rank_15": 1}
     rots = {i: Rotation.from_rotvec([0, 0.3 * i, 0]).as_matrix() for i in range(5)}
     stats = {0: linked, 1: linked, 2: linked, 3: apart, 4: apart}
-    chosen, checks, _ = sfm_checks.decide(sfm_checks.confs["default"], [("global", stats, rots)], 30)
+    chosen, checks, _ = sfm_checks.decide(sfm_checks.confs["default"], [("global", stats, rots)])
     assert chosen == "global" and [c["linked"] for c in checks["global"].values()] == [True] * 3 + [False] * 2
+
+
+def test_two_view_evidence_agrees_with_a_good_model_and_catches_a_turned_image(fox_db):
+    """The model's relative rotations against each verified pair's own essential matrix: within a few
+    degrees on fox (pairs verified as a homography, the wall behind the fox, give none); an image turned
+    by 30 degrees disagrees with each of its pairs by about 30 and is vetoed, the others keep at least as
+    many agreeing pairs as disagreeing ones."""
+    conf = {**sfm.confs["fast"], "strategy": "incremental", "verify": False}
+    good = sfm.map_database(conf, fox_db["images"], fox_db["db"], fox_db["tmp"] / "tv").reconstruction
+    pairs = [p for p in guidance_matches(fox_db["db"], fox_db["images"]) if p.verified]
+    stats = sfm_checks.image_stats(good, fox_db["images"], pairs)
+    found = [len(s["two_view"]) for s in stats.values()]
+    assert min(found) >= 1 and sum(found) >= 16
+    assert max(deg for s in stats.values() for deg, _ in s["two_view"]) < 3.0
+    name = fox_db["images"][3].work_name
+    turned = sfm_checks.image_stats(_perturbed(good, name, 30.0), fox_db["images"], pairs)
+    assert all(25.0 < deg < 35.0 for deg, _ in turned[3]["two_view"])
+    checks = {i: sfm_checks._passes(sfm_checks.confs["sift"], s) for i, s in turned.items()}
+    assert not checks[3]["two_view"] and all(c["two_view"] for i, c in checks.items() if i != 3)
+
+
+def _stats(observations: int, two_view: list) -> dict:
+    return {"observations": observations, "reprojection_px": 0.5, "in_front": 1.0,
+            "median_nearest_angle_deg": 10.0,
+            **{f"points_over_{a}deg": 400 for a in sfm_checks.TRI_ANGLES},
+            **{f"group_rank_{k}": 0 for k in sfm_checks.LINKS}, "two_view": two_view}
+
+
+def test_few_points_pass_where_the_pairs_own_geometry_confirms_the_pose():
+    conf = sfm_checks.confs["sift"]
+    few = conf["min_observations"] - 5
+    assert not sfm_checks._passes(conf, _stats(few, []))["observations"]  # points alone: too few
+    assert sfm_checks._passes(conf, _stats(few, [[1.2, 80]]))["observations"]  # one pair confirms it
+    assert not sfm_checks._passes(conf, _stats(few, [[1.2, 80], [9.0, 80]]))["observations"]  # one is off
+    assert not sfm_checks._passes(conf, _stats(few, [[1.2, 12]]))["observations"]  # too few inliers
+    assert not sfm_checks._passes(conf, _stats(conf["two_view_min_observations"] - 1, [[1.2, 80]]))[
+        "observations"]
+    vetoed = sfm_checks._passes(conf, _stats(500, [[40.0, 200], [35.0, 90], [2.0, 300]]))
+    assert vetoed["observations"] and not vetoed["two_view"]  # two of three pairs contradict it
+    assert sfm_checks._passes(conf, _stats(500, [[40.0, 200], [2.0, 300]]))["two_view"]  # a tie stands
+    off = {**conf, "two_view_pairs": 0, "two_view_veto_deg": 0.0}
+    assert not sfm_checks._passes(off, _stats(few, [[1.2, 80]]))["observations"]
+    assert sfm_checks._passes(off, _stats(500, [[40.0, 200]]))["two_view"]
