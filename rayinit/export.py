@@ -10,7 +10,10 @@ OUT_DIR holds
   COLMAP workspace that can be moved or shared, tools that ignore EXIF see the pixels the poses
   describe, and nothing done to OUT_DIR can touch the photos (copies, not links: sparse sets are small).
 - ``transforms.json``: nerfstudio (camera-to-world, OpenGL axes), ``file_path`` "images/<name>",
-  intrinsics per frame where they differ, ``ply_file_path`` "points3D.ply" where there are points.
+  intrinsics per frame where they differ, ``ply_file_path`` "points3D.ply" where there are points, an
+  identity ``applied_transform`` (3 x 4: the poses are in rayinit's world, not re-oriented as
+  ``ns-process-data`` does) and instant-ngp's region keys (``ngp_region``): ``aabb`` (the box to model)
+  and ``aabb_scale`` (a power of two, the region around it that holds the cameras).
 - ``sparse/0/``: COLMAP binary model (``--text``: also the .txt files), one camera per image, all
   keypoints of the processing copies scaled to the original pixels, tracks of the final points.
 - ``points3D.ply``: the sparse points with colours (only written when there are points).
@@ -135,6 +138,34 @@ def colmap_model(solution: Solution, image_set: ImageSet, index: np.ndarray) -> 
             if len(elements) >= 2:
                 rec.add_point3D(point.xyz, pycolmap.Track(elements), point.color)
     return rec
+
+
+# the part of the sparse points inside the instant-ngp box (percentiles per axis), instant-ngp's largest
+# aabb_scale, and the box side where the cameras alone span nothing (one camera, no points)
+NGP = {"percentiles": (2.0, 98.0), "max_aabb_scale": 128, "unit": 1.0}
+
+
+def ngp_region(points: np.ndarray | None, centers: np.ndarray) -> dict:
+    """instant-ngp's ``aabb`` [[min x, y, z], [max x, y, z]] (world units) and ``aabb_scale`` for the
+    written cameras (``centers`` (N, 3)) and sparse points: the box is the 2-98 % percentile box of the
+    points (robust to stray points), or that of the camera centres where there are no points; instant-ngp
+    maps the box's longest side onto its unit cube, and ``aabb_scale`` is the smallest power of two
+    (1..128) whose cube around the box's centre holds every camera."""
+    if points is not None and len(points):
+        lo, hi = np.percentile(points, NGP["percentiles"], axis=0)
+    else:
+        lo, hi = centers.min(axis=0), centers.max(axis=0)
+    side = float(np.max(hi - lo))
+    if side <= 0:
+        lo, hi, side = lo - NGP["unit"] / 2, hi + NGP["unit"] / 2, NGP["unit"]
+    reach = float(np.max(np.abs(centers - (lo + hi) / 2))) * 2 / side  # cube side (box units) for cameras
+    scale = 1
+    while scale < reach and scale < NGP["max_aabb_scale"]:
+        scale *= 2
+    return {"aabb": [lo.tolist(), hi.tolist()], "aabb_scale": scale}
+
+
+IDENTITY_3X4 = np.eye(4)[:3].tolist()
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -426,7 +457,8 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
         points = np.array([rec.points3D[i].xyz for i in ids]).reshape(-1, 3) if ids else None
         colors = np.array([rec.points3D[i].color for i in ids], np.uint8).reshape(-1, 3) if ids else None
         write_transforms(Scene(cams, paths, points=points, colors=colors), tmp / "transforms.json",
-                         ply_path=tmp / "points3D.ply")
+                         ply_path=tmp / "points3D.ply",
+                         extra={"applied_transform": IDENTITY_3X4, **ngp_region(points, cams.centers)})
         model_dir = tmp / "sparse" / "0"
         model_dir.mkdir(parents=True)
         write_checked(rec, model_dir)  # read back: pycolmap does not check its writes (a full disk)
