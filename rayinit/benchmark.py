@@ -406,9 +406,10 @@ def read_posed(out_dir: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray,
 
 def _pipeline(method: Method, images_dir: Path, masks_dir: Path | None, work: Path, run_conf: dict,
               seed: int, threads: int | None) -> tuple:
-    """The whole pipeline in the method's mode (auto / rays), every pose written; ``supported`` in the
-    extra: images whose confidence is not "unsupported" (SfM, refined or guided)."""
-    from rayinit import export, run
+    """The whole pipeline in the method's mode (auto / rays), every pose written; in the extra ``levels``,
+    each image's confidence level (None unposed), and ``supported``: those ``--unsupported drop`` writes
+    (SfM, refined or guided)."""
+    from rayinit import confidence, export, run
 
     conf = {**copy.deepcopy(run_conf), "export": export.confs["minimal"]}
     if threads:
@@ -426,7 +427,8 @@ def _pipeline(method: Method, images_dir: Path, masks_dir: Path | None, work: Pa
     return R, t, valid, {"sources": {s: sources.count(s) for s in sorted(set(sources))},
                          "strategy": report.get("sfm", {}).get("strategy"),
                          "features": report["options"]["features"],
-                         "supported": [level.get(name) not in (None, "unsupported") for name in names]}
+                         "levels": [level.get(name) for name in names],
+                         "supported": confidence.supported([level.get(name) for name in names]).tolist()}
 
 
 def registered_scores(R: np.ndarray, t: np.ndarray, gt_R: np.ndarray, gt_t: np.ndarray, posed: np.ndarray,
@@ -445,6 +447,30 @@ def registered_scores(R: np.ndarray, t: np.ndarray, gt_R: np.ndarray, gt_t: np.n
         cc = float(np.mean(camera_center_errors(R, t, gt_R, gt_t, valid=registered)[registered] < 0.1))
     return {"n_wrong": int(np.sum(wrong & posed)), "cc@0.1 reg": cc,
             "n_wrong_supported": int(np.sum(wrong & posed & registered))}
+
+
+# the rules of which images ``--unsupported drop`` writes, by level: today's, and the one before images in
+# unanchored BA groups got their own level (they were "refined", so written)
+WRITE_RULES = {"unanchored_dropped": ("unanchored", "unsupported"), "unanchored_kept": ("unsupported",)}
+
+
+def written_precision(levels: list[str | None], rot_errors: np.ndarray, threshold: float = 15.0) -> dict:
+    """Per rule of ``WRITE_RULES``: the images ``--unsupported drop`` writes (every posed one where the rule
+    leaves none), the pairs of them and how many of those pairs have a relative-rotation error under
+    ``threshold`` deg (``rot_errors`` over ``metrics.pair_indices`` of the draw): the precision of what
+    is written, on the same poses."""
+    from rayinit.metrics import pair_indices
+
+    posed = np.array([v is not None for v in levels])
+    pi, pj = pair_indices(len(levels))
+    out = {}
+    for rule, dropped in WRITE_RULES.items():
+        keep = posed & np.array([v not in dropped for v in levels])
+        keep = keep if keep.any() else posed
+        both = keep[pi] & keep[pj]
+        out[rule] = {"images": int(keep.sum()), "pairs": int(both.sum()),
+                     "right": int(np.sum(np.asarray(rot_errors)[both] < threshold))}
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -498,6 +524,9 @@ def run_draw(job: dict) -> list[dict]:
             m = evaluate_cameras(R, t, gt_R, gt_t, valid=valid)
             supported = np.asarray(extra.pop("supported", valid), bool)
             reg = registered_scores(R, t, gt_R, gt_t, valid, supported)
+            levels = extra.pop("levels", None)
+            if levels is not None:
+                reg["written"] = written_precision(levels, m["rot_errors"])
             records.append({
                 "scene": bench.name, "group": bench.group, "kind_of_scene": bench.kind,
                 "scene_index": job["scene_index"], "n": job["n"],

@@ -185,6 +185,49 @@ def kind_markdown(records: list[dict], labels: list[str], baseline: str | None) 
     return lines + [""]
 
 
+def precision(records: list[dict], labels: list[str]) -> dict:
+    """{kind: {method: {rule: {...}}}} for records with ``written`` (the pipeline's): per rule of
+    ``benchmark.WRITE_RULES`` the pooled precision (pairs of written images within 15 deg / all such
+    pairs), the mean over draws of each draw's precision (draws with a pair), written images and draws."""
+    rows_all = [r for r in records if r.get("written")]
+    out: dict = {}
+    for kind in [*sorted({_kind(r) for r in rows_all}), "all"]:
+        for label in labels:
+            rows = [r for r in rows_all if r["method"] == label and kind in ("all", _kind(r))]
+            if not rows:
+                continue
+            cell = out.setdefault(kind, {}).setdefault(label, {})
+            for rule in rows[0]["written"]:
+                w = [r["written"][rule] for r in rows]
+                pairs = sum(x["pairs"] for x in w)
+                draws = [x["right"] / x["pairs"] for x in w if x["pairs"]]
+                cell[rule] = {"precision": sum(x["right"] for x in w) / pairs if pairs else float("nan"),
+                              "draw_mean": float(np.mean(draws)) if draws else float("nan"),
+                              "pairs": pairs, "images": sum(x["images"] for x in w), "draws": len(rows)}
+    return out
+
+
+def precision_markdown(records: list[dict], labels: list[str]) -> list[str]:
+    """The precision of what ``--unsupported drop`` writes, under each rule, per scene kind."""
+    table = precision(records, labels)
+    if not table:
+        return []
+    lines = ["## Precision of the written poses (--unsupported drop)", "",
+             "rot@15 over the pairs of images that --unsupported drop writes (every posed image where none "
+             "is supported), on the same poses under two rules: unanchored_dropped (today: images in BA "
+             "groups linked to no fixed image are left out) and unanchored_kept (before: they counted as "
+             "refined). Pooled: right pairs / pairs; per draw: mean of each draw's share.", "",
+             "| kind | method | rule | precision, pooled | precision, mean per draw | pairs | images | "
+             "draws |",
+             "|---|---|---|---:|---:|---:|---:|---:|"]
+    for kind, methods in table.items():
+        for label in (x for x in labels if x in methods):
+            for rule, v in methods[label].items():
+                lines.append(f"| {kind} | {label} | {rule} | {_pct(v['precision'])} | {_pct(v['draw_mean'])} "
+                             f"| {v['pairs']} | {v['images']} | {v['draws']} |")
+    return lines + [""]
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}" if np.isfinite(x) else "-"
 
@@ -320,12 +363,16 @@ def write(output: Path, records: list[dict], meta: dict, labels: list[str], n_vi
     text = markdown(agg, meta, labels, n_views)
     if baseline:
         text += "\n" + "\n".join(kind_markdown(records, labels, baseline))
+    if any(r.get("written") for r in records):
+        text += "\n" + "\n".join(precision_markdown(records, labels))
     files = plot(output, records, agg, labels, n_views) if records else []
     per_group = {g: {m: {str(k): v for k, v in ns.items()} for m, ns in ms.items()}
                  for g, ms in agg["per_group"].items()}
     per_scene = {g: {s: {m: {str(n): v for n, v in ns.items()} for m, ns in ms.items()}
                      for s, ms in ss.items()} for g, ss in agg["per_scene"].items()}
     body = {"meta": meta, "per_group": per_group, "per_scene": per_scene}
+    if any(r.get("written") for r in records):
+        body["precision"] = precision(records, labels)
     if baseline:
         body |= {"by_kind": by_kind(records, labels), "paired": paired(records, labels, baseline),
                  "baseline": baseline}

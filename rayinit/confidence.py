@@ -1,20 +1,23 @@
-"""Confidence per image: the evidence that placed its pose, as one of four levels (strongest first).
+"""Confidence per image: the evidence that placed its pose, as one of five levels (strongest first).
 
 - ``sfm``: registered by SfM and passed the checks of ``rayinit.sfm_checks``; the record names the
   ``strategy`` that posed it and the ``checks`` it passed (None where SfM ran without checks).
-- ``refined``: the prediction bundle-adjusted on the matches (source "rays+ba"); ``inliers_to_fixed``
-  (k): its 3-D points that a fixed image (SfM-posed, or the reference) also sees; ``anchored``: linked to
-  the fixed images through shared points (False: a group fitted back onto the prediction, whose
-  internal geometry is BA's but whose placement is the prediction's). The reference image that
-  refinement held fixed is ``refined`` too (``reference`` True, k = its points an anchored refined image
-  sees) when at least one such image exists: it is the frame the others were adjusted in.
+- ``refined``: the prediction bundle-adjusted on the matches (source "rays+ba") and linked to the fixed
+  images (SfM-posed, or the reference) through shared points (``anchored`` True); ``inliers_to_fixed``
+  (k): its 3-D points that a fixed image also sees. The reference image that refinement held fixed is
+  ``refined`` too (``reference`` True, k = its points an anchored refined image sees) when at least one
+  such image exists: it is the frame the others were adjusted in.
 - ``guided``: placed by the match-guided prediction (``rayinit run --guidance``) and not refined by BA:
   ``matches`` of its guidance matches lie on the guided cameras' epipolar lines (at least the run's
   ``min_inliers``), ``energy`` its epipolar energy. ``rayinit.run`` reports that evidence per image
   name in ``Solution.info["guided"]`` as ``{"energy": e, "matches": m}``.
+- ``unanchored``: bundle-adjusted (source "rays+ba") in a group of images linked to each other but to no
+  fixed image (``anchored`` False, k as for ``refined``): the group was fitted back onto the prediction,
+  so its internal geometry is BA's but its placement in the world is the learned guess's.
 - ``unsupported``: the learned guess alone; nothing in the images supports it.
 
-Images without a pose have no confidence. ``written`` applies ``rayinit run --unsupported``.
+Images without a pose have no confidence. ``written`` applies ``rayinit run --unsupported``: ``drop``
+leaves out the levels in ``DROPPED`` (``unanchored``, ``unsupported``).
 """
 
 from __future__ import annotations
@@ -25,11 +28,16 @@ import numpy as np
 
 from rayinit.align import Solution
 
-LEVELS = ("sfm", "refined", "guided", "unsupported")
-COLORS = {"sfm": "#2ca02c", "refined": "#1f77b4", "guided": "#9467bd", "unsupported": "#d62728"}
+LEVELS = ("sfm", "refined", "guided", "unanchored", "unsupported")
+DROPPED = ("unanchored", "unsupported")  # the levels ``--unsupported drop`` leaves out
+COLORS = {"sfm": "#2ca02c", "refined": "#1f77b4", "guided": "#9467bd", "unanchored": "#ff7f0e",
+          "unsupported": "#d62728"}
 LABELS = {"sfm": "SfM, checked", "refined": "refined by BA", "guided": "guided by matches",
-          "unsupported": "unsupported guess"}
+          "unanchored": "BA group not anchored", "unsupported": "unsupported guess"}
 POLICIES = ("drop", "keep")
+# exit code of ``rayinit run`` where the outputs are written but no pose is supported by the images (every
+# one unanchored or an unsupported guess): a person can look at them, a script must not train on them
+NO_SUPPORT = 3
 
 
 @dataclass(frozen=True)
@@ -58,7 +66,9 @@ def describe(c: Confidence | None) -> str:
         return f"SfM {c.strategy}, checked" if c.checks is not None else "SfM, unchecked"
     if c.level == "refined":
         return (f"BA reference, {c.inliers_to_fixed} pts to refined" if c.reference else
-                f"BA, {c.inliers_to_fixed} pts to fixed" + ("" if c.anchored else ", fitted back"))
+                f"BA, {c.inliers_to_fixed} pts to fixed")
+    if c.level == "unanchored":
+        return "BA group, not anchored"
     if c.level == "guided":
         return f"guided, {c.matches} matches fit" + ("" if c.energy is None else f", energy {c.energy:.2g}")
     return "learned guess alone"
@@ -83,8 +93,9 @@ def assess(solution: Solution, names: list[str]) -> list[Confidence | None]:
         if source == "sfm":
             out.append(_sfm(sfm_checks.get(name)))
         elif source == "rays+ba":
-            out.append(Confidence("refined", inliers_to_fixed=int(evidence["inliers_to_fixed"]),
-                                  anchored=evidence["reason"] == "anchored"))
+            linked = evidence["reason"] == "anchored"
+            out.append(Confidence("refined" if linked else "unanchored",
+                                  inliers_to_fixed=int(evidence["inliers_to_fixed"]), anchored=linked))
         elif source == "rays" and name == refine.get("reference") and anchored:
             out.append(Confidence("refined", inliers_to_fixed=int(evidence["inliers_to_refined"]),
                                   anchored=True, reference=True))
@@ -99,12 +110,18 @@ def assess(solution: Solution, names: list[str]) -> list[Confidence | None]:
     return out
 
 
+def supported(levels: list[str | None]) -> np.ndarray:
+    """Per image (its level, None where unposed): whether its pose is supported (a level not in
+    ``DROPPED``)."""
+    return np.array([v is not None and v not in DROPPED for v in levels], dtype=bool)
+
+
 def written(confidences: list[Confidence | None], policy: str) -> np.ndarray:
     """Which images go into transforms.json / sparse/0 / images/: every posed one with ``"keep"``; with
-    ``"drop"`` not the unsupported ones, unless every posed image is unsupported (then all are written:
-    there is nothing else to write, and the run says so loudly)."""
+    ``"drop"`` only the supported ones (``supported``), unless none is (then every posed image is
+    written so that a person can look, and the run says so loudly and exits ``NO_SUPPORT``)."""
     if policy not in POLICIES:
         raise ValueError(f"--unsupported must be one of {', '.join(POLICIES)}, got {policy!r}")
     posed = np.array([c is not None for c in confidences], dtype=bool)
-    supported = np.array([c is not None and c.level != "unsupported" for c in confidences], dtype=bool)
-    return supported if policy == "drop" and supported.any() else posed
+    keep = supported([c.level if c is not None else None for c in confidences])
+    return keep if policy == "drop" and keep.any() else posed

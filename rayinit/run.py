@@ -56,14 +56,18 @@ Without them the model sees the centre square of each photo. Boxes and masks are
 only: SfM and refinement use every feature (background matches help hand-held captures).
 
 Confidence per image (rayinit.confidence), from the evidence that placed it: sfm (registered by SfM
-and passed the checks: strategy, checks), refined (bundle-adjusted: k = its points a fixed image also
-sees; the reference image held fixed counts when images were refined against it), guided (not
+and passed the checks: strategy, checks), refined (bundle-adjusted and linked to the fixed images: k =
+its points a fixed image also sees; the reference image held fixed counts when images were refined
+against it), guided (not
 refined, but >= 30 of its guidance matches, and half of them, within 2 px of the guided cameras'
-epipolar lines: that count and its energy), unsupported (the learned guess alone).
---unsupported drop (default) leaves the unsupported images out of images/, transforms.json, sparse/0
-and points3D.ply (a NeRF trained on a wrong pose is harmed silently); keep writes them. Where every
-pose is unsupported (e.g. --mode rays without matches) drop writes them all, warning,
-as nothing else could be written. The last line says how many poses are unsupported guesses.
+epipolar lines: that count and its energy),
+unanchored (bundle-adjusted in a group linked to no fixed image: its placement is the guess's),
+unsupported (the learned guess alone).
+--unsupported drop (default) leaves the unanchored and unsupported images out of images/,
+transforms.json, sparse/0 and points3D.ply (a NeRF trained on a wrong pose is harmed silently); keep
+writes them. Where no pose is supported (e.g. --mode rays without matches) drop writes them all, warns
+and exits 3, so that a person can look and a script can tell. The last line says how many poses are
+unsupported guesses (and unanchored).
 
 Outputs (OUT_DIR, written to a temporary folder and moved into place at the end; an existing OUT_DIR
 is never replaced without --overwrite): images/ (upright copies of the written photos),
@@ -79,8 +83,10 @@ remain; EXIF orientation is applied; any mix of sizes, grayscale and RGBA is fin
 than 1600 px are processed downscaled (poses still in original pixels). OUT_DIR may not be, hold or
 lie inside IMAGES_DIR, nor be the current folder; it must be writable (checked first).
 
-Exit codes: 0 done, 1 the run failed (not the input), 2 bad input, 130 Ctrl-C, 143 SIGTERM; every
-way out removes the work folder and any partial output (see ``rayinit.io.atomic``).
+Exit codes: 0 done, 1 the run failed (not the input), 2 bad input, 3 done but no pose is supported by
+the images (every one an unsupported guess or unanchored; the outputs are written so that a person can
+look, not to train on), 130 Ctrl-C, 143 SIGTERM; every way out removes the work folder and any partial
+output (see ``rayinit.io.atomic``).
 """
 
 from __future__ import annotations
@@ -317,24 +323,32 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
 
 def _written(solution: align.Solution, image_set: images.ImageSet, policy: str) -> np.ndarray:
     """The images to write under ``--unsupported policy`` (``confidence.written``), with a warning for
-    every unsupported guess written or left out."""
+    every pose without support (an unsupported guess, or an unanchored BA group) written or left out."""
     levels = confidence.assess(solution, image_set.names)
     write = confidence.written(levels, policy)
-    guesses = [i for i, c in enumerate(levels) if c is not None and c.level == "unsupported"]
-    if not guesses:
+    weak = [i for i, c in enumerate(levels) if c is not None and c.level in confidence.DROPPED]
+    if not weak:
         return write
-    names = ", ".join(image_set[i].name for i in guesses)
+    names = ", ".join(image_set[i].name for i in weak)
+    what = _weak_words([levels[i].level for i in weak])
     if policy == "keep":
-        log.warning("%d pose(s) are unsupported learned guesses, written as asked (--unsupported keep): %s",
-                    len(guesses), names)
-    elif write[guesses[0]]:
-        log.warning("NO pose is supported by the images: all %d are unsupported learned guesses; they are "
-                    "written anyway (nothing else to write), but a NeRF trained on them may be wrong: %s",
-                    len(guesses), names)
+        log.warning("%d pose(s) are %s, written as asked (--unsupported keep): %s", len(weak), what, names)
+    elif write[weak[0]]:
+        log.warning("NO pose is supported by the images: all %d are %s; they are written so that you can "
+                    "look (exit code %d), but a NeRF trained on them may be wrong: %s", len(weak), what,
+                    confidence.NO_SUPPORT, names)
     else:
-        log.warning("%d pose(s) are unsupported learned guesses, left out of the outputs (--unsupported "
-                    "drop; report.json keeps them): %s", len(guesses), names)
+        log.warning("%d pose(s) are %s, left out of the outputs (--unsupported drop; report.json keeps "
+                    "them): %s", len(weak), what, names)
     return write
+
+
+def _weak_words(levels: list[str]) -> str:
+    """What the poses without support are, in words: "unsupported learned guesses" and / or "in BA groups
+    anchored to no fixed image (placed by the guess)"."""
+    words = {"unsupported": "unsupported learned guesses",
+             "unanchored": "in BA groups anchored to no fixed image (placed by the guess)"}
+    return " or ".join(text for level, text in words.items() if level in levels)
 
 
 def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, work: Path, timings: dict,
@@ -603,23 +617,29 @@ def _confidence_note(record: dict) -> str:
 
 
 def summary_line(report: dict, out_dir: str) -> str:
-    """The last line: counts per source, how many poses are unsupported guesses (and whether they were
-    written), points, seconds, where the outputs are."""
+    """The last line: counts per source, how many poses are unsupported guesses or unanchored (and whether
+    they were written), points, seconds, where the outputs are."""
     rows = report["images"]
     counts = {s: sum(r["source"] == s for r in rows) for s in ("sfm", "rays+ba", "rays", "none")}
-    guesses = [r for r in rows if (r.get("confidence") or {}).get("level") == "unsupported"]
-    left_out = sum(not r["written"] for r in guesses)
-    n = f"{len(guesses)} unsupported guess{'es' if len(guesses) != 1 else ''}"
-    if not guesses:
-        note = n
-    elif left_out:
-        note = f"{n}, left out"
-    elif report["options"]["unsupported"] == "drop":
-        note = f"{n} (every pose), written: nothing else to write"
-    else:
-        note = f"{n}, written (--unsupported keep)"
-    return (f"{len(rows)} images: " + ", ".join(f"{c} {s}" for s, c in counts.items() if c) + f"; {note}; "
-            f"{report['points']} points; {report['timings']['total']:.1f} s; outputs in {out_dir}")
+    notes = []
+    for level, one, many in (("unsupported", "unsupported guess", "unsupported guesses"),
+                             ("unanchored", "unanchored pose", "unanchored poses")):
+        weak = [r for r in rows if (r.get("confidence") or {}).get("level") == level]
+        if not weak and level == "unanchored":
+            continue
+        n = f"{len(weak)} {one if len(weak) == 1 else many}"
+        left_out = sum(not r["written"] for r in weak)
+        if not weak:
+            notes.append(n)
+        elif left_out:
+            notes.append(f"{n}, left out")
+        elif report["options"]["unsupported"] == "drop":
+            notes.append(f"{n}, written: no pose is supported")
+        else:
+            notes.append(f"{n}, written (--unsupported keep)")
+    return (f"{len(rows)} images: " + ", ".join(f"{c} {s}" for s, c in counts.items() if c)
+            + f"; {'; '.join(notes)}; {report['points']} points; {report['timings']['total']:.1f} s; "
+            f"outputs in {out_dir}")
 
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -669,14 +689,15 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "when a file name has spaces: that format cannot hold them)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR")
     parser.add_argument("--unsupported", choices=confidence.POLICIES, default="drop",
-                        help="images whose pose is an unsupported learned guess (confidence "
-                        "'unsupported': not posed by SfM, not refined by BA, not supported by the guidance "
-                        "matches): drop (default) leaves them out of "
-                        "images/, transforms.json, sparse/0 and points3D.ply, because a NeRF trained on a "
-                        "wrong pose is harmed silently; keep writes them. Exception: where no image is "
-                        "supported (e.g. --mode rays on images without matches) drop writes "
-                        "them all, with a loud warning, as there is nothing else to write. report.json "
-                        "lists every image either way, with its confidence and whether it was written")
+                        help="images whose pose has no support: confidence 'unsupported' (a learned guess "
+                        "not posed by SfM, not refined by BA, not supported by the guidance matches) or "
+                        "'unanchored' (bundle-adjusted in a group linked to no fixed image, so placed by "
+                        "the guess): drop (default) leaves them out of images/, transforms.json, sparse/0 "
+                        "and points3D.ply, because a NeRF trained on a wrong pose is harmed silently; keep "
+                        "writes them. Exception: where no image is supported (e.g. --mode rays on images "
+                        "without matches) all are written, with a loud warning and exit code "
+                        f"{confidence.NO_SUPPORT}, so that you can look. report.json lists every image "
+                        "either way, with its confidence and whether it was written")
     parser.add_argument("--fast", action="store_true", help="smaller processing copies (800 px) and SIFT "
                         "with fewer features (unless --features says otherwise): faster, less accurate")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines, only warnings")
@@ -701,4 +722,9 @@ def run(args: argparse.Namespace) -> int:
         return 1
     print(summary_table(report))
     print(summary_line(report, args.output))
+    levels = [(r.get("confidence") or {}).get("level") for r in report["images"]]
+    if not confidence.supported(levels).any():
+        print(f"rayinit run: no pose is supported by the images (exit code {confidence.NO_SUPPORT}): "
+              f"{args.output} holds learned guesses to look at, not to train on", file=sys.stderr)
+        return confidence.NO_SUPPORT
     return 0

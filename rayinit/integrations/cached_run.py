@@ -15,8 +15,10 @@ default suite.
   them), with images whose pose is an unsupported learned guess left out unless kept.
 
 An image is unsupported when its report entry says ``"supported": false``, or has a ``confidence`` of
-``"unsupported"`` (a string, or a dict with that ``"level"``); without either field, when its pose source
-is ``"rays"`` (the learned prediction with no match that bundle adjustment could use).
+``"unsupported"`` or ``"unanchored"`` (a string, or a dict with that ``"level"``); without either field,
+when its pose source is ``"rays"`` (the learned prediction with no match that bundle adjustment could
+use). Where no image is supported (``rayinit run`` exits ``confidence.NO_SUPPORT``), ``load`` raises
+``NoSupportedPose``, also with ``keep_unsupported``: there is nothing but guesses to train on.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from typing import Any
 from PIL import Image
 
 from rayinit import __version__
+from rayinit.confidence import DROPPED, NO_SUPPORT
 from rayinit.images import _find_mask, list_images
 from rayinit.io import read_transforms
 from rayinit.scene import Scene
@@ -155,8 +158,12 @@ def is_supported(record: dict) -> bool:
     if isinstance(confidence, dict):
         confidence = confidence.get("level")
     if isinstance(confidence, str):
-        return confidence != "unsupported"
+        return confidence not in DROPPED
     return record.get("source") != "rays"
+
+
+class NoSupportedPose(ValueError):
+    """An output folder where no pose is supported by the images: only learned guesses to train on."""
 
 
 @dataclass
@@ -180,11 +187,15 @@ def load(out_dir: str | os.PathLike, keep_unsupported: bool = False) -> Loaded:
     missing = [n for n in names if n not in records]
     if missing:
         raise ValueError(f"{out_dir}: report.json has no entry for {', '.join(missing[:3])}")
-    keep = [i for i, n in enumerate(names) if keep_unsupported or is_supported(records[n])]
+    supported = [i for i, n in enumerate(names) if is_supported(records[n])]
+    if not supported:
+        raise NoSupportedPose(
+            f"{out_dir}: no pose is supported by the images: all {len(names)} are learned guesses (rayinit "
+            f"run exits {NO_SUPPORT} for this); not training on them, also with keep_unsupported. Add photos "
+            "that overlap, or look at cameras.png there; to train on the guesses anyway, use nerfstudio-data "
+            "on that folder")
+    keep = list(range(len(names))) if keep_unsupported else supported
     left_out = [n for i, n in enumerate(names) if i not in keep]
-    if not keep:
-        raise ValueError(f"{out_dir}: every posed image is an unsupported guess ({len(names)}); keep them "
-                         "with keep_unsupported")
     return Loaded(scene.subset(keep), [records[names[i]] for i in keep], report, left_out)
 
 
