@@ -132,6 +132,44 @@ def test_drop_removes_exactly_the_unsupported_images(fox_runs):
     assert np.allclose(drop_report["images"][6]["R"], keep_report["images"][6]["R"])
 
 
+def test_transforms_json_has_instant_ngp_and_nerfstudio_keys(fox_runs):
+    """transforms.json of a run, read with instant-ngp's key names: ``aabb`` [[min x, y, z], [max x, y, z]]
+    is the 2-98 % box of the sparse points, ``aabb_scale`` the smallest power of two whose cube (about
+    the box's centre, in instant-ngp's unit-cube coordinates) holds every camera; ``applied_transform`` is
+    nerfstudio's 3 x 4 key, identity (the poses are in rayinit's world); nerfstudio's format still loads."""
+    out, report = fox_runs["auto_drop"]
+    meta = json.loads((out / "transforms.json").read_text())
+    assert np.asarray(meta["applied_transform"]).shape == (3, 4)
+    assert np.array_equal(meta["applied_transform"], np.eye(4)[:3])
+    lo, hi = np.asarray(meta["aabb"], dtype=float)
+    points, _ = read_ply(out / meta["ply_file_path"])
+    assert np.allclose(lo, np.percentile(points, 2, axis=0))
+    assert np.allclose(hi, np.percentile(points, 98, axis=0))
+    scale = meta["aabb_scale"]
+    assert isinstance(scale, int) and 1 <= scale <= 128 and scale & (scale - 1) == 0
+    # instant-ngp (src/nerf_loader.cu): the box's longest side becomes 1, its centre 0.5
+    unit = 1 / np.max(hi - lo)
+    centres = np.array([f["transform_matrix"] for f in meta["frames"]])[:, :3, 3]
+    in_cube = np.abs((centres - (lo + hi) / 2) * unit)
+    assert np.all(in_cube <= scale / 2) and (scale == 1 or np.any(in_cube > scale / 4))
+    scene = read_scene(out / "transforms.json")  # rayinit's nerfstudio reader: the keys are kept aside
+    assert set(scene.extra["transforms"]) == {"applied_transform", "aabb", "aabb_scale"}
+    assert len(scene) == sum(r["written"] for r in report["images"])
+
+
+def test_instant_ngp_region_from_the_cameras_alone():
+    """Without points the box is the camera centres'; a single camera gets a unit box around it."""
+    from rayinit.export import ngp_region
+
+    centres = np.array([[0.0, 0, 0], [2.0, 0, 0], [0, 1.0, 0]])
+    region = ngp_region(None, centres)
+    assert region == {"aabb": [[0.0, 0.0, 0.0], [2.0, 1.0, 0.0]], "aabb_scale": 1}
+    one = ngp_region(np.zeros((0, 3)), centres[1:2])
+    assert one == {"aabb": [[1.5, -0.5, -0.5], [2.5, 0.5, 0.5]], "aabb_scale": 1}
+    far = ngp_region(np.random.default_rng(0).normal(size=(200, 3)) * 0.1, np.array([[5.0, 0, 0]]))
+    assert far["aabb_scale"] == 32
+
+
 def test_summary_says_how_many_poses_are_guesses(fox_runs):
     (_, keep), (_, drop) = fox_runs["auto_keep"], fox_runs["auto_drop"]
     assert "1 unsupported guess, left out;" in run.summary_line(drop, "out")
@@ -144,20 +182,73 @@ def test_summary_says_how_many_poses_are_guesses(fox_runs):
     assert '"name":"SfM, checked: 6"' in html and '"name":"unsupported guess: 1 (1 left out)"' in html
 
 
-def test_every_pose_a_guess_is_written_with_a_loud_warning(tmp_path, tiny_model, capsys):
-    """--mode rays on unrelated images: nothing supports any pose; drop writes them all and says so."""
+def test_every_pose_a_guess_is_written_with_a_loud_warning_and_exit_3(tmp_path, tiny_model, capsys):
+    """--mode rays on unrelated images: nothing supports any pose; drop writes them all (so that a person
+    can look), says so and exits 3 (confidence.NO_SUPPORT), which a script can tell from success."""
     d = noise_folder(tmp_path)
     out = tmp_path / "out"
     argv = ["run", str(d), "-o", str(out), "--mode", "rays", "--model", str(tiny_model)]
-    assert cli.main(argv) == 0
+    assert cli.main(argv) == confidence.NO_SUPPORT == 3
     captured = capsys.readouterr()
     assert "NO pose is supported by the images: all 3 are unsupported learned guesses" in captured.err
-    assert "; 3 unsupported guesses (every pose), written: nothing else to write;" in captured.out
+    assert captured.err.strip().splitlines()[-1] == (
+        f"rayinit run: no pose is supported by the images (exit code 3): {out} holds learned guesses to "
+        "look at, not to train on")
+    assert "; 3 unsupported guesses, written: no pose is supported;" in captured.out
     report = validate_outputs(out, ["n0.png", "n1.png", "n2.png"])
     assert levels(report) == ["unsupported"] * 3 and all(r["written"] for r in report["images"])
     with pytest.raises(ValueError, match="--unsupported must be one of drop, keep"):
         run.main(d, tmp_path / "x", mode="rays", unsupported="maybe")
     assert not (tmp_path / "x").exists()
+
+
+def test_unanchored_group_on_real_photos(tmp_path):
+    """Two groups of fox views that share no point (0018-0021 and 0073-0076, far apart on the capture),
+    --mode rays with an oracle prediction: bundle adjustment refines both groups, but only the group of
+    the reference image is anchored; the other is fitted back onto the prediction. It is ``unanchored``,
+    left out by drop (its placement is the guess's) and kept by keep."""
+    base = SHARED / "fox"
+    if not base.is_dir():
+        pytest.skip(f"shared data not found at {SHARED}")
+    names = ["0018.jpg", "0019.jpg", "0021.jpg", "0073.jpg", "0074.jpg", "0076.jpg"]
+    d = tmp_path / "in"
+    d.mkdir()
+    for name in names:
+        (d / name).symlink_to(base / "images" / name)
+    gt = read_scene(base / "transforms.json")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(run, "predict", oracle(gt, deg=5.0))
+        report = run.main(d, tmp_path / "out", mode="rays", guidance="off", conf=FAST_ONE_THREAD)
+    assert levels(report) == ["refined"] * 3 + ["unanchored"] * 3
+    assert [r["refinement"]["reason"] for r in report["images"][3:]] == ["fitted back"] * 3
+    assert [r["source"] for r in report["images"][3:]] == ["rays+ba"] * 3
+    assert [r["written"] for r in report["images"]] == [True] * 3 + [False] * 3
+    assert "3 unanchored poses, left out;" in run.summary_line(report, "out")
+    html = (tmp_path / "out" / "cameras.html").read_text()
+    assert '"name":"BA group not anchored: 3 (3 left out)"' in html
+    validate_outputs(tmp_path / "out", names)
+
+
+def test_unanchored_group_is_its_own_level_left_out_by_drop():
+    """Images bundle-adjusted together but linked to no fixed image ("fitted back" onto the prediction)
+    are ``unanchored``, not ``refined``: drop leaves them out, and they are drawn in their own colour."""
+    sol = Solution.empty(4)
+    sol.sources = ["sfm", "rays+ba", "rays+ba", "rays+ba"]
+    sol.info["refine"] = {"images": {
+        "b": {"accepted": True, "reason": "anchored", "inliers_to_fixed": 50},
+        "c": {"accepted": True, "reason": "fitted back", "inliers_to_fixed": 0},
+        "d": {"accepted": True, "reason": "fitted back", "inliers_to_fixed": 3}}}
+    got = confidence.assess(sol, list("abcd"))
+    assert [c.level for c in got] == ["sfm", "refined", "unanchored", "unanchored"]
+    assert got[1].record() == {"level": "refined", "inliers_to_fixed": 50, "anchored": True}
+    assert got[3].record() == {"level": "unanchored", "inliers_to_fixed": 3, "anchored": False}
+    assert confidence.written(got, "drop").tolist() == [True, True, False, False]
+    assert confidence.written(got, "keep").tolist() == [True] * 4
+    assert confidence.written(got[2:], "drop").tolist() == [True, True]  # nothing supported: all written
+    assert confidence.describe(got[2]) == "BA group, not anchored"
+    assert len(set(confidence.COLORS.values())) == len(confidence.LEVELS) == len(confidence.LABELS)
+    assert confidence.supported(["sfm", "refined", "guided", "unanchored", "unsupported", None]).tolist() == \
+        [True, True, True, False, False, False]
 
 
 def test_written_and_guided_evidence():

@@ -255,6 +255,8 @@ def test_a_half_written_cache_folder_is_not_used(tmp_path, fake_run):
     ({"source": "sfm", "confidence": "unsupported"}, False),
     ({"source": "rays", "confidence": {"level": "refined"}}, True),
     ({"source": "sfm", "confidence": {"level": "unsupported"}}, False),
+    ({"source": "rays+ba", "confidence": {"level": "unanchored"}}, False),
+    ({"source": "rays+ba", "confidence": "unanchored"}, False),
 ])
 def test_is_supported(record, supported):
     assert cached_run.is_supported(record) is supported
@@ -274,14 +276,31 @@ def test_load_leaves_out_unsupported_guesses(tmp_path):
 
 def test_load_refuses_when_nothing_is_supported_or_report_lacks_an_image(tmp_path):
     fake_output(tmp_path / "a", ["rays", "rays"])
-    with pytest.raises(ValueError, match="every posed image is an unsupported guess"):
-        cached_run.load(tmp_path / "a")
+    for keep in (False, True):  # not even with keep_unsupported: there would be nothing but guesses
+        with pytest.raises(cached_run.NoSupportedPose, match="no pose is supported by the images: all 2 are "
+                           "learned guesses"):
+            cached_run.load(tmp_path / "a", keep_unsupported=keep)
     fake_output(tmp_path / "b", ["sfm", "sfm"])
     report = json.loads((tmp_path / "b" / "report.json").read_text())
     report["images"] = report["images"][:1]
     (tmp_path / "b" / "report.json").write_text(json.dumps(report))
     with pytest.raises(ValueError, match="no entry for v1.png"):
         cached_run.load(tmp_path / "b")
+
+
+def test_plugin_refuses_a_real_run_where_no_pose_is_supported(tmp_path, tiny_model):
+    """Photos that share nothing (noise), posed by a real cached run: rayinit run would exit 3; the plugin's
+    load raises NoSupportedPose (a ValueError: nerfstudio stops with its message) instead of training on
+    the guesses, with or without keep_unsupported."""
+    from test_run import noise_folder
+
+    photos = noise_folder(tmp_path)
+    resolved = cached_run.resolve(photos, RunOptions(mode="rays", model=str(tiny_model), fast=True),
+                                  tmp_path / "cache")
+    assert resolved.how == "ran"
+    for keep in (False, True):
+        with pytest.raises(cached_run.NoSupportedPose, match="rayinit run exits 3 for this"):
+            cached_run.load(resolved.out_dir, keep_unsupported=keep)
 
 
 def test_masks_in_the_pixels_of_the_upright_images(tmp_path):

@@ -53,13 +53,13 @@ def synthetic_folder(tmp_path: Path, n: int = 5, seed: int = 4, size: int = 256)
     return d, views
 
 
-LEVELS = {"sfm": {"sfm"}, "rays+ba": {"refined"}, "rays": {"refined", "unsupported"}}
+LEVELS = {"sfm": {"sfm"}, "rays+ba": {"refined", "unanchored"}, "rays": {"refined", "unsupported"}}
 
 
 def validate_outputs(out: Path, names: list[str]) -> dict:
     """Every output exists, is readable by its reader and agrees with the others; ``names`` are the posed
-    images, of which the outputs hold those the report marks written (all but the unsupported guesses
-    with --unsupported drop, unless every pose is one)."""
+    images, of which the outputs hold those the report marks written (all but the unsupported guesses and
+    unanchored poses with --unsupported drop, unless every pose is one)."""
     for f in ("transforms.json", "report.json", "cameras.png", "cameras.html", "sparse/0/cameras.bin",
               "sparse/0/images.bin", "sparse/0/points3D.bin"):
         assert (out / f).is_file(), f
@@ -67,7 +67,7 @@ def validate_outputs(out: Path, names: list[str]) -> dict:
     posed = [r for r in report["images"] if r["source"] != "none"]
     assert [r["name"] for r in posed] == names
     assert all(r["source"] in SOURCES and r["confidence"]["level"] in LEVELS[r["source"]] for r in posed)
-    guess = [r["confidence"]["level"] == "unsupported" for r in posed]
+    guess = [r["confidence"]["level"] in ("unanchored", "unsupported") for r in posed]
     drop = report["options"]["unsupported"] == "drop" and not all(guess)
     assert [r["written"] for r in posed] == [not (drop and g) for g in guess]
     posed = [r for r in posed if r["written"]]
