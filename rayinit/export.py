@@ -302,9 +302,38 @@ def _level_counts(levels: list[str | None], write: np.ndarray) -> dict[str, str]
     return out
 
 
-def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray) -> None:
-    """cameras.png: 3-D frustums of the posed images coloured by confidence with the points (left),
-    thumbnails (right); ``write`` marks the images written to the outputs."""
+def _shorten(text: str, width: int) -> str:
+    """``text`` cut in the middle to at most ``width`` characters (the start and the end stay)."""
+    if len(text) <= width:
+        return text
+    keep = max(width - 3, 2)
+    return text[:(keep + 1) // 2] + "..." + text[len(text) - keep // 2:]
+
+
+def _caption(first: str, rest: str, width: int, lines: int = 3) -> str:
+    """A thumbnail caption: ``first`` (index and name) on one line, shortened in the middle, then ``rest``
+    wrapped at ``width`` characters, at most ``lines`` lines in all (the last shortened where needed)."""
+    import textwrap
+
+    wrapped = textwrap.wrap(rest, max(width, 8), break_long_words=True) or [""]
+    if len(wrapped) > lines - 1:
+        wrapped = [*wrapped[:lines - 2], _shorten(" ".join(wrapped[lines - 2:]), width)]
+    return "\n".join([_shorten(first, width), *wrapped])
+
+
+CAPTION = {"chars": 20, "max_pt": 9.0, "min_pt": 4.0, "char_em": 0.6, "line": 1.25, "pad_pt": 6.0}
+
+
+def _overlaps(boxes: list) -> bool:
+    """Whether any two of the display boxes (matplotlib Bbox) overlap."""
+    return any(a.overlaps(b) for k, a in enumerate(boxes) for b in boxes[k + 1:])
+
+
+def camera_figure(solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray):
+    """The figure of cameras.png: 3-D frustums of the posed images coloured by confidence with the points
+    (left), thumbnails with captions (right; ``write`` marks the images written to the outputs). Captions
+    are wrapped and their font scaled to the thumbnail grid, then shrunk until none overlaps another
+    caption or thumbnail, so they stay readable from 2 to 50 images."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
@@ -319,7 +348,7 @@ def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, wr
     n = len(image_set)
     cols = int(np.ceil(np.sqrt(n * 0.75))) if n > 3 else n
     rows = int(np.ceil(n / cols))
-    fig = Figure(figsize=(17, 9), dpi=100)
+    fig = Figure(figsize=(17, 9 + 0.7 * max(rows - 5, 0)), dpi=100)
     FigureCanvasAgg(fig)
     grid = fig.add_gridspec(1, 2, width_ratios=[1.25, 1.0], left=0.01, right=0.99, top=0.92, bottom=0.03,
                             wspace=0.05)
@@ -354,7 +383,20 @@ def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, wr
     fig.suptitle(f"{n} images: {int(write.sum())} written, {len(index) - int(write.sum())} left out"
                  + (f", {unposed} without pose" if unposed else "") + f"; {len(solution.points)} points"
                  + (f"; {n_sk} skipped" if n_sk else ""), fontsize=14)
-    sub = grid[1].subgridspec(rows, cols, wspace=0.06, hspace=0.28)
+    # the thumbnail grid: cell width sets the caption font (CAPTION["chars"] characters a line), the gap
+    # between rows (and above the first) holds three caption lines
+    box = grid[1].get_position(fig)
+    W, H = box.width * fig.get_figwidth() * 72, box.height * fig.get_figheight() * 72  # points
+    gap_w = 0.06 * W / cols
+    cell_w = (W - gap_w * (cols - 1)) / cols
+    size = float(np.clip(cell_w / (CAPTION["chars"] * CAPTION["char_em"]), CAPTION["min_pt"],
+                         CAPTION["max_pt"]))
+    gap_h = 3 * size * CAPTION["line"] + CAPTION["pad_pt"]
+    cell_h = max((H - gap_h * rows) / rows, 1.0)
+    top = box.y1 - gap_h / 72 / fig.get_figheight()
+    sub = fig.add_gridspec(rows, cols, left=box.x0, right=box.x1, bottom=box.y0, top=top,
+                           wspace=gap_w / cell_w, hspace=gap_h / cell_h)
+    thumbs, texts = [], []
     for i, image in enumerate(image_set):
         tax = fig.add_subplot(sub[i // cols, i % cols])
         tax.imshow(_thumbnail(image.work, conf["thumbnail"]))
@@ -367,13 +409,30 @@ def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, wr
         tax.set_yticks([])
         err = solution.errors[i] * float(np.mean(image.scale))
         detail = f"{err:.2f} px" if np.isfinite(err) else "no points"
-        name = image.name if len(image.name) <= 22 else image.name[:9] + "..." + image.name[-10:]
-        left = "" if write[i] else " (left out)"
-        tax.set_title(f"{i}: {name}{left}\n{confidence.describe(conf_all[i])}, {detail}", fontsize=8,
-                      color=color)
+        rest = f"{confidence.describe(conf_all[i])}, {detail}" + ("" if write[i] else ", left out")
+        texts.append((f"{i}: {image.name}", rest))
+        tax.set_title(" ", fontsize=size, color=color)
+        thumbs.append(tax)
+    renderer = fig.canvas.get_renderer()
+    while True:  # shrink the captions until no caption overlaps another caption or a thumbnail
+        width = int(cell_w / (size * CAPTION["char_em"]))
+        for tax, (first, rest) in zip(thumbs, texts, strict=True):
+            tax.title.set_text(_caption(first, rest, width))
+            tax.title.set_fontsize(size)
+        fig.canvas.draw()  # places the thumbnails (image aspect) and their titles
+        boxes = [tax.title.get_window_extent(renderer) for tax in thumbs]
+        images = [tax.get_window_extent(renderer) for tax in thumbs]
+        clash = _overlaps(boxes) or any(b.overlaps(im) for b in boxes for im in images)
+        if not clash or size <= CAPTION["min_pt"]:
+            return fig
+        size = max(size * 0.9, CAPTION["min_pt"])
+
+
+def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray) -> None:
+    """cameras.png (``camera_figure``)."""
     with warnings.catch_warnings():  # names in scripts the font lacks are drawn as boxes: no warning
         warnings.filterwarnings("ignore", message="Glyph .* missing from font", category=UserWarning)
-        fig.savefig(path, format="png")
+        camera_figure(solution, image_set, conf, write).savefig(path, format="png")
 
 
 def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray) -> None:

@@ -470,3 +470,70 @@ def test_choose_start_needs_a_clear_gain_and_a_supported_image():
     assert run.choose_start({"start": 100, "guided": 130, "two-view": 500}, backed, 30) == "two-view"
     assert run.choose_start({"start": 9, "guided": 41, "two-view": 4}, {**backed, "guided": 0}, 30) == "start"
     assert run.choose_start({"guided": 50, "two-view": 50}, backed, 0) == "guided"
+
+
+# ----------------------------------------------------------------------------------------------------
+# cameras.png
+
+
+def fake_solution(n: int, tmp: Path) -> tuple:
+    """``n`` posed images on a circle (portrait and landscape thumbnails, some long names) at every
+    confidence level, with the longest evidence texts, for the picture alone."""
+    from rayinit.align import Solution
+    from rayinit.images import ImageSet, InputImage
+
+    tmp.mkdir(parents=True, exist_ok=True)
+    images = []
+    for i in range(n):
+        w, h = (90, 160) if i % 3 else (160, 90)
+        path = tmp / f"{i}.png"
+        Image.fromarray(textured(w, h, i)).save(path)
+        name = f"IMG_2024010{i}_123456_HDR_long_name.jpg" if i % 4 == 1 else f"{i:04d}.jpg"
+        images.append(InputImage(name, path, (w, h), 1, path, (w, h), "RGB"))
+    sol = Solution.empty(n)
+    angle = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    for i in range(n):
+        R = Rotation.from_euler("y", -angle[i] - np.pi / 2).as_matrix()
+        sol.R[i], sol.t[i] = R, -R @ (3 * np.array([np.cos(angle[i]), 0, np.sin(angle[i])]))
+        sol.K[i] = [[300, 0, images[i].size[0] / 2], [0, 300, images[i].size[1] / 2], [0, 0, 1]]
+    sol.sources = [("sfm", "rays+ba", "rays+ba", "rays", "rays")[i % 5] for i in range(n)]
+    names = [im.name for im in images]
+    sol.info["refine"] = {"images": {names[i]: {"reason": "anchored" if i % 5 == 1 else "fitted back",
+                                                "inliers_to_fixed": 1234}
+                                     for i in range(n) if i % 5 in (1, 2)}}
+    sol.info["sfm_checks"] = {names[i]: {"strategy": "incremental_fewview",
+                                         "incremental_fewview": {"checks": {"points": True}}}
+                              for i in range(n) if i % 5 == 0}
+    sol.info["guided"] = {names[i]: {"energy": 0.00123, "matches": 123} for i in range(n) if i % 5 == 3}
+    sol.errors[:] = 0.62
+    write = np.array([i % 5 not in (2, 4) for i in range(n)])
+    return sol, ImageSet(images, tmp, tmp), write
+
+
+@pytest.mark.parametrize("n", [2, 24, 50])
+def test_camera_captions_do_not_overlap(tmp_path, n):
+    """cameras.png at 2, 24 and 50 images: no caption's text box (matplotlib's extents, as drawn)
+    overlaps another caption or a thumbnail; each starts with the image's index and keeps its level's
+    words, in a font of at least 4 pt."""
+    from rayinit import export
+
+    sol, image_set, write = fake_solution(n, tmp_path)
+    fig = export.camera_figure(sol, image_set, export.confs["default"], write)
+    renderer = fig.canvas.get_renderer()
+    thumbs = fig.axes[1:]
+    assert len(thumbs) == n
+    boxes = [ax.title.get_window_extent(renderer) for ax in thumbs]
+    frames = [ax.get_window_extent(renderer) for ax in thumbs]
+    for k, box in enumerate(boxes):
+        assert not any(box.overlaps(other) for other in boxes[k + 1:]), thumbs[k].title.get_text()
+        assert not any(box.overlaps(frame) for frame in frames), thumbs[k].title.get_text()
+        assert fig.bbox.contains(box.x0, box.y0) and fig.bbox.contains(box.x1, box.y1)
+    for i, ax in enumerate(thumbs):
+        text = ax.title.get_text()
+        assert text.startswith(f"{i}: ") and ax.title.get_fontsize() >= 4
+        assert ("left out" in text) == (not write[i])
+    if n > 2:
+        assert "BA group, not anchored" in thumbs[2].title.get_text().replace("\n", " ")
+    export.plot_png(tmp_path / "cameras.png", sol, image_set, export.confs["default"], write)
+    with Image.open(tmp_path / "cameras.png") as png:
+        assert png.size[0] == 1700
