@@ -92,6 +92,7 @@ output (see ``rayinit.io.atomic``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import time
@@ -286,10 +287,11 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                      conf["sfm"]["strategy"])
             t0 = time.perf_counter()
             result = sfm.main(conf["sfm"], image_set, work / "sfm")
+            image_set, result, prior = _exif_retry(conf["sfm"], image_set, result, work)
             timings["sfm"] = time.perf_counter() - t0
             report["sfm"] = {"registered": result.n_registered, "models": result.n_models,
                              "strategy": result.strategy, "timings": result.timings,
-                             "candidates": result.report.get("candidates", [])}
+                             "candidates": result.report.get("candidates", []), "focal_prior": prior}
             tried = ", ".join(f"{c['strategy']} {c.get('passed', c['registered'])}/{n}"
                               for c in result.report.get("candidates", []))
             log.info("[sfm] posed %d of %d images (%s) in %.1f s", result.n_registered, n, tried or "-",
@@ -319,6 +321,33 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                     text=text, write=write)
     timings["total"] = time.perf_counter() - t_run
     return report
+
+
+def _exif_retry(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult, work: Path
+                ) -> tuple[images.ImageSet, sfm.SfMResult, dict]:
+    """Where images carry an EXIF focal and SfM with that prior built no model or its checks rejected
+    images, SfM once more without it (COLMAP's 1.2 x the longer side): a wrong EXIF focal (a 2000 mm
+    "35 mm equivalent") otherwise poses nothing. The run with more images passing the checks is kept (ties:
+    the EXIF one), and with it its image set (the later stages use the same prior). Returns the image
+    set, the result and the report's ``focal_prior`` record: the prior "used", and each try's count."""
+    if not any(im.focal_35mm for im in image_set):
+        return image_set, result, {"used": "default"}
+    rejected = result.solution.info.get("sfm_untrusted", [])
+    if result.reconstruction is not None and not rejected:
+        return image_set, result, {"used": "exif"}
+    plain = dataclasses.replace(image_set, images=[dataclasses.replace(im, focal_35mm=None)
+                                                   for im in image_set])
+    log.info("[sfm] %s with the EXIF focal prior: once more without it (1.2 x the longer side) ...",
+             "no model" if result.reconstruction is None else
+             f"{len(rejected)} image(s) rejected by the checks")
+    retry = sfm.main(conf, plain, work / "sfm_no_exif")
+    better = retry.n_registered > result.n_registered
+    record = {"used": "default" if better else "exif", "retried": True,
+              "posed_with_exif": result.n_registered, "posed_without_exif": retry.n_registered}
+    log.info("[sfm] focal prior: %s (posed %d of %d with the EXIF focal, %d without)",
+             "COLMAP's default, 1.2 x the longer side (the EXIF focal is ignored)" if better else "EXIF",
+             result.n_registered, len(image_set), retry.n_registered)
+    return (plain, retry, record) if better else (image_set, result, record)
 
 
 def _written(solution: align.Solution, image_set: images.ImageSet, policy: str) -> np.ndarray:

@@ -473,6 +473,34 @@ def test_choose_start_needs_a_clear_gain_and_a_supported_image():
 
 
 # ----------------------------------------------------------------------------------------------------
+# EXIF focal prior
+
+
+def test_a_wrong_exif_focal_is_tried_once_without(tmp_path, caplog):
+    """Copies of 4 fox photos whose EXIF says FocalLengthIn35mmFilm = 2000 mm (the truth is about 24 mm):
+    with that prior SfM poses none of them; rayinit tries once more with COLMAP's default (1.2 x the
+    longer side), keeps the run that poses more, and says in report.json and the log which prior it
+    used. The focal written is then near the true one, not 2000 / 36 x the longer side."""
+    base = need_shared("fox")
+    d = tmp_path / "in"
+    d.mkdir()
+    for name in FOX6[:4]:
+        with Image.open(base / "images" / name) as img:
+            exif = img.getexif()
+            exif.get_ifd(0x8769)[0xA405] = 2000
+            img.save(d / name, quality=95, exif=exif.tobytes())
+    caplog.set_level("INFO", logger="rayinit")
+    report = run.main(d, tmp_path / "out", mode="sfm", conf="fast")
+    assert report["sfm"]["focal_prior"] == {"used": "default", "retried": True, "posed_with_exif": 0,
+                                            "posed_without_exif": 4}
+    assert [r["source"] for r in report["images"]] == ["sfm"] * 4
+    truth = read_scene(base / "transforms.json")
+    K_true = truth.cameras.K[truth.names.index(FOX6[0])]
+    assert abs(report["images"][0]["K"][0][0] / K_true[0, 0] - 1) < 0.1
+    assert "focal prior: COLMAP's default, 1.2 x the longer side (the EXIF focal is ignored)" in caplog.text
+
+
+# ----------------------------------------------------------------------------------------------------
 # cameras.png
 
 
@@ -515,8 +543,6 @@ def test_camera_captions_do_not_overlap(tmp_path, n):
     """cameras.png at 2, 24 and 50 images: no caption's text box (matplotlib's extents, as drawn)
     overlaps another caption or a thumbnail; each starts with the image's index and keeps its level's
     words, in a font of at least 4 pt."""
-    from rayinit import export
-
     sol, image_set, write = fake_solution(n, tmp_path)
     fig = export.camera_figure(sol, image_set, export.confs["default"], write)
     renderer = fig.canvas.get_renderer()
