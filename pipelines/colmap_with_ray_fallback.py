@@ -9,18 +9,20 @@ in the database must be plain file names in WORKSPACE/images (COLMAP's default l
 used as COLMAP stored them, so the images are read as they are (no EXIF rotation, no downscaling).
 The workspace's own features and matches are used, whatever made them (COLMAP's SIFT, or learned ones
 written by hloc or ``rayinit.features``): this recipe extracts none, so it has no --features option.
+Exit codes and clean-up as ``rayinit run`` (``rayinit.cli.guarded``, ``rayinit.workspace.session``).
 """
 
 from __future__ import annotations
 
 import argparse
 import shutil
-import tempfile
+import sys
 from pathlib import Path
 
 import pycolmap
 
-from rayinit import align, export, images, refine, run, sfm
+from rayinit import align, cli, export, images, refine, run, sfm
+from rayinit.workspace import session, tidy
 
 
 def largest_model(workspace: Path) -> pycolmap.Reconstruction | None:
@@ -37,8 +39,8 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
     workspace = Path(workspace)
     if not (workspace / "database.db").is_file() or not (workspace / "images").is_dir():
         raise FileNotFoundError(f"{workspace}: expected database.db and images/ (a COLMAP workspace)")
-    with tempfile.TemporaryDirectory(prefix="rayinit-") as tmp:
-        work = Path(tmp)
+    tidy(out)
+    with session() as work:
         database = work / "database.db"
         shutil.copyfile(workspace / "database.db", database)  # never touch the user's database
         image_set = images.main(images.confs["colmap"], workspace / "images", work / "images")
@@ -64,6 +66,10 @@ if __name__ == "__main__":
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     run.setup_logging()
-    sol = main(args.workspace, args.out, args.model, args.overwrite)
-    print(", ".join(f"{sol.sources.count(s)} {s}" for s in ("sfm", "rays+ba", "rays") if sol.sources.count(s))
-          + f" -> {args.out}/sparse/0")
+
+    def command() -> None:
+        sol = main(args.workspace, args.out, args.model, args.overwrite)
+        print(", ".join(f"{sol.sources.count(s)} {s}" for s in ("sfm", "rays+ba", "rays")
+                        if sol.sources.count(s)) + f" -> {args.out}/sparse/0")
+
+    sys.exit(cli.guarded(parser.prog, command))

@@ -8,18 +8,19 @@ a cameras.json scene such as shared/data/train_real/*). The views are ``start, s
 (stride 0: spread evenly over the sequence); the scene's masks, if any, give the object boxes.
 Printed: per image its source and the median relative-rotation error of its pairs with the other
 views, then rotation accuracy @5/15/30 deg and camera-centre accuracy @0.05/0.1 (CO3D protocol,
-``rayinit.metrics.evaluate_cameras``); images without a pose count as failures.
+``rayinit.metrics.evaluate_cameras``); images without a pose count as failures. Exit codes and clean-up as
+``rayinit run`` (``rayinit.cli.guarded``, ``rayinit.workspace.session``).
 """
 
 from __future__ import annotations
 
 import argparse
-import tempfile
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from rayinit import features, run
+from rayinit import cli, features, run, workspace
 from rayinit.benchmark import read_posed, stage_views
 from rayinit.data.scene_dataset import masks_beside
 from rayinit.io import read_scene
@@ -39,9 +40,9 @@ def main(scene_path: Path, views: int = 8, stride: int = 0, start: int = 0, outp
     scene.masks = masks_beside(folder if folder.is_dir() else folder.parent, scene)
     idx = pick(len(scene), views, stride, start)
     names = [scene.images[i].name for i in idx]
-    with tempfile.TemporaryDirectory(prefix="rayinit-eval-") as tmp:
-        images, masks = stage_views(scene, idx, Path(tmp))
-        out = Path(output) if output is not None else Path(tmp) / "out"
+    with workspace.session() as tmp:
+        images, masks = stage_views(scene, idx, tmp)
+        out = Path(output) if output is not None else tmp / "out"
         report = run.main(images, out, masks=masks, **options)
         R, t, valid = read_posed(out, names)
     gt = scene.cameras.subset(idx)
@@ -72,5 +73,9 @@ if __name__ == "__main__":
     parser.add_argument("--output", type=Path, default=None, help="keep the outputs here")
     args = parser.parse_args()
     run.setup_logging(quiet=True)
-    main(args.scene, args.views, args.stride, args.start, args.output, mode=args.mode, model=args.model,
-         refine_poses=args.refine, samples=args.samples, features=args.features)
+
+    def command() -> None:
+        main(args.scene, args.views, args.stride, args.start, args.output, mode=args.mode, model=args.model,
+             refine_poses=args.refine, samples=args.samples, features=args.features)
+
+    sys.exit(cli.guarded(parser.prog, command))

@@ -5,27 +5,35 @@ bundle adjustment where the photos match.
         [--features NAME]
     ns-train splatfacto --data OUT_DIR          # or: ns-train nerfacto --data OUT_DIR
 
-The same as ``rayinit run PHOTOS_DIR -o OUT_DIR``, written out stage by stage.
+The same as ``rayinit run PHOTOS_DIR -o OUT_DIR``, written out stage by stage, with its exit codes and
+clean-up (``rayinit.cli.guarded``, ``rayinit.workspace.session``): Ctrl-C (130) and SIGTERM (143) remove
+the work folder and any partial output, bad input is one line (2).
 """
 
 from __future__ import annotations
 
 import argparse
-import tempfile
+import logging
+import sys
 from pathlib import Path
 
-from rayinit import align, export, features, images, refine, run, sfm
+from rayinit import align, cli, export, features, images, refine, run, sfm, workspace
+
+log = logging.getLogger("rayinit")
 
 
 def main(photos: Path, out: Path, model: str = "default", bboxes: Path | None = None,
          overwrite: bool = False, features_name: str | None = None) -> align.Solution:
-    with tempfile.TemporaryDirectory(prefix="rayinit-") as tmp:
-        work = Path(tmp)
+    workspace.tidy(out)
+    with workspace.session() as work:
         image_set = images.main(images.confs["default"], photos, work / "images", bboxes=bboxes)
         conf = {**sfm.confs["default"], "features": features_name or features.default_for(len(image_set))}
+        log.info("[sfm] %s features, matching every pair, mapping ...", conf["features"])
         result = sfm.main(conf, image_set, work / "sfm")  # features, matches, mapping
         solution = result.solution
         if not result.complete:  # place the rest from the learned prediction, then refine them
+            log.info("[rays] placing %d image(s) from the learned prediction ...",
+                     len(image_set) - result.n_registered)
             predictions = run.predict(image_set, model=model)
             partial = solution if result.n_registered >= 2 else None
             solution = refine.place_and_refine(align.confs["default"], refine.confs["default"], predictions,
@@ -45,8 +53,12 @@ if __name__ == "__main__":
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     run.setup_logging()
-    sol = main(args.photos, args.out, args.model, args.bboxes, args.overwrite, args.features)
-    counts = {s: sol.sources.count(s) for s in ("sfm", "rays+ba", "rays")}
-    sources = ", ".join(f"{c} {s}" for s, c in counts.items() if c)
-    print(f"{len(sol)} images ({sources}), {len(sol.points)} points -> {args.out}")
-    print(f"next: ns-train splatfacto --data {args.out}")
+
+    def command() -> None:
+        sol = main(args.photos, args.out, args.model, args.bboxes, args.overwrite, args.features)
+        counts = {s: sol.sources.count(s) for s in ("sfm", "rays+ba", "rays")}
+        sources = ", ".join(f"{c} {s}" for s, c in counts.items() if c)
+        print(f"{len(sol)} images ({sources}), {len(sol.points)} points -> {args.out}")
+        print(f"next: ns-train splatfacto --data {args.out}")
+
+    sys.exit(cli.guarded(parser.prog, command))

@@ -1,9 +1,10 @@
 """The ``rayinit`` command: one sub-command per stage, each defined in its own module.
 
 Exit codes: 0 done; 1 the work failed (an error of the machine or a library, e.g. a disk error);
-2 bad input or usage (one line naming the file or option); 130 interrupted (Ctrl-C, SIGINT);
-143 terminated (SIGTERM). Interrupted or terminated, a command removes its temporary files and partial
-outputs and leaves existing outputs as they were (``rayinit.io.atomic``).
+2 bad input or usage (one line naming the file or option); 3 ``run`` wrote its outputs but no pose is
+supported by the images; 130 interrupted (Ctrl-C, SIGINT); 143 terminated (SIGTERM). Interrupted or
+terminated, a command removes its temporary files and partial outputs and leaves existing outputs as they
+were (``rayinit.io.atomic``).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import importlib
 import signal
 import sys
 import threading
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 # sub-command name -> module exposing ``register(subparsers)``; the parser it adds sets ``func``
 COMMANDS = {
@@ -52,10 +53,10 @@ def _terminate(signum, frame) -> None:
     raise Terminated
 
 
-def _signal_exit(command: str, terminated: bool) -> int:
+def _signal_exit(prog: str, terminated: bool) -> int:
     """The last line and exit code of a command a signal stopped (the last signal received decides)."""
     terminated = (_received[-1] == signal.SIGTERM) if _received else terminated
-    print(f"rayinit {command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+    print(f"{prog}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
     return 143 if terminated else 130
 
 
@@ -69,6 +70,15 @@ def main(argv: list[str] | None = None) -> int:
     first = next((a for a in argv if not a.startswith("-")), None)
     # one command: import its module alone (``rayinit train`` then needs neither pycolmap nor open3d)
     args = build_parser([first] if first in COMMANDS else COMMANDS).parse_args(argv)
+    return guarded(f"rayinit {args.command}", lambda: args.func(args))
+
+
+def guarded(prog: str, work: Callable[[], int | None]) -> int:
+    """Run ``work`` as a command named ``prog`` and return its exit code (module docstring): SIGTERM and
+    Ctrl-C raise where the program is, so every ``with`` block (work folders, atomic outputs) cleans up,
+    and end with one line ``PROG: interrupted`` (130) / ``PROG: terminated`` (143); bad input
+    (ValueError, FileNotFoundError, FileExistsError) is one line ``PROG: error: ...`` (2). The pipelines/
+    scripts run their ``main`` through it too."""
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if in_main else None
     # Ctrl-C recorded too: a library call interrupted while converting its arguments (pybind11) turns
@@ -77,13 +87,13 @@ def main(argv: list[str] | None = None) -> int:
         signal.getsignal(signal.SIGINT) is signal.default_int_handler else None
     _received.clear()
     try:
-        code = int(args.func(args) or 0)
-        return _signal_exit(args.command, False) if _received else code  # a command that caught it itself
+        code = int(work() or 0)
+        return _signal_exit(prog, False) if _received else code  # a command that caught it itself
     except BaseException as err:
         if _received or isinstance(err, (KeyboardInterrupt, Terminated)):
-            return _signal_exit(args.command, isinstance(err, Terminated))
+            return _signal_exit(prog, isinstance(err, Terminated))
         if isinstance(err, (ValueError, FileNotFoundError, FileExistsError)):
-            print(f"rayinit {args.command}: error: {err}", file=sys.stderr)
+            print(f"{prog}: error: {err}", file=sys.stderr)
             return 2
         raise
     finally:

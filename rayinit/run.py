@@ -104,7 +104,6 @@ import numpy as np
 from rayinit import __version__, align, confidence, export, images, refine, sfm, workspace
 from rayinit import features as features_stage
 from rayinit.io import check_writable
-from rayinit.io.atomic import remove_leftovers, remove_stale_work_folders, work_folder
 from rayinit.io.colmap import check_text_names
 
 log = logging.getLogger("rayinit")
@@ -242,8 +241,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                          "output folder")
     if dst == cwd or dst in cwd.parents:
         raise ValueError(f"OUT_DIR {out_dir} is the current folder or holds it: choose another output folder")
-    for line in remove_leftovers(dst) + remove_stale_work_folders():
-        log.warning("%s", line)
+    workspace.tidy(dst)
     check_writable(out_dir, overwrite)
     if text:
         check_text_names(p.name for p in images.list_images(images_dir))
@@ -265,8 +263,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                                 "method": method, "samples": samples, "device": device, "seed": seed,
                                 "unsupported": unsupported, "guidance": guidance,
                                 "steps": conf["predict"]["steps"], "features": features}}
-    with work_folder() as tmp, workspace.no_empty_torch_cache():
-        work = Path(tmp)
+    with workspace.session() as work:
         t0 = time.perf_counter()
         image_set = images.main(conf["images"], images_dir, work / "images", bboxes=bboxes, masks=masks)
         timings["images"] = time.perf_counter() - t0

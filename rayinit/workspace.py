@@ -1,6 +1,7 @@
 """The work folder's surroundings: room for it, checked before SfM starts (pycolmap aborts the whole
-process, exit 134, no clean-up, when its SQLite database meets a full disk), and no empty folder of
-torch's left beside it.
+process, exit 134, no clean-up, when its SQLite database meets a full disk), no empty folder of
+torch's left beside it, and ``session``: the work folder of a command (``rayinit run``, the pipelines/
+scripts) with what killed processes left behind removed first.
 
 The estimate is an upper bound from the number of images and the SIFT feature limit: each image's
 keypoints (6 float32) and descriptors (128 bytes) in two databases (SfM, and the matches the learned
@@ -12,13 +13,23 @@ from __future__ import annotations
 
 import contextlib
 import getpass
+import logging
 import os
 import re
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from rayinit.io.atomic import free_bytes, mount_point, size_text
+from rayinit.io.atomic import (
+    free_bytes,
+    mount_point,
+    remove_leftovers,
+    remove_stale_work_folders,
+    size_text,
+    work_folder,
+)
+
+log = logging.getLogger("rayinit")
 
 FEATURE_BYTES = 152 * 2 + 24 * 4  # per feature of an image: two databases, four strategies' models
 MATCH_BYTES = 16  # per feature of a pair: matches and verified inliers
@@ -66,3 +77,19 @@ def no_empty_torch_cache() -> Iterator[None]:
                 path.rmdir()  # only where empty: a cache torch filled stays
             if os.environ.get("TORCHINDUCTOR_CACHE_DIR") == str(path):  # set by torch on the way
                 del os.environ["TORCHINDUCTOR_CACHE_DIR"]
+
+
+def tidy(out_dir: str | os.PathLike) -> None:
+    """Remove what killed processes of this machine left: partial outputs of ``out_dir`` (an old OUT a
+    killed ``--overwrite`` had set aside is moved back) and work folders; a warning line each."""
+    for line in remove_leftovers(out_dir) + remove_stale_work_folders():
+        log.warning("%s", line)
+
+
+@contextlib.contextmanager
+def session() -> Iterator[Path]:
+    """A command's work folder (``rayinit.io.atomic.work_folder``: removed on every way out, Ctrl-C and
+    SIGTERM included where ``rayinit.cli.guarded`` runs the command; named so that the next command
+    removes it after a SIGKILL), without torch's empty cache folder left behind."""
+    with work_folder() as tmp, no_empty_torch_cache():
+        yield Path(tmp)

@@ -2,6 +2,8 @@
 
 import importlib.util
 import json
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +12,9 @@ import numpy as np
 import pycolmap
 import pytest
 from PIL import Image
+from test_hostile import default_signals
 
+from rayinit.data.synthetic import synthesize
 from rayinit.io import read_transforms
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,3 +93,36 @@ def test_nerfstudio_from_photos(tmp_path, tiny_model):
     scene = read_transforms(tmp_path / "out" / "transforms.json")
     assert scene.names == [*FOX5, "zz_noise.jpg"] and all(p.is_file() for p in scene.images)
     assert scene.points is not None and len(scene.points) > 500
+
+
+@pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted"),
+                                             (signal.SIGTERM, 143, "terminated")])
+def test_a_signal_stops_a_pipeline_as_it_stops_rayinit_run(tmp_path, tiny_model, sig, code, word):
+    """nerfstudio_from_photos.py interrupted in its SfM stage: one line, the CLI's exit code, the work
+    folder and the partial output removed, the previous output left as it was (rayinit.cli.guarded,
+    rayinit.workspace.session)."""
+    photos = tmp_path / "in"
+    photos.mkdir()
+    for i, im in enumerate(synthesize(3, 4, 160).images):
+        Image.fromarray(im).save(photos / f"v{i}.png")
+    out, tmp = tmp_path / "out", tmp_path / "tmp"
+    out.mkdir()
+    (out / "old.txt").write_text("previous run")
+    tmp.mkdir()
+    argv = [sys.executable, str(ROOT / "pipelines" / "nerfstudio_from_photos.py"), str(photos), str(out),
+            "--model", str(tiny_model), "--features", "sift", "--overwrite"]
+    env = {**os.environ, "TMPDIR": str(tmp), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+                            preexec_fn=default_signals)
+    lines = []
+    for line in proc.stderr:
+        lines.append(line)
+        if "[sfm]" in line:
+            proc.send_signal(sig)
+            break
+    err = "".join(lines) + proc.communicate(timeout=300)[1]
+    assert proc.returncode == code, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == f"nerfstudio_from_photos.py: {word}"
+    assert [p.name for p in out.iterdir()] == ["old.txt"]
+    assert list(tmp.iterdir()) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out", "tmp"]
