@@ -262,3 +262,29 @@ def test_learned_features_are_matched_once_per_draw_and_verified_per_setting(tmp
     assert {r["method"] for r in recs} == {"COLMAP (xfeat-mnn)", "SfM incremental, xfeat-mnn",
                                            "SfM global, xfeat-mnn"}
     assert all(r["error"] is None for r in recs)
+
+
+def test_precision_of_the_written_poses_under_both_rules():
+    """Per draw, the pairs of images --unsupported drop writes and how many are within 15 deg, today
+    (unanchored left out) and under the rule before (unanchored written as refined); pooled in results."""
+    from rayinit.benchmark_report import precision, precision_markdown
+    from rayinit.metrics import pair_indices
+
+    levels = ["sfm", "sfm", "unanchored", "unanchored", "unsupported"]
+    pi, pj = pair_indices(5)
+    wrong = {2, 3}  # the unanchored pair is placed far off
+    errors = np.array([40.0 if (i in wrong) != (j in wrong) else 1.0 for i, j in zip(pi, pj, strict=True)])
+    got = benchmark.written_precision(levels, errors)
+    assert got == {"unanchored_dropped": {"images": 2, "pairs": 2, "right": 2},
+                   "unanchored_kept": {"images": 4, "pairs": 12, "right": 4}}
+    nothing = benchmark.written_precision(["unsupported", "unanchored", None], np.zeros(6))
+    assert nothing == {"unanchored_dropped": {"images": 2, "pairs": 2, "right": 2},  # none kept: all posed
+                       "unanchored_kept": {"images": 1, "pairs": 0, "right": 0}}
+    records = [{"method": "auto", "group": "real", "scene": "s", "kind_of_scene": "scene", "written": w}
+               for w in (got, nothing)]
+    table = precision(records, ["auto"])
+    assert table["all"]["auto"]["unanchored_dropped"]["precision"] == 1.0
+    assert table["all"]["auto"]["unanchored_kept"]["precision"] == pytest.approx(4 / 12)
+    assert table["all"]["auto"]["unanchored_kept"]["draw_mean"] == pytest.approx(4 / 12)  # draws with a pair
+    lines = precision_markdown(records, ["auto"])
+    assert "| all | auto | unanchored_kept | 33.3 | 33.3 | 12 | 5 | 2 |" in lines
