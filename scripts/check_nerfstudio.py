@@ -198,11 +198,16 @@ def main(fox: Path, work: Path) -> dict:
 def layout_probe(out: Path, work: Path, report: dict) -> dict:
     """Would a copy of the model in colmap/sparse/0 (the colmap parser's default path) be a free win? It is
     not: nerfstudio-data then assumes ns-process-data's world transform and its dataparser_transform goes
-    wrong, unless transforms.json also says "applied_transform" (identity)."""
+    wrong, unless transforms.json also says "applied_transform" (identity, as rayinit now writes it: the
+    probe removes it first, then puts it back)."""
     print("layout probe: the output folder plus a copy of sparse/0 in colmap/sparse/0:")
     probe = work / "probe"
     shutil.copytree(out, probe)
     shutil.copytree(out / "sparse" / "0", probe / "colmap" / "sparse" / "0")
+    meta = json.loads((probe / "transforms.json").read_text())
+    check(meta.pop("applied_transform", None) == np.eye(4)[:3].tolist(),
+          "  rayinit's transforms.json carries an identity applied_transform")
+    (probe / "transforms.json").write_text(json.dumps(meta))  # the probe: first without it
     colmap = ColmapDataParserConfig(data=probe, eval_mode="all", downscale_factor=1).setup()
     result = {"colmap_default": compare("  colmap, default colmap_path", colmap.get_dataparser_outputs(),
                                         report)}

@@ -2,7 +2,9 @@
 photos with ``rayinit run`` (once; cached, see ``rayinit.integrations.cached_run``) and trains on them.
 
 ``--data`` is a folder of photos or a rayinit output folder (loaded as it is, nothing runs). Images whose
-pose is an unsupported learned guess are left out (count printed) unless ``--keep-unsupported True``.
+pose is an unsupported learned guess or unanchored are left out (count printed) unless
+``--keep-unsupported True``; where no pose is supported, loading raises ``cached_run.NoSupportedPose``
+(nothing but guesses to train on).
 The rayinit options (``--mode``, ``--masks``, ``--bboxes``, ``--model``, ...) are those of ``rayinit
 run``; masks also go to nerfstudio (black pixels are not trained on).
 
@@ -54,7 +56,8 @@ class RayinitDataParserConfig(DataParserConfig):
     data: Path = Path()
     """A folder of photos (rayinit runs once, cached in CACHE_DIR/KEY) or a rayinit output folder."""
     keep_unsupported: bool = False
-    """Also train on images whose pose is an unsupported learned guess (left out by default)."""
+    """Also train on images whose pose is an unsupported learned guess or unanchored (left out by default;
+    never where no pose is supported)."""
     cache_dir: Path | None = None
     """Folder for the cached runs (default: $XDG_CACHE_HOME/rayinit/runs, else ~/.cache/rayinit/runs)."""
     mode: Literal["auto", "rays", "sfm"] = "auto"
@@ -133,8 +136,8 @@ class RayinitDataParser(DataParser):
         CONSOLE.print(summary_table(loaded.report), markup=False, highlight=False)
         if loaded.left_out:
             CONSOLE.print(f"[bold yellow]rayinit: left out {len(loaded.left_out)} image(s) whose pose is an "
-                          f"unsupported learned guess: {', '.join(loaded.left_out)} (keep them with "
-                          "rayinit-data --keep-unsupported True)")
+                          f"unsupported learned guess or unanchored: {', '.join(loaded.left_out)} (keep "
+                          "them with rayinit-data --keep-unsupported True)")
         sources = Counter(r["source"] for r in loaded.records)
         points = 0 if loaded.scene.points is None else len(loaded.scene.points)
         CONSOLE.print(f"rayinit: {len(loaded.scene)} images for nerfstudio ("
