@@ -22,7 +22,7 @@ import pytest
 import torch
 from PIL import Image
 
-from rayinit import cli, convert, images, run, synth
+from rayinit import cli, confidence, convert, images, run, synth
 from rayinit.io import (
     read_cameras_json,
     read_colmap,
@@ -35,6 +35,10 @@ from rayinit.io.atomic import _HOST, _temp_sibling, remove_leftovers, size_text
 from rayinit.models import check_device, load_model
 from rayinit.scene import Cameras, Scene
 from rayinit.workspace import bytes_needed
+
+# the exit code of the runs here that finish with every pose a guess (the tiny model, images without
+# matches or SfM): done, outputs written, nothing supported
+DONE_UNSUPPORTED = confidence.NO_SUPPORT
 
 FAST = images.confs["fast"]
 
@@ -594,7 +598,7 @@ def test_after_sigkill_the_next_run_removes_the_leftovers(tmp_path, tiny_model):
     assert [p.name for p in (tmp_path / "tmp").iterdir() if p.name.startswith("rayinit-")]
     proc = start_run(tmp_path, tiny_model, out)
     err = proc.communicate(timeout=600)[1]
-    assert proc.returncode == 0, err
+    assert proc.returncode == DONE_UNSUPPORTED, err
     assert "the work folder of a run that was killed" in err
     assert (out / "transforms.json").is_file()
     no_leftovers(tmp_path)
@@ -690,7 +694,7 @@ def test_a_disk_that_fills_while_the_colmap_model_is_written_is_one_line(tmp_pat
                                                                         small_disk):
     d = photo_folder(tmp_path / "in")
     argv = ["run", str(d), "--mode", "rays", "--no-refine", "--model", str(tiny_model), "--fast", "-q"]
-    assert cli.main([*argv, "-o", str(tmp_path / "ok")]) == 0
+    assert cli.main([*argv, "-o", str(tmp_path / "ok")]) == DONE_UNSUPPORTED
     capsys.readouterr()
     first = [*(tmp_path / "ok" / "images").iterdir(), tmp_path / "ok" / "transforms.json"]
     pages = sum(-(-p.stat().st_size // 4096) for p in first)  # what export writes before sparse/0
@@ -713,7 +717,8 @@ def test_a_file_name_that_is_not_utf8_is_skipped_with_a_warning(tmp_path, tiny_m
     bad = os.path.join(os.fsencode(d), b"bad\xff\xfe.png")
     Image.fromarray(textured(128, 96, 7)).save(os.fsdecode(bad), format="PNG")
     out = tmp_path / "out"
-    assert cli.main(["run", str(d), "-o", str(out), "--fast", "--model", str(tiny_model), "-q"]) == 0
+    argv = ["run", str(d), "-o", str(out), "--fast", "--model", str(tiny_model), "-q"]
+    assert cli.main(argv) == DONE_UNSUPPORTED
     err = capsys.readouterr().err
     assert "Traceback" not in err and "skipped bad\\xff\\xfe.png: the file name is not valid UTF-8" in err
     report = json.loads((out / "report.json").read_text())
@@ -836,7 +841,7 @@ def test_the_work_folder_a_killed_run_left_on_a_full_tmpdir_is_removed(tmp_path,
             f.write(b"\0" * (1 << 20))
     out = cli_with_tmpdir(["run", str(d), "-o", str(tmp_path / "out"), "--mode", "rays", "--no-refine",
                            "--fast", "--model", str(tiny_model), "-q"], tmpdir)
-    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.returncode == DONE_UNSUPPORTED, out.stderr[-3000:]
     assert f"removed {stale}, the work folder of a run that was killed" in out.stderr
     assert list(tmpdir.iterdir()) == []
 
@@ -849,7 +854,7 @@ def test_a_long_legal_output_name_works(tmp_path, tiny_model, capsys):
     d = photo_folder(tmp_path / "in")
     out = tmp_path / ("o" * 240)
     argv = ["run", str(d), "-o", str(out), "--mode", "rays", "--no-refine", "--model", str(tiny_model), "-q"]
-    assert cli.main(argv) == 0, capsys.readouterr().err
+    assert cli.main(argv) == DONE_UNSUPPORTED, capsys.readouterr().err
     assert (out / "transforms.json").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["in", out.name])
     assert all(len(_temp_sibling(out, tag).name) <= 255 for tag in ("tmp", "old", "probe"))
@@ -865,7 +870,7 @@ def test_an_output_that_is_a_link_to_an_empty_folder_is_written_through(tmp_path
     (tmp_path / "link").symlink_to(tmp_path / "target")
     argv = ["run", str(d), "-o", str(tmp_path / "link"), "--mode", "rays", "--no-refine", "--model",
             str(tiny_model), "-q"]
-    assert cli.main(argv) == 0, capsys.readouterr().err
+    assert cli.main(argv) == DONE_UNSUPPORTED, capsys.readouterr().err
     assert (tmp_path / "link").is_symlink() and (tmp_path / "target" / "transforms.json").is_file()
     scene = workspace(tmp_path / "ws")
     (tmp_path / "model").mkdir()
