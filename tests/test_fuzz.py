@@ -24,6 +24,7 @@ from hypothesis.extra import numpy as hnp
 from PIL import Image
 
 from rayinit import cli, images
+from rayinit.confidence import NO_SUPPORT
 from rayinit.io import read_cameras_json, read_llff, read_transforms
 from rayinit.models import load_model
 
@@ -489,7 +490,7 @@ def run_cli(args: list[str], tmp: Path, timeout: int = 600) -> subprocess.Comple
 
 
 def check_command(out: subprocess.CompletedProcess, tmp: Path, beside: Path) -> None:
-    assert out.returncode in (0, 2), out.stderr[-3000:]
+    assert out.returncode in (0, 2, NO_SUPPORT), out.stderr[-3000:]  # 3: done, every pose a guess
     assert "Traceback" not in out.stderr, out.stderr[-3000:]
     if out.returncode == 2:
         assert len([x for x in out.stderr.splitlines() if "error:" in x]) == 1, out.stderr
@@ -544,15 +545,16 @@ def test_signals_at_each_stage(tmp_path, tiny_model, sig, stage):
     out.mkdir()
     (out / "old.txt").write_text("previous run")
     mode = "rays" if stage in ("[rays]", "[refine]") else "auto"
+    finished = (0, NO_SUPPORT)  # done (3: every pose a tiny-model guess, outputs written)
     rc, err = interrupt_at(start_run(tmp_path, tiny_model, out, mode), stage, sig)
-    assert [p.name for p in out.iterdir()] == ["old.txt"] or rc == 0, err
+    assert [p.name for p in out.iterdir()] == ["old.txt"] or rc in finished, err
     leftovers = [*(tmp_path / "tmp").iterdir(), *(p for p in tmp_path.iterdir() if p.name.startswith(".out"))]
     if sig == signal.SIGKILL:
         proc = start_run(tmp_path, tiny_model, out)
         err = proc.communicate(timeout=600)[1]
-        assert proc.returncode == 0, err
+        assert proc.returncode in finished, err
         assert all(str(p) in err or p.name in err for p in leftovers), (leftovers, err)
-    elif rc != 0:  # the signal came before the run ended
+    elif rc not in finished:  # the signal came before the run ended
         assert rc == {signal.SIGINT: 130, signal.SIGTERM: 143}[sig], err
         assert "Traceback" not in err and len(err.strip().splitlines()[-1].split(": ")) == 2
     assert list((tmp_path / "tmp").iterdir()) == []
