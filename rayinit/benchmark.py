@@ -524,7 +524,7 @@ def run_draw(job: dict) -> list[dict]:
             m = evaluate_cameras(R, t, gt_R, gt_t, valid=valid)
             supported = np.asarray(extra.pop("supported", valid), bool)
             reg = registered_scores(R, t, gt_R, gt_t, valid, supported)
-            levels = extra.pop("levels", None)
+            levels = extra.get("levels")
             if levels is not None:
                 reg["written"] = written_precision(levels, m["rot_errors"])
             records.append({

@@ -13,7 +13,7 @@ import pytest
 from PIL import Image, ImageOps
 from scipy.spatial.transform import Rotation
 
-from rayinit import cli, export, run
+from rayinit import cli, confidence, export, run
 from rayinit.conventions import apply_similarity, camera_centers, world_to_camera_from_centers
 from rayinit.data.synthetic import synthesize
 from rayinit.io import read_ply, read_scene, read_transforms
@@ -209,7 +209,8 @@ def test_rays_mode_on_a_synthetic_scene(tmp_path, tiny_model, capsys):
     out = tmp_path / "out"
     argv = ["run", str(d), "-o", str(out), "--mode", "rays", "--model", str(tiny_model), "--samples", "2",
             "--text", "--seed", "3"]
-    assert cli.main(argv) == 0
+    finished = (0, confidence.NO_SUPPORT)  # 3: done, but the untrained model's poses have no support
+    assert cli.main(argv) in finished
     stdout = capsys.readouterr().out
     assert "source" in stdout and "view_00.png" in stdout and "outputs in" in stdout
     names = [f"view_{i:02d}.png" for i in range(5)]
@@ -222,7 +223,7 @@ def test_rays_mode_on_a_synthetic_scene(tmp_path, tiny_model, capsys):
     assert 0.0 <= m["rot@15"] <= 1.0 and m["n_valid"] == 5
     # --overwrite replaces the folder; without it the run refuses
     assert cli.main(argv) == 2
-    assert cli.main(argv + ["--overwrite", "--no-refine", "--samples", "1"]) == 0
+    assert cli.main(argv + ["--overwrite", "--no-refine", "--samples", "1"]) in finished
     assert json.loads((out / "report.json").read_text())["options"]["refine"] is False
 
 
