@@ -58,11 +58,9 @@ only: SfM and refinement use every feature (background matches help hand-held ca
 Confidence per image (rayinit.confidence), from the evidence that placed it: sfm (registered by SfM
 and passed the checks: strategy, checks), refined (bundle-adjusted and linked to the fixed images: k =
 its points a fixed image also sees; the reference image held fixed counts when images were refined
-against it), guided (not
-refined, but >= 30 of its guidance matches, and half of them, within 2 px of the guided cameras'
-epipolar lines: that count and its energy),
-unanchored (bundle-adjusted in a group linked to no fixed image: its placement is the guess's),
-unsupported (the learned guess alone).
+against it), guided (not refined, but >= 30 of its guidance matches, and half of them, within 2 px of
+the guided cameras' epipolar lines: that count and its energy), unanchored (bundle-adjusted in a group
+linked to no fixed image: its placement is the guess's), unsupported (the learned guess alone).
 --unsupported drop (default) leaves the unanchored and unsupported images out of images/,
 transforms.json, sparse/0 and points3D.ply (a NeRF trained on a wrong pose is harmed silently); keep
 writes them. Where no pose is supported (e.g. --mode rays without matches) drop writes them all, warns
