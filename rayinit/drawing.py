@@ -81,24 +81,44 @@ def grid_shape(n: int) -> tuple[int, int]:
     return int(np.ceil(n / cols)), cols
 
 
+def wrap(text: str, size: int, width: float, lines: int) -> list[str]:
+    """``text`` broken at spaces into at most ``lines`` lines of at most ``width`` px (the last one
+    shortened where the rest does not fit)."""
+    out = [""]
+    for word in text.split(" "):
+        trial = f"{out[-1]} {word}".strip()
+        if text_width(trial, size) <= width or not out[-1]:
+            out[-1] = trial
+        else:
+            out.append(word)
+    if len(out) > lines:
+        out = [*out[:lines - 1], " ".join(out[lines - 1:])]
+    return [shorten(line, size, width) for line in out]
+
+
+def _fits(name: str, detail: str, size: int, width: float, height: float) -> bool:
+    """Whether at ``size`` px the name fits one line and the detail two, all within ``height``."""
+    lines = wrap(detail, size, width, 9)
+    return (text_width(name, size) <= width and len(lines) <= 2 and "..." not in "".join(lines)
+            and (1 + len(lines)) * size * 1.25 <= height)
+
+
 def layout(captions: list[tuple[str, str]]) -> list[Cell]:
-    """Cells of the thumbnail grid for (name line, detail line) captions: the largest type (8-14 px)
-    at which the lines fit the cell's width and take at most a third of its height, names shortened in
-    the middle and details at the end where even 8 px is too wide."""
+    """Cells of the thumbnail grid for (name line, detail) captions, in one type size for all: the size
+    (8-14 px) at which three quarters of the captions fit whole (the name on one line, the detail on
+    two, within a third of the cell's height); the others are shortened (names in the middle, details at
+    the end)."""
     rows, cols = grid_shape(len(captions))
     left, top, right, bottom = GRID
     w, h = (right - left) / cols, (bottom - top) / rows
-    cells = []
-    for i, (name, detail) in enumerate(captions):
-        r, c = divmod(i, cols)
-        box = (int(left + c * w), int(top + r * h), int(left + (c + 1) * w) - 6, int(top + (r + 1) * h) - 6)
-        room = box[2] - box[0] - 4
-        size = next((s for s in range(MAX_FONT, MIN_FONT - 1, -1)
-                     if max(text_width(name, s), text_width(detail, s)) <= room and 2.5 * s * 1.25 <= h / 3),
-                    MIN_FONT)
-        lines = (shorten(name, size, room, middle=True), shorten(detail, size, room))
-        cells.append(Cell(box, lines, size))
-    return cells
+    boxes = [(int(left + c * w), int(top + r * h), int(left + (c + 1) * w) - 6, int(top + (r + 1) * h) - 6)
+             for r, c in (divmod(i, cols) for i in range(len(captions)))]
+    room = boxes[0][2] - boxes[0][0] - 4 if boxes else 0
+    best = sorted(next((s for s in range(MAX_FONT, MIN_FONT - 1, -1) if _fits(name, detail, s, room, h / 3)),
+                       MIN_FONT) for name, detail in captions)
+    size = best[len(best) // 4] if best else MAX_FONT
+    return [Cell(box, (shorten(name, size, room, middle=True), *wrap(detail, size, room, 2)), size)
+            for box, (name, detail) in zip(boxes, captions, strict=True)]
 
 
 def view_axes(azimuth: float, elevation: float) -> np.ndarray:

@@ -10,7 +10,10 @@ OUT_DIR holds
   COLMAP workspace that can be moved or shared, tools that ignore EXIF see the pixels the poses
   describe, and nothing done to OUT_DIR can touch the photos (copies, not links: sparse sets are small).
 - ``transforms.json``: nerfstudio (camera-to-world, OpenGL axes), ``file_path`` "images/<name>",
-  intrinsics per frame where they differ, ``ply_file_path`` "points3D.ply" where there are points.
+  intrinsics per frame where they differ, ``ply_file_path`` "points3D.ply" where there are points, an
+  identity ``applied_transform`` (3 x 4: the poses are in rayinit's world, not re-oriented as
+  ``ns-process-data`` does) and instant-ngp's region keys (``ngp_region``): ``aabb`` (the box to model)
+  and ``aabb_scale`` (a power of two, the region around it that holds the cameras).
 - ``sparse/0/``: COLMAP binary model (``--text``: also the .txt files), one camera per image, all
   keypoints of the processing copies scaled to the original pixels, tracks of the final points.
 - ``points3D.ply``: the sparse points with colours (only written when there are points).
@@ -134,6 +137,34 @@ def colmap_model(solution: Solution, image_set: ImageSet, index: np.ndarray) -> 
             if len(elements) >= 2:
                 rec.add_point3D(point.xyz, pycolmap.Track(elements), point.color)
     return rec
+
+
+# the part of the sparse points inside the instant-ngp box (percentiles per axis), instant-ngp's largest
+# aabb_scale, and the box side where the cameras alone span nothing (one camera, no points)
+NGP = {"percentiles": (2.0, 98.0), "max_aabb_scale": 128, "unit": 1.0}
+
+
+def ngp_region(points: np.ndarray | None, centers: np.ndarray) -> dict:
+    """instant-ngp's ``aabb`` [[min x, y, z], [max x, y, z]] (world units) and ``aabb_scale`` for the
+    written cameras (``centers`` (N, 3)) and sparse points: the box is the 2-98 % percentile box of the
+    points (robust to stray points), or that of the camera centres where there are no points; instant-ngp
+    maps the box's longest side onto its unit cube, and ``aabb_scale`` is the smallest power of two
+    (1..128) whose cube around the box's centre holds every camera."""
+    if points is not None and len(points):
+        lo, hi = np.percentile(points, NGP["percentiles"], axis=0)
+    else:
+        lo, hi = centers.min(axis=0), centers.max(axis=0)
+    side = float(np.max(hi - lo))
+    if side <= 0:
+        lo, hi, side = lo - NGP["unit"] / 2, hi + NGP["unit"] / 2, NGP["unit"]
+    reach = float(np.max(np.abs(centers - (lo + hi) / 2))) * 2 / side  # cube side (box units) for cameras
+    scale = 1
+    while scale < reach and scale < NGP["max_aabb_scale"]:
+        scale *= 2
+    return {"aabb": [lo.tolist(), hi.tolist()], "aabb_scale": scale}
+
+
+IDENTITY_3X4 = np.eye(4)[:3].tolist()
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -270,6 +301,19 @@ def _level_counts(levels: list[str | None], write: np.ndarray) -> dict[str, str]
     return out
 
 
+def captions(solution: Solution, image_set: ImageSet, write: np.ndarray,
+             conf_all: list[confidence.Confidence | None]) -> list[tuple[str, str]]:
+    """Per image the caption of its thumbnail: (index and name, "(left out)" where it was; its evidence
+    and reprojection error)."""
+    out = []
+    for i, image in enumerate(image_set):
+        err = solution.errors[i] * float(np.mean(image.scale))
+        detail = f"{err:.2f} px" if np.isfinite(err) else "no points"
+        out.append((f"{i}: {image.name}" + ("" if write[i] else " (left out)"),
+                    f"{confidence.describe(conf_all[i])}, {detail}"))
+    return out
+
+
 def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray) -> None:
     """cameras.png: 3-D frustums of the posed images coloured by confidence with the points (left),
     thumbnails with captions (right); ``write`` marks the images written to the outputs (dashed: left
@@ -295,13 +339,7 @@ def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, wr
     drawing.draw_title(img, f"{n} images: {written} written, {len(index) - written} left out"
                        + (f", {unposed} without pose" if unposed else "") + f"; {len(solution.points)} points"
                        + (f"; {n_sk} skipped" if n_sk else ""))
-    captions = []
-    for i, image in enumerate(image_set):
-        err = solution.errors[i] * float(np.mean(image.scale))
-        detail = f"{err:.2f} px" if np.isfinite(err) else "no points"
-        captions.append((f"{i}: {image.name}" + ("" if write[i] else " (left out)"),
-                         f"{confidence.describe(conf_all[i])}, {detail}"))
-    cells = drawing.layout(captions)
+    cells = drawing.layout(captions(solution, image_set, write, conf_all))
     thumbs = [_thumbnail(image.work, conf["thumbnail"]) for image in image_set]
     drawing.draw_thumbnails(img, thumbs, cells, [confidence.COLORS[v] if v else NO_POSE for v in levels],
                             [bool(w) for w in write])
@@ -391,7 +429,8 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
         points = np.array([rec.points3D[i].xyz for i in ids]).reshape(-1, 3) if ids else None
         colors = np.array([rec.points3D[i].color for i in ids], np.uint8).reshape(-1, 3) if ids else None
         write_transforms(Scene(cams, paths, points=points, colors=colors), tmp / "transforms.json",
-                         ply_path=tmp / "points3D.ply")
+                         ply_path=tmp / "points3D.ply",
+                         extra={"applied_transform": IDENTITY_3X4, **ngp_region(points, cams.centers)})
         model_dir = tmp / "sparse" / "0"
         model_dir.mkdir(parents=True)
         write_checked(rec, model_dir)  # read back: pycolmap does not check its writes (a full disk)

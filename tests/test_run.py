@@ -13,7 +13,7 @@ import pytest
 from PIL import Image, ImageOps
 from scipy.spatial.transform import Rotation
 
-from rayinit import cli, export, run
+from rayinit import cli, confidence, drawing, export, run
 from rayinit.conventions import apply_similarity, camera_centers, world_to_camera_from_centers
 from rayinit.data.synthetic import synthesize
 from rayinit.io import read_ply, read_scene, read_transforms
@@ -53,13 +53,13 @@ def synthetic_folder(tmp_path: Path, n: int = 5, seed: int = 4, size: int = 256)
     return d, views
 
 
-LEVELS = {"sfm": {"sfm"}, "rays+ba": {"refined"}, "rays": {"refined", "unsupported"}}
+LEVELS = {"sfm": {"sfm"}, "rays+ba": {"refined", "unanchored"}, "rays": {"refined", "unsupported"}}
 
 
 def validate_outputs(out: Path, names: list[str]) -> dict:
     """Every output exists, is readable by its reader and agrees with the others; ``names`` are the posed
-    images, of which the outputs hold those the report marks written (all but the unsupported guesses
-    with --unsupported drop, unless every pose is one)."""
+    images, of which the outputs hold those the report marks written (all but the unsupported guesses and
+    unanchored poses with --unsupported drop, unless every pose is one)."""
     for f in ("transforms.json", "report.json", "cameras.png", "cameras.html", "sparse/0/cameras.bin",
               "sparse/0/images.bin", "sparse/0/points3D.bin"):
         assert (out / f).is_file(), f
@@ -67,7 +67,7 @@ def validate_outputs(out: Path, names: list[str]) -> dict:
     posed = [r for r in report["images"] if r["source"] != "none"]
     assert [r["name"] for r in posed] == names
     assert all(r["source"] in SOURCES and r["confidence"]["level"] in LEVELS[r["source"]] for r in posed)
-    guess = [r["confidence"]["level"] == "unsupported" for r in posed]
+    guess = [r["confidence"]["level"] in ("unanchored", "unsupported") for r in posed]
     drop = report["options"]["unsupported"] == "drop" and not all(guess)
     assert [r["written"] for r in posed] == [not (drop and g) for g in guess]
     posed = [r for r in posed if r["written"]]
@@ -209,7 +209,8 @@ def test_rays_mode_on_a_synthetic_scene(tmp_path, tiny_model, capsys):
     out = tmp_path / "out"
     argv = ["run", str(d), "-o", str(out), "--mode", "rays", "--model", str(tiny_model), "--samples", "2",
             "--text", "--seed", "3"]
-    assert cli.main(argv) == 0
+    finished = (0, confidence.NO_SUPPORT)  # 3: done, but the untrained model's poses have no support
+    assert cli.main(argv) in finished
     stdout = capsys.readouterr().out
     assert "source" in stdout and "view_00.png" in stdout and "outputs in" in stdout
     names = [f"view_{i:02d}.png" for i in range(5)]
@@ -222,7 +223,7 @@ def test_rays_mode_on_a_synthetic_scene(tmp_path, tiny_model, capsys):
     assert 0.0 <= m["rot@15"] <= 1.0 and m["n_valid"] == 5
     # --overwrite replaces the folder; without it the run refuses
     assert cli.main(argv) == 2
-    assert cli.main(argv + ["--overwrite", "--no-refine", "--samples", "1"]) == 0
+    assert cli.main(argv + ["--overwrite", "--no-refine", "--samples", "1"]) in finished
     assert json.loads((out / "report.json").read_text())["options"]["refine"] is False
 
 
@@ -470,3 +471,94 @@ def test_choose_start_needs_a_clear_gain_and_a_supported_image():
     assert run.choose_start({"start": 100, "guided": 130, "two-view": 500}, backed, 30) == "two-view"
     assert run.choose_start({"start": 9, "guided": 41, "two-view": 4}, {**backed, "guided": 0}, 30) == "start"
     assert run.choose_start({"guided": 50, "two-view": 50}, backed, 0) == "guided"
+
+
+# ----------------------------------------------------------------------------------------------------
+# EXIF focal prior
+
+
+def test_a_wrong_exif_focal_is_tried_once_without(tmp_path, caplog):
+    """Copies of 4 fox photos whose EXIF says FocalLengthIn35mmFilm = 2000 mm (the truth is about 24 mm):
+    with that prior SfM poses none of them; rayinit tries once more with COLMAP's default (1.2 x the
+    longer side), keeps the run that poses more, and says in report.json and the log which prior it
+    used. The focal written is then near the true one, not 2000 / 36 x the longer side."""
+    base = need_shared("fox")
+    d = tmp_path / "in"
+    d.mkdir()
+    for name in FOX6[:4]:
+        with Image.open(base / "images" / name) as img:
+            exif = img.getexif()
+            exif.get_ifd(0x8769)[0xA405] = 2000
+            img.save(d / name, quality=95, exif=exif.tobytes())
+    caplog.set_level("INFO", logger="rayinit")
+    report = run.main(d, tmp_path / "out", mode="sfm", conf="fast")
+    assert report["sfm"]["focal_prior"] == {"used": "default", "retried": True, "posed_with_exif": 0,
+                                            "posed_without_exif": 4}
+    assert [r["source"] for r in report["images"]] == ["sfm"] * 4
+    truth = read_scene(base / "transforms.json")
+    K_true = truth.cameras.K[truth.names.index(FOX6[0])]
+    assert abs(report["images"][0]["K"][0][0] / K_true[0, 0] - 1) < 0.1
+    assert "focal prior: COLMAP's default, 1.2 x the longer side (the EXIF focal is ignored)" in caplog.text
+
+
+# ----------------------------------------------------------------------------------------------------
+# cameras.png
+
+
+def fake_solution(n: int, tmp: Path) -> tuple:
+    """``n`` posed images on a circle (portrait and landscape thumbnails, some long names) at every
+    confidence level, with the longest evidence texts, for the picture alone."""
+    from rayinit.align import Solution
+    from rayinit.images import ImageSet, InputImage
+
+    tmp.mkdir(parents=True, exist_ok=True)
+    images = []
+    for i in range(n):
+        w, h = (90, 160) if i % 3 else (160, 90)
+        path = tmp / f"{i}.png"
+        Image.fromarray(textured(w, h, i)).save(path)
+        name = f"IMG_2024010{i}_123456_HDR_long_name.jpg" if i % 4 == 1 else f"{i:04d}.jpg"
+        images.append(InputImage(name, path, (w, h), 1, path, (w, h), "RGB"))
+    sol = Solution.empty(n)
+    angle = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    for i in range(n):
+        R = Rotation.from_euler("y", -angle[i] - np.pi / 2).as_matrix()
+        sol.R[i], sol.t[i] = R, -R @ (3 * np.array([np.cos(angle[i]), 0, np.sin(angle[i])]))
+        sol.K[i] = [[300, 0, images[i].size[0] / 2], [0, 300, images[i].size[1] / 2], [0, 0, 1]]
+    sol.sources = [("sfm", "rays+ba", "rays+ba", "rays", "rays")[i % 5] for i in range(n)]
+    names = [im.name for im in images]
+    sol.info["refine"] = {"images": {names[i]: {"reason": "anchored" if i % 5 == 1 else "fitted back",
+                                                "inliers_to_fixed": 1234}
+                                     for i in range(n) if i % 5 in (1, 2)}}
+    sol.info["sfm_checks"] = {names[i]: {"strategy": "incremental_fewview",
+                                         "incremental_fewview": {"checks": {"points": True}}}
+                              for i in range(n) if i % 5 == 0}
+    sol.info["guided"] = {names[i]: {"energy": 0.00123, "matches": 123} for i in range(n) if i % 5 == 3}
+    sol.errors[:] = 0.62
+    write = np.array([i % 5 not in (2, 4) for i in range(n)])
+    return sol, ImageSet(images, tmp, tmp), write
+
+
+@pytest.mark.parametrize("n", [2, 24, 50])
+def test_camera_captions_do_not_overlap(tmp_path, n):
+    """cameras.png at 2, 24 and 50 images: no caption line's drawn extent (Pillow's metrics) overlaps
+    another or leaves its cell; each starts with the image's index, says where it was left out and keeps
+    its level's words, in type of at least 8 px."""
+    sol, image_set, write = fake_solution(n, tmp_path)
+    conf_all = confidence.assess(sol, image_set.names)
+    cells = drawing.layout(export.captions(sol, image_set, write, conf_all))
+    boxes = [(k, b) for k, cell in enumerate(cells) for b in cell.caption_boxes()]
+    for a, (k, box) in enumerate(boxes):
+        cell = cells[k].box
+        assert cell[0] <= box[0] and box[2] <= cell[2] and cell[1] <= box[1] and box[3] <= cell[3]
+        assert not any(box[0] < o[2] and o[0] < box[2] and box[1] < o[3] and o[1] < box[3]
+                       for _, o in boxes[a + 1:]), cells[k].lines
+    for i, cell in enumerate(cells):
+        text = " ".join(cell.lines)
+        assert text.startswith(f"{i}: ") and cell.font_size >= 8
+        assert ("left out" in text) == (not write[i])
+    if n > 2:
+        assert "BA group, not anchored" in " ".join(cells[2].lines)
+    export.plot_png(tmp_path / "cameras.png", sol, image_set, export.confs["default"], write)
+    with Image.open(tmp_path / "cameras.png") as png:
+        assert png.size == (1700, 900)
