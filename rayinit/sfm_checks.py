@@ -84,8 +84,11 @@ _SIFT = {
     # it (0: off)
     "two_view_veto_deg": 20.0,
 }
-# per features conf (rayinit.features); "default" for the others (for_features)
-confs = {"default": _SIFT, "sift": _SIFT}
+# per features conf (rayinit.features); "default" for the others (for_features). XFeat + LighterGlue
+# matches 3-10 times as many points as SIFT: two images count as linked where they share 50 3-D points
+# (the rest as for SIFT; on its training evidence: rot@15 42.7 vs 45.6 %, wrong 6.3 vs 22.0 % of posed
+# images against the SIFT-tuned rule before the two-view evidence)
+confs = {"default": _SIFT, "sift": _SIFT, "xfeat-lighterglue": {**_SIFT, "min_shared_points": 50}}
 TRI_ANGLES = (1, 2, 4, 8)  # degrees: image_stats counts points triangulated at least this wide
 LINKS = (5, 15, 50)  # shared 3-D points: image_stats groups images linked by at least this many
 
