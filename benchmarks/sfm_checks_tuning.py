@@ -182,6 +182,9 @@ def summary(out: Path, features_name: str) -> None:
     variants |= {"linked by 50, no veto": {"min_shared_points": 50, "two_view_veto_deg": 0.0},
                  "linked by 50, no two-view rule": {"min_shared_points": 50, "two_view_pairs": 0},
                  "linked by 50, small rule": {"min_shared_points": 50, "small_model": 3}}
+    variants |= {"no veto": {"two_view_veto_deg": 0.0}}
+    variants |= {f"veto only under {m} points": {"two_view_veto_max_observations": m}
+                 for m in (30, 60, 100, 150, 300)}
     variants |= {"veto 20, 1 pair, no small rule": {"two_view_veto_deg": 20.0, "two_view_pairs": 1,
                                                     "small_model": 0}}
     variants |= {"incremental only": {"order": ("incremental",)},

@@ -80,9 +80,11 @@ _SIFT = {
     # rotation within two_view_deg of the model's, none is further off, and it sees at least
     # two_view_min_observations points (0 pairs: off)
     "two_view_pairs": 1, "two_view_deg": 5.0, "two_view_min_inliers": 30, "two_view_min_observations": 10,
-    # two_view_veto_deg: an image fails where more of its pairs are off by more than this than within
-    # it (0: off)
-    "two_view_veto_deg": 20.0,
+    # two_view_veto_deg: an image that sees fewer than two_view_veto_max_observations points fails where
+    # more of its pairs are off by more than this than within it (0: off)
+    # (60: an image seeing more is fixed by its points; wrong two-view geometries of a near-planar scene,
+    # fox, vetoed two right images of 363 and 152 points; on the training evidence the same as no limit)
+    "two_view_veto_deg": 20.0, "two_view_veto_max_observations": 60,
 }
 # per features conf (rayinit.features); "default" for the others (for_features). XFeat + LighterGlue
 # matches 3-10 times as many points as SIFT: two images count as linked where they share 50 3-D points
@@ -231,7 +233,8 @@ def _passes(conf: dict, s: dict) -> dict[str, bool]:
         raise ValueError(f"min_shared_points must be one of {LINKS}, got {conf['min_shared_points']}")
     agree, contradict = _two_view_votes(conf, s, conf["two_view_deg"])
     within, beyond = _two_view_votes(conf, s, conf["two_view_veto_deg"])
-    vetoed = bool(conf["two_view_veto_deg"]) and beyond > within
+    vetoed = bool(conf["two_view_veto_deg"]) and beyond > within and \
+        s["observations"] < conf["two_view_veto_max_observations"]
     return {"observations": s["observations"] >= conf["min_observations"] or (
                 conf["two_view_pairs"] > 0 and agree >= conf["two_view_pairs"] and not contradict
                 and s["observations"] >= conf["two_view_min_observations"]),

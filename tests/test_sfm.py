@@ -230,8 +230,12 @@ def test_two_view_evidence_agrees_with_a_good_model_and_catches_a_turned_image(f
     name = fox_db["images"][3].work_name
     turned = sfm_checks.image_stats(_perturbed(good, name, 30.0), fox_db["images"], pairs)
     assert all(25.0 < deg < 35.0 for deg, _ in turned[3]["two_view"])
-    checks = {i: sfm_checks._passes(sfm_checks.confs["sift"], s) for i, s in turned.items()}
+    unlimited = {**sfm_checks.confs["sift"], "two_view_veto_max_observations": 10**9}
+    checks = {i: sfm_checks._passes(unlimited, s) for i, s in turned.items()}
     assert not checks[3]["two_view"] and all(c["two_view"] for i, c in checks.items() if i != 3)
+    # by default an image seeing this many points is fixed by them: no veto from its pairs
+    assert turned[3]["observations"] >= sfm_checks.confs["sift"]["two_view_veto_max_observations"]
+    assert sfm_checks._passes(sfm_checks.confs["sift"], turned[3])["two_view"]
 
 
 def _stats(observations: int, two_view: list) -> dict:
@@ -250,9 +254,12 @@ def test_few_points_pass_where_the_pairs_own_geometry_confirms_the_pose():
     assert not sfm_checks._passes(conf, _stats(few, [[1.2, 12]]))["observations"]  # too few inliers
     assert not sfm_checks._passes(conf, _stats(conf["two_view_min_observations"] - 1, [[1.2, 80]]))[
         "observations"]
-    vetoed = sfm_checks._passes(conf, _stats(500, [[40.0, 200], [35.0, 90], [2.0, 300]]))
+    seen = conf["two_view_veto_max_observations"] - 10
+    vetoed = sfm_checks._passes(conf, _stats(seen, [[40.0, 200], [35.0, 90], [2.0, 300]]))
     assert vetoed["observations"] and not vetoed["two_view"]  # two of three pairs contradict it
-    assert sfm_checks._passes(conf, _stats(500, [[40.0, 200], [2.0, 300]]))["two_view"]  # a tie stands
+    assert sfm_checks._passes(conf, _stats(seen, [[40.0, 200], [2.0, 300]]))["two_view"]  # a tie stands
+    many = conf["two_view_veto_max_observations"]  # an image fixed by its points: no veto
+    assert sfm_checks._passes(conf, _stats(many, [[40.0, 200], [35.0, 90], [2.0, 300]]))["two_view"]
     off = {**conf, "two_view_pairs": 0, "two_view_veto_deg": 0.0}
     assert not sfm_checks._passes(off, _stats(few, [[1.2, 80]]))["observations"]
-    assert sfm_checks._passes(off, _stats(500, [[40.0, 200]]))["two_view"]
+    assert sfm_checks._passes(off, _stats(seen, [[40.0, 200]]))["two_view"]
