@@ -15,9 +15,9 @@ from rayinit.models import (
     RayDiT,
     RayModel,
     count_parameters,
+    files,
     load_dinov2_state_dict,
     load_model,
-    loading,
     predict_cameras,
     prepare_inputs,
     resolve_config,
@@ -366,7 +366,7 @@ def test_checkpoint_errors(tmp_path):
 def test_missing_model_name_is_clear(monkeypatch, tmp_path):
     with pytest.raises(FileNotFoundError, match=r"no_such_model\.safetensors.*shipped models: default"):
         load_model("no_such_model")
-    monkeypatch.setattr(loading, "WEIGHTS_DIR", tmp_path)
+    monkeypatch.setattr(files, "WEIGHTS_DIR", tmp_path)  # where shipped names are looked up
     with pytest.raises(FileNotFoundError, match=r"default\.safetensors.*shipped models: none.*train"):
         load_model("default")
 
