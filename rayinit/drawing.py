@@ -129,10 +129,6 @@ def view_axes(azimuth: float, elevation: float) -> np.ndarray:
     return np.stack([right, np.cross(toward, right), toward])
 
 
-def _rgb(color: str) -> tuple[int, int, int]:
-    return tuple(int(color[k:k + 2], 16) for k in (1, 3, 5))
-
-
 def _dashed(draw: ImageDraw.ImageDraw, xy: np.ndarray, color: str, width: int, dash: float = 9.0,
             gap: float = 6.0) -> None:
     """A dashed polyline (Pillow draws solid lines only)."""

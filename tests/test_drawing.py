@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from PIL import Image
+from PIL import Image, ImageColor
 
 from rayinit import drawing
 
@@ -60,7 +60,7 @@ def test_view_axes_are_a_rotation_and_follow_matplotlibs_angles():
 
 def colored(img: Image.Image, color: str, box) -> int:
     px = np.asarray(img.crop(box)).reshape(-1, 3)
-    return int(np.all(px == drawing._rgb(color), axis=1).sum())
+    return int(np.all(px == ImageColor.getrgb(color), axis=1).sum())
 
 
 def frustum(written: bool, color: str = "#1f77b4") -> drawing.Frustum:
