@@ -23,6 +23,7 @@ VIEW = (10, TITLE_H, 950, SIZE[1] - 10)  # left, top, right, bottom of the 3-D v
 GRID = (965, TITLE_H, SIZE[0] - 10, SIZE[1] - 10)  # the thumbnails
 BORDER = 4
 MIN_FONT, MAX_FONT = 8, 14
+LINE = 1.25  # caption line spacing, in font sizes
 
 
 @functools.cache
@@ -62,16 +63,18 @@ class Cell:
 
     @property
     def caption_height(self) -> int:
-        return int(len(self.lines) * self.font_size * 1.25) + 2
+        return int(len(self.lines) * self.font_size * LINE) + 2
+
+    def origins(self) -> list[tuple[float, float]]:
+        """Where each caption line is drawn (its text's top left)."""
+        return [(self.box[0] + 2, self.box[1] + k * self.font_size * LINE) for k in range(len(self.lines))]
 
     def caption_boxes(self) -> list[tuple[float, float, float, float]]:
         """The drawn extent of each caption line (left, top, right, bottom), from Pillow's own metrics."""
-        left, top = self.box[0] + 2, self.box[1]
         out = []
-        for k, line in enumerate(self.lines):
+        for (x, y), line in zip(self.origins(), self.lines, strict=True):
             x0, y0, x1, y1 = font(self.font_size).getbbox(line)
-            y = top + k * self.font_size * 1.25
-            out.append((left + x0, y + y0, left + x1, y + y1))
+            out.append((x + x0, y + y0, x + x1, y + y1))
         return out
 
 
@@ -100,7 +103,7 @@ def _fits(name: str, detail: str, size: int, width: float, height: float) -> boo
     """Whether at ``size`` px the name fits one line and the detail two, all within ``height``."""
     lines = wrap(detail, size, width, 9)
     return (text_width(name, size) <= width and len(lines) <= 2 and "..." not in "".join(lines)
-            and (1 + len(lines)) * size * 1.25 <= height)
+            and (1 + len(lines)) * size * LINE <= height)
 
 
 def layout(captions: list[tuple[str, str]]) -> list[Cell]:
@@ -219,9 +222,8 @@ def draw_thumbnails(img: Image.Image, thumbnails: list[Image.Image], cells: list
     the image was left out)."""
     draw = ImageDraw.Draw(img)
     for thumb, cell, color, solid in zip(thumbnails, cells, colors, written, strict=True):
-        for k, line in enumerate(cell.lines):
-            draw.text((cell.box[0] + 2, cell.box[1] + k * cell.font_size * 1.25), line, fill=color,
-                      font=font(cell.font_size))
+        for origin, line in zip(cell.origins(), cell.lines, strict=True):
+            draw.text(origin, line, fill=color, font=font(cell.font_size))
         x0, y0, x1, y1 = cell.box[0], cell.box[1] + cell.caption_height, cell.box[2], cell.box[3]
         room = (max(x1 - x0 - 2 * BORDER, 1), max(y1 - y0 - 2 * BORDER, 1))
         fit = min(room[0] / thumb.width, room[1] / thumb.height)
