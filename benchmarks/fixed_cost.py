@@ -9,10 +9,13 @@ Each command runs in its own process, ``--repeats`` times; medians are printed:
 - ``python -c "import rayinit.cli; rayinit.cli.build_parser(['run'])"``: interpreter start-up and the
   imports of the run command;
 - ``rayinit run IMAGES -o OUT --features sift`` on N frames spread over the scene (SfM poses all of
-  them, so no learned fallback runs): wall seconds, split with the report's timings into the stage work
-  (SIFT extraction, matching, mapping) and the rest: start-up and imports (the first command), the
-  checks (``sfm.timings["checks"]``), the outputs (``export``: transforms.json, sparse/0, images/, the
-  PLY, cameras.png, cameras.html) and whatever is left (image loading, the report);
+  them, so no learned fallback runs): its wall seconds, split with the report's timings into the stage
+  work (SIFT extraction, matching, mapping) and the fixed cost, everything else of the same run: outside
+  ``run.main`` (interpreter start-up, imports, argument checks, exit), the checks
+  (``sfm.timings["checks"]``), the outputs (``export``: transforms.json, sparse/0, images/, the PLY,
+  cameras.png, cameras.html) and the rest of ``run.main`` (image loading, the report). Each split is
+  taken within one run and the medians are over the runs, so that the stage work's variation between
+  runs does not land in the fixed cost;
 - ``python -c "import torch"``: what a run adds where the learned fallback runs (``--mode rays``, or
   auto when SfM leaves images out); a run that SfM completes does not import torch.
 
@@ -43,14 +46,17 @@ def wall(cmd: list[str], env: dict) -> float:
 
 
 def one_run(images: Path, out: Path, env: dict) -> dict[str, float]:
-    """One ``rayinit run`` with the split of the module docstring (without start-up and imports)."""
+    """One ``rayinit run`` with the split of the module docstring, all from this one run."""
     seconds = wall([sys.executable, "-m", "rayinit.cli", "run", str(images), "-o", str(out),
                     "--features", "sift", "-q", "--overwrite"], env)
     report = json.loads((out / "report.json").read_text())
-    sfm = report["sfm"]["timings"]
+    sfm, timings = report["sfm"]["timings"], report["timings"]
     work = sfm.get("features", 0.0) + sfm.get("matching", 0.0) + sfm.get("verification", 0.0) + sfm["mapping"]
-    return {"run": seconds, "stage work": work, "checks": sfm.get("checks", 0.0),
-            "outputs": report["timings"]["export"], "registered": report["sfm"]["registered"]}
+    inside = timings["total_before_export"] + timings["export"]
+    return {"run": seconds, "stage work": work, "fixed cost": seconds - work,
+            "outside run.main": seconds - inside, "checks": sfm.get("checks", 0.0),
+            "outputs": timings["export"], "rest of run.main": inside - work - sfm.get("checks", 0.0)
+            - timings["export"], "registered": report["sfm"]["registered"]}
 
 
 def main(scene: Path, n: int, repeats: int) -> dict:
@@ -73,8 +79,6 @@ def main(scene: Path, n: int, repeats: int) -> dict:
             rows.setdefault("import torch", []).append(wall([sys.executable, "-c", "import torch"], env))
             print(f"repeat {r + 1}/{repeats}: run {rows['run'][-1]:.2f} s", flush=True)
     med = {k: statistics.median(v) for k, v in rows.items()}
-    med["other"] = med["run"] - med["stage work"] - med["start-up + imports"] - med["checks"] - med["outputs"]
-    med["fixed cost"] = med["run"] - med["stage work"]
     return {"scene": str(scene), "n": len(pick), "repeats": repeats, "median_s": med, "all_s": rows,
             "machine": platform.processor() or platform.machine(), "cores": os.cpu_count()}
 

@@ -33,6 +33,7 @@ upright original images: K_original = diag(sx, sy, 1) K_processing (``InputImage
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import logging
 import os
@@ -282,6 +283,7 @@ def _robust_points(points: np.ndarray, colors: np.ndarray, centers: np.ndarray, 
 
 def _thumbnail(path: Path, size: int) -> Image.Image:
     with Image.open(path) as img:
+        img.draft("RGB", (size, size))  # JPEG: decoded at a fraction of its size, 4-8x faster
         img = ImageOps.exif_transpose(img).convert("RGB")
         img.thumbnail((size, size))
         return img
@@ -349,14 +351,12 @@ def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, wr
 def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray) -> None:
     """cameras.html: the same scene, interactive (plotly, JavaScript embedded: opens offline); one legend
     entry per confidence level (click to hide), hover: source, evidence, error, written or left out."""
-    import plotly.io
-
     conf_all = confidence.assess(solution, image_set.names)
     levels = [c.level if c else None for c in conf_all]
     index = np.flatnonzero(solution.posed)
     cams = original_cameras(solution, image_set, index)
     D = _display_frame(cams.R, cams.centers)
-    traces = []  # plotly figure as plain dicts, written unvalidated: graph_objects' checks cost 1 s a run
+    traces = []  # the plotly figure as plain dicts (``_write_plotly_html``)
     points, colors = _robust_points(solution.points, solution.colors, solution.centers, conf["html_points"])
     everything = np.concatenate([cams.centers, points]) @ D.T
     half = max(float(np.max(everything.max(axis=0) - everything.min(axis=0))) / 2, 1e-9)
@@ -396,8 +396,34 @@ def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict, w
                         "zaxis": {"visible": False}},
               "margin": {"l": 0, "r": 0, "t": 40, "b": 0},
               "legend": {"itemsizing": "constant", "title": {"text": "confidence"}}}
-    plotly.io.write_html({"data": traces, "layout": layout}, str(path), include_plotlyjs=True,
-                         full_html=True, validate=False)
+    _write_plotly_html(path, traces, layout)
+
+
+def _write_plotly_html(path: Path, traces: list[dict], layout: dict) -> None:
+    """A standalone page drawing the plotly figure (plain dicts, arrays allowed; NaN: a gap), with
+    plotly.js from the installed plotly package embedded, so that it opens offline. Written directly:
+    plotly's Python side (import, validation) costs a run more than the page itself."""
+    spec = importlib.util.find_spec("plotly")
+    js = Path(spec.submodule_search_locations[0], "package_data", "plotly.min.js") if spec else None
+    if js is None or not js.is_file():
+        raise FileNotFoundError("plotly.min.js of the plotly package is missing: pip install plotly")
+
+    def plain(value: Any) -> Any:
+        value = value.tolist() if isinstance(value, np.ndarray) else value
+        if isinstance(value, float) and not np.isfinite(value):
+            return None
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        return [plain(v) for v in value] if isinstance(value, list | tuple) else value
+
+    figure = json.dumps({"data": plain(traces), "layout": plain(layout)}, separators=(",", ":"),
+                        allow_nan=False).replace("</", "<\\/")
+    path.write_text(
+        '<!DOCTYPE html>\n<html><head><meta charset="utf-8"><title>rayinit cameras</title>\n<script>'
+        + js.read_text(encoding="utf-8") + '</script></head>\n<body style="margin:0">'
+        '<div id="cameras" style="width:100vw;height:100vh"></div>\n<script>const figure = ' + figure
+        + ';\nPlotly.newPlot("cameras", figure.data, figure.layout, {responsive: true});</script>'
+        '</body></html>\n', encoding="utf-8")
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -127,14 +127,15 @@ def for_features(name: str) -> dict:
     return confs.get(name, confs["default"])
 
 
-def image_stats(rec: pycolmap.Reconstruction, image_set: ImageSet,
-                pairs: list[PairMatches] | None = None) -> dict[int, dict]:
+def image_stats(rec: pycolmap.Reconstruction, image_set: ImageSet, pairs: list[PairMatches] | None = None,
+                below: int | None = None) -> dict[int, dict]:
     """Per registered image (index in ``image_set``): observations (2-D points with a 3-D point), their
     mean reprojection error (px), share in front of the camera, how many have a triangulation angle
     (largest angle between two of the point's viewing rays) of at least 1, 2, 4 and 8 degrees, the
     median over its points of the angle to the nearest other view of the point (the baseline across
     which the point was matched), the rank of its linked group (``_group_ranks``) and, with the
-    verified ``pairs``, its agreement with their two-view geometries (``two_view_agreement``)."""
+    verified ``pairs``, its agreement with their two-view geometries (``two_view_agreement``; only for
+    images seeing fewer than ``below`` points where given: the rules read it only there)."""
     names = {name: i for i, name in enumerate(image_set.work_names)}
     angle_of, nearest = _track_angles(rec)
     groups = {k: _group_ranks(rec, k) for k in LINKS}
@@ -158,14 +159,23 @@ def image_stats(rec: pycolmap.Reconstruction, image_set: ImageSet,
             **{f"group_rank_{k}": groups[k][im.image_id] for k in LINKS},
         }
     if pairs is not None:
-        for i, found in two_view_agreement(rec, image_set, pairs).items():
+        needed = {i for i, rec_i in out.items() if below is None or rec_i["observations"] < below}
+        for i, found in two_view_agreement(rec, image_set, pairs, needed).items():
             out[i]["two_view"] = found
     return out
 
 
-def two_view_agreement(rec: pycolmap.Reconstruction, image_set: ImageSet,
-                       pairs: list[PairMatches]) -> dict[int, list[list[float]]]:
-    """Per registered image (index in ``image_set``): [angle (deg), inliers] for every verified pair with
+def evidence_limit(conf: dict) -> int:
+    """The number of points from which on no rule of ``conf`` reads an image's two-view evidence."""
+    rule = conf["min_observations"] if conf["two_view_pairs"] > 0 else 0
+    veto = conf["two_view_veto_max_observations"] if conf["two_view_veto_deg"] else 0
+    return max(rule, veto)
+
+
+def two_view_agreement(rec: pycolmap.Reconstruction, image_set: ImageSet, pairs: list[PairMatches],
+                       images: set[int] | None = None) -> dict[int, list[list[float]]]:
+    """Per registered image (index in ``image_set``; only those of ``images`` where given): [angle (deg),
+    inliers] for every verified pair with
     another registered image whose matches give a relative pose (``two_view.relative_poses`` under the
     model's own intrinsics, at least 15 inliers): the angle between that relative rotation and the
     model's (world-to-camera rotations R_j R_i^T). A model that agrees with the pairs' own geometries
@@ -176,11 +186,12 @@ def two_view_agreement(rec: pycolmap.Reconstruction, image_set: ImageSet,
     for im in rec.images.values():
         if im.has_pose and im.name in names:
             K[names[im.name]] = rec.cameras[im.camera_id].calibration_matrix()
-    usable = [p for p in pairs if p.i in rot and p.j in rot]
-    out: dict[int, list[list[float]]] = {i: [] for i in rot}
+    wanted = set(rot) if images is None else set(rot) & set(images)
+    usable = [p for p in pairs if p.i in rot and p.j in rot and (p.i in wanted or p.j in wanted)]
+    out: dict[int, list[list[float]]] = {i: [] for i in sorted(wanted)}
     for r in two_view.relative_poses(usable, K, {"min_inliers": 15}):
         angle = float(rotation_angle_deg((rot[r.j] @ rot[r.i].T) @ r.R.T))
-        for i in (r.i, r.j):
+        for i in {r.i, r.j} & wanted:
             out[i].append([round(angle, 3), r.inliers])
     return out
 
@@ -337,7 +348,7 @@ def choose(conf: dict, candidates: list[Candidate], image_set: ImageSet,
         if cand.reconstruction is None:
             continue
         if not cand.stats:
-            cand.stats = image_stats(cand.reconstruction, image_set, pairs)
+            cand.stats = image_stats(cand.reconstruction, image_set, pairs, evidence_limit(conf))
         evidence.append((cand.strategy, cand.stats, rotations(cand.reconstruction, image_set)))
     chosen, checks, disagreements = decide(conf, evidence)
     rec, sol = None, Solution.empty(n)

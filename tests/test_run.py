@@ -101,6 +101,11 @@ def validate_outputs(out: Path, names: list[str]) -> dict:
     html = (out / "cameras.html").read_text()
     assert "plotly" in html.lower() and len(html) > 1_000_000  # the JavaScript is embedded
     assert not re.search(r"<script[^>]*\ssrc=", html)  # nothing loaded from the network
+    figure = json.loads(re.search(r"const figure = (.*?);\nPlotly\.newPlot", html, re.S).group(1))
+    frustums = [t for t in figure["data"] if t["mode"] == "lines"]
+    posed = int(re.search(r"(\d+) of \d+ images posed", figure["layout"]["title"]["text"]).group(1))
+    assert sum(len(t["x"]) for t in frustums) == 14 * posed  # 13 corners and a gap per camera
+    assert f"{len(rec.images)} written" in figure["layout"]["title"]["text"]
     with Image.open(out / "cameras.png") as png:
         assert png.size == (1700, 900)
     return report

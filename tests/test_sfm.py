@@ -238,6 +238,29 @@ def test_two_view_evidence_agrees_with_a_good_model_and_catches_a_turned_image(f
     assert sfm_checks._passes(sfm_checks.confs["sift"], turned[3])["two_view"]
 
 
+def test_two_view_evidence_only_where_a_rule_reads_it_changes_no_decision(fox_db):
+    """``choose`` estimates the pairs' geometries only for images seeing fewer points than
+    ``evidence_limit`` (the most of a run's checks time): the same outcome of every check as with the
+    evidence of every image, on fox and on fox with an image turned by 30 degrees, with each limit."""
+    conf = {**sfm.confs["fast"], "strategy": "incremental", "verify": False}
+    good = sfm.map_database(conf, fox_db["images"], fox_db["db"], fox_db["tmp"] / "ev").reconstruction
+    pairs = [p for p in guidance_matches(fox_db["db"], fox_db["images"]) if p.verified]
+    name = fox_db["images"][3].work_name
+    for rec in (good, _perturbed(good, name, 30.0)):
+        full = sfm_checks.image_stats(rec, fox_db["images"], pairs)
+        points = sorted(s["observations"] for s in full.values())
+        for limit in (points[0], points[3] + 1, points[-1] + 1):  # none, some, every image
+            checks = {**sfm_checks.confs["sift"], "min_observations": limit - 1,
+                      "two_view_veto_max_observations": limit}
+            assert sfm_checks.evidence_limit(checks) == limit
+            some = sfm_checks.image_stats(rec, fox_db["images"], pairs, limit)
+            assert {i for i, s in some.items() if "two_view" in s} == \
+                {i for i, s in full.items() if s["observations"] < limit}
+            assert all(some[i]["two_view"] == full[i]["two_view"] for i in some if "two_view" in some[i])
+            assert {i: sfm_checks._passes(checks, s) for i, s in some.items()} == \
+                {i: sfm_checks._passes(checks, s) for i, s in full.items()}
+
+
 def _stats(observations: int, two_view: list) -> dict:
     return {"observations": observations, "reprojection_px": 0.5, "in_front": 1.0,
             "median_nearest_angle_deg": 10.0,
