@@ -1,11 +1,11 @@
 """Seconds per image to extract and per pair to match, and matches per pair, for every features conf
-of ``rayinit.features`` (and variants of LightGlue's early stopping and point pruning) on N photos.
+of ``rayinit.stages.features`` (and variants of LightGlue's early stopping and point pruning) on N photos.
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/features_speed.py [--scene ../shared/data/fox] [--n 8]
         [--threads 2] [--json runs/features_speed.json]
 
 The N frames are spread evenly over the scene. Each conf runs on the processing copies ``rayinit run``
-makes (``rayinit.images``, default conf); SIFT is pycolmap's extraction and exhaustive matching with
+makes (``rayinit.stages.images``, default conf); SIFT is pycolmap's extraction and exhaustive matching with
 verification (its matching seconds include the verification). Verified inliers are pycolmap's two-view
 verification of the raw matches with the run's options. Models are loaded before timing.
 """
@@ -49,7 +49,7 @@ def verified_inliers(database: Path) -> list[int]:
 
 
 def measure(label: str, image_set, work: Path, threads: int) -> dict | None:
-    from rayinit import features, sfm
+    from rayinit.stages import features, sfm
 
     base = label.split(",")[0]
     if base not in features.confs:
@@ -93,8 +93,8 @@ def _raw_matches(database: Path) -> int:
 
 
 def main(scene: Path, n: int, threads: int) -> list[dict]:
-    from rayinit import images, sfm
     from rayinit.io import read_scene
+    from rayinit.stages import images, sfm
 
     sfm.quiet_logs()
     frames = read_scene(scene).images

@@ -13,7 +13,7 @@ commands run, each in its own process (so its peak memory is its own: ``os.wait4
   bundle-adjustment refinement, and all outputs (transforms.json, sparse/0, plots); the report's stage
   timings are printed beside the total;
 - COLMAP alone: the same image loading, then pycolmap SIFT extraction, exhaustive matching and incremental
-  mapping with COLMAP's thresholds (``rayinit.sfm.colmap_alone``; this script re-runs itself with
+  mapping with COLMAP's thresholds (``rayinit.stages.sfm.colmap_alone``; this script re-runs itself with
   ``--child-sfm colmap``);
 - SfM auto: the same loading, features and matching, then ``--sfm auto`` (incremental, checks, and the
   further strategies only while images are left out: their mapping seconds are printed);
@@ -57,7 +57,7 @@ def timed(cmd: list[str], env: dict) -> dict:
 def child_sfm(which: str, images_dir: str, work: str) -> None:
     """COLMAP alone (``which`` = "colmap") or the auto SfM stage ("auto") on ``images_dir`` (this process
     is the one measured); prints registered / N and the stage timings as JSON."""
-    from rayinit import images, sfm
+    from rayinit.stages import images, sfm
 
     image_set = images.main(images.confs["default"], images_dir, Path(work) / "images")
     conf = sfm.colmap_alone(sfm.confs["default"]) if which == "colmap" else sfm.confs["default"]

@@ -1,5 +1,5 @@
 """Per-image evidence of every SfM strategy on sparse draws of the *training* scenes, with each posed
-image's true rotation error: the data the thresholds of ``rayinit.sfm_checks`` were set from (the
+image's true rotation error: the data the thresholds of ``rayinit.stages.sfm_checks`` were set from (the
 validation scenes are kept for ``rayinit benchmark``).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/sfm_checks_tuning.py --out runs/sfm_tuning.jsonl
@@ -7,7 +7,7 @@ validation scenes are kept for ``rayinit benchmark``).
 
 One JSON line per (scene, N, draw, strategy, image): the image's ``image_stats`` and ``error_deg``, the
 median over the other images the strategy posed of the relative-rotation error against the known
-cameras. ``--summary`` replays the rule of ``rayinit.sfm_checks.decide`` on that evidence for the
+cameras. ``--summary`` replays the rule of ``rayinit.stages.sfm_checks.decide`` on that evidence for the
 default thresholds and variants of each, and prints rot@15 over all pairs, the share of draws with
 every image posed, and how many posed images are wrong (> 15 deg).
 """
@@ -21,11 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from rayinit import benchmark, features, images, sfm, sfm_checks
+from rayinit import benchmark
 from rayinit.data.splits import load_split
 from rayinit.io import read_scene
-from rayinit.matches import guidance_matches
 from rayinit.metrics import per_image_rotation_errors, rotation_angle_deg
+from rayinit.stages import features, images, sfm, sfm_checks
+from rayinit.stages.matches import guidance_matches
 
 # the checks before the two-view evidence (commit acc1fb4): the "before" row of every summary
 PREVIOUS = {"min_observations": 30, "small_model": 3, "min_small_model_observations": 60, "two_view_pairs": 0,

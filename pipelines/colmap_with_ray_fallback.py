@@ -8,7 +8,7 @@ Without a model under WORKSPACE/sparse, incremental mapping is run on the databa
 in the database must be plain file names in WORKSPACE/images (COLMAP's default layout); keypoints are
 used as COLMAP stored them, so the images are read as they are (no EXIF rotation, no downscaling).
 The workspace's own features and matches are used, whatever made them (COLMAP's SIFT, or learned ones
-written by hloc or ``rayinit.features``): this recipe extracts none, so it has no --features option.
+written by hloc or ``rayinit.stages.features``): this recipe extracts none, so it has no --features option.
 Exit codes and clean-up as ``rayinit run`` (``rayinit.cli.guarded``, ``rayinit.workspace.session``).
 """
 
@@ -21,7 +21,9 @@ from pathlib import Path
 
 import pycolmap
 
-from rayinit import align, cli, export, images, refine, run, sfm
+from rayinit import cli, run
+from rayinit.solution import Solution, solution_from_reconstruction
+from rayinit.stages import align, export, images, refine, sfm
 from rayinit.workspace import session, tidy
 
 
@@ -35,7 +37,7 @@ def largest_model(workspace: Path) -> pycolmap.Reconstruction | None:
     return max(models, key=lambda r: r.num_reg_images(), default=None)
 
 
-def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = False) -> align.Solution:
+def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = False) -> Solution:
     workspace = Path(workspace)
     if not (workspace / "database.db").is_file() or not (workspace / "images").is_dir():
         raise FileNotFoundError(f"{workspace}: expected database.db and images/ (a COLMAP workspace)")
@@ -47,7 +49,7 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
         rec = largest_model(workspace)
         if rec is None:
             rec, _ = sfm.reconstruct(sfm.confs["default"], image_set, database, work / "sfm")
-        partial = align.solution_from_reconstruction(rec, image_set) if rec is not None else None
+        partial = solution_from_reconstruction(rec, image_set) if rec is not None else None
         solution = partial
         if partial is None or not partial.posed.all():
             predictions = run.predict(image_set, model=model)

@@ -20,11 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from rayinit import cli, features, run, workspace
+from rayinit import cli, run, workspace
 from rayinit.benchmark import read_posed, stage_views
 from rayinit.data.scene_dataset import masks_beside
 from rayinit.io import read_scene
 from rayinit.metrics import evaluate_cameras, pair_indices
+from rayinit.stages import features
 
 
 def pick(n: int, views: int, stride: int, start: int) -> list[int]:

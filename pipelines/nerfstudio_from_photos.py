@@ -17,13 +17,15 @@ import logging
 import sys
 from pathlib import Path
 
-from rayinit import align, cli, export, features, images, refine, run, sfm, workspace
+from rayinit import cli, run, workspace
+from rayinit.solution import Solution
+from rayinit.stages import align, export, features, images, refine, sfm
 
 log = logging.getLogger("rayinit")
 
 
 def main(photos: Path, out: Path, model: str = "default", bboxes: Path | None = None,
-         overwrite: bool = False, features_name: str | None = None) -> align.Solution:
+         overwrite: bool = False, features_name: str | None = None) -> Solution:
     workspace.tidy(out)
     with workspace.session() as work:
         image_set = images.main(images.confs["default"], photos, work / "images", bboxes=bboxes)

@@ -10,7 +10,7 @@ every pair it is in and as a centre failure (as the paper counts COLMAP). Per dr
 image got a pose, and seconds.
 
 Methods (``[LABEL=]KIND[+GUIDANCE][:FEATURES][@MODEL]``; MODEL is anything ``rayinit.load_model``
-takes; FEATURES a ``rayinit.features`` conf for the kinds that match images: colmap, sfm, auto, rays):
+takes; FEATURES a ``rayinit.stages.features`` conf for the kinds that match images: colmap, sfm, auto, rays):
   diffusion   the ray diffusion model (deterministic DDPM to the model's stop step); default model "default"
   regression  ray regression (default model "default_regression")
   rt          the R+T regression baseline (default model "default_rt")
@@ -19,7 +19,7 @@ takes; FEATURES a ``rayinit.features`` conf for the kinds that match images: col
               it does not register are failures
   sfm         the SfM stage of ``rayinit run`` with the strategy given as MODEL (``sfm@global``;
               default ``auto``): a named strategy as it is (no checks), ``auto`` the checked choice
-              (``rayinit.sfm_checks``); images left without a pose are failures. All SfM methods of a
+              (``rayinit.stages.sfm_checks``); images left without a pose are failures. All SfM methods of a
               draw share one feature extraction (and one matching per verification setting); their
               seconds still count the features and matching they use
   auto        the whole ``rayinit run`` pipeline (SfM first, learned fallback with MODEL, alignment,
@@ -164,7 +164,7 @@ def parse_method(spec: str | Method) -> Method:
     kind, _, features = kind.partition(":")
     kind, _, guidance = kind.partition("+")
     if features:
-        from rayinit.features import NAMES
+        from rayinit.stages.features import NAMES
 
         if kind not in MATCHING_KINDS:
             raise ValueError(f"method {spec!r}: only {', '.join(MATCHING_KINDS)} take :FEATURES")
@@ -183,7 +183,7 @@ def parse_method(spec: str | Method) -> Method:
         raise ValueError(f"method {spec!r}: {kind} takes no model")
     model = model or DEFAULT_MODELS.get(kind)
     if kind == "sfm":
-        from rayinit.sfm import STRATEGY_NAMES
+        from rayinit.stages.sfm import STRATEGY_NAMES
 
         if model not in STRATEGY_NAMES:
             raise ValueError(f"method {spec!r}: unknown SfM strategy {model!r} ({', '.join(STRATEGY_NAMES)})")
@@ -340,8 +340,8 @@ def _database(image_set, work: Path, conf: dict, shared: dict) -> tuple[Path, fl
     """A copy of the draw's SfM database for ``conf`` (features extracted and, for learned features,
     matched once per features setting, then verified once per verification setting; ``shared`` holds
     them) and the seconds it took to make."""
-    from rayinit import features as stage
-    from rayinit import sfm
+    from rayinit.stages import features as stage
+    from rayinit.stages import sfm
 
     sfm.quiet_logs()
     extracted = stage.extraction_key(conf)
@@ -368,7 +368,7 @@ def sfm_conf(method: Method, run_conf: dict, seed: int, threads: int | None) -> 
     """The SfM conf of an SfM-kind method: COLMAP alone = incremental mapping with COLMAP's two-view
     and mapper defaults and no checks; ``sfm@NAME`` = the run conf with strategy NAME (checked only
     for ``auto``)."""
-    from rayinit import sfm
+    from rayinit.stages import sfm
 
     conf = {**run_conf["sfm"], "seed": seed, "features": method.features or "sift"}
     if threads:
@@ -379,7 +379,7 @@ def sfm_conf(method: Method, run_conf: dict, seed: int, threads: int | None) -> 
 
 
 def _sfm(method: Method, image_set, work: Path, conf: dict, shared: dict) -> tuple:
-    from rayinit import sfm
+    from rayinit.stages import sfm
 
     database, db_seconds = _database(image_set, work, conf, shared)
     t0 = time.perf_counter()
@@ -409,7 +409,8 @@ def _pipeline(method: Method, images_dir: Path, masks_dir: Path | None, work: Pa
     """The whole pipeline in the method's mode (auto / rays), every pose written; in the extra ``levels``,
     each image's confidence level (None unposed), and ``supported``: those ``--unsupported drop`` writes
     (SfM, refined or guided)."""
-    from rayinit import confidence, export, run
+    from rayinit import run
+    from rayinit.stages import confidence, export
 
     conf = {**copy.deepcopy(run_conf), "export": export.confs["minimal"]}
     if threads:
@@ -480,8 +481,9 @@ def written_precision(levels: list[str | None], rot_errors: np.ndarray, threshol
 def run_draw(job: dict) -> list[dict]:
     """Every method on one draw: job = {scene (BenchScene), scene_index, n, draw, ids, methods, conf}.
     Returns one record per method (metrics, errors, seconds, all_posed, extra)."""
-    from rayinit import images, run
+    from rayinit import run
     from rayinit.metrics import evaluate_cameras
+    from rayinit.stages import images
 
     bench, ids, conf = job["scene"], job["ids"], job["conf"]
     run_conf = run._merge_conf(conf["run_conf"])

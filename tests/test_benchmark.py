@@ -220,7 +220,7 @@ def test_paired_differences_and_bootstrap_intervals():
 
 
 def test_sfm_methods_share_one_database_per_draw(tmp_path, monkeypatch):
-    from rayinit import features
+    from rayinit.stages import features
 
     calls = []
     real = features.extract_sift
@@ -238,7 +238,7 @@ def test_sfm_methods_share_one_database_per_draw(tmp_path, monkeypatch):
 
 
 def test_learned_features_are_matched_once_per_draw_and_verified_per_setting(tmp_path, monkeypatch):
-    from rayinit import features
+    from rayinit.stages import features
 
     calls = {"learned": 0, "verify": 0}
     real_learned, real_verify = features.learned_matches, features.verify

@@ -16,10 +16,11 @@ from PIL import Image
 from scipy.spatial.transform import Rotation
 from test_run import FOX6, SHARED, noise_folder, oracle, textured, validate_outputs
 
-from rayinit import cli, confidence, run
-from rayinit.align import Solution
+from rayinit import cli, run
 from rayinit.conventions import world_to_camera_from_centers
 from rayinit.io import read_ply, read_scene
+from rayinit.solution import Solution
+from rayinit.stages import confidence
 
 OTHER = "zz_other.png"
 
@@ -159,7 +160,7 @@ def test_transforms_json_has_instant_ngp_and_nerfstudio_keys(fox_runs):
 
 def test_instant_ngp_region_from_the_cameras_alone():
     """Without points the box is the camera centres'; a single camera gets a unit box around it."""
-    from rayinit.export import ngp_region
+    from rayinit.stages.export import ngp_region
 
     centres = np.array([[0.0, 0, 0], [2.0, 0, 0], [0, 1.0, 0]])
     region = ngp_region(None, centres)

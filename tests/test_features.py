@@ -1,6 +1,6 @@
-"""The features stage (rayinit.features): learned keypoints land where the true cameras say, the database
-is what pycolmap reads, every learned conf poses fox through ``rayinit run``, nothing is downloaded, and
-only one OpenCV build is installed."""
+"""The features stage (rayinit.stages.features): learned keypoints land where the true cameras say, the
+database is what pycolmap reads, every learned conf poses fox through ``rayinit run``, nothing is downloaded,
+and only one OpenCV build is installed."""
 
 from __future__ import annotations
 
@@ -17,10 +17,11 @@ import numpy as np
 import pycolmap
 import pytest
 
-from rayinit import features, images, metrics, run, sfm, synth
+from rayinit import metrics, run, synth
 from rayinit.data.synthetic import synthesize
 from rayinit.epipolar import fundamental_matrix
-from rayinit.refine import sampson_distances
+from rayinit.stages import features, images, sfm
+from rayinit.stages.refine import sampson_distances
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"

@@ -23,10 +23,11 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from PIL import Image
 
-from rayinit import cli, images
-from rayinit.confidence import NO_SUPPORT
+from rayinit import cli
 from rayinit.io import read_cameras_json, read_llff, read_transforms
 from rayinit.models import load_model
+from rayinit.stages import images
+from rayinit.stages.confidence import NO_SUPPORT
 
 FUZZ = settings(max_examples=60, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -360,7 +361,7 @@ def test_pixel_modes(tmp_path_factory, mode, fmt, seed):
     read it."""
     import cv2
 
-    from rayinit.export import copy_images
+    from rayinit.stages.export import copy_images
 
     d = tmp_path_factory.mktemp("modes")
     good_pair(d)

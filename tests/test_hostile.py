@@ -22,7 +22,7 @@ import pytest
 import torch
 from PIL import Image
 
-from rayinit import cli, confidence, convert, images, run, synth
+from rayinit import cli, convert, run, synth
 from rayinit.io import (
     read_cameras_json,
     read_colmap,
@@ -34,6 +34,7 @@ from rayinit.io import (
 from rayinit.io.atomic import _HOST, _temp_sibling, remove_leftovers, size_text
 from rayinit.models import check_device, load_model
 from rayinit.scene import Cameras, Scene
+from rayinit.stages import confidence, images
 from rayinit.workspace import bytes_needed
 
 # the exit code of the runs here that finish with every pose a guess (the tiny model, images without

@@ -1,4 +1,4 @@
-"""Loading and validating image folders (rayinit.images): every bad-input rule, on generated files."""
+"""Loading and validating image folders (rayinit.stages.images): every bad-input rule, on generated files."""
 
 import json
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image, ImageOps
 
-from rayinit import images
+from rayinit.stages import images
 
 CONF = images.confs["default"]
 

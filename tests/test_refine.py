@@ -1,4 +1,4 @@
-"""Alignment, sample choice and the refinement recipe (rayinit.align, rayinit.refine)."""
+"""Alignment, sample choice and the refinement recipe (rayinit.stages.align, rayinit.stages.refine)."""
 
 from pathlib import Path
 
@@ -7,7 +7,6 @@ import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from rayinit import align, images, refine, sfm
 from rayinit.conventions import (
     apply_similarity,
     camera_centers,
@@ -16,6 +15,8 @@ from rayinit.conventions import (
 )
 from rayinit.io import read_scene
 from rayinit.metrics import evaluate_cameras, rotation_angle_deg
+from rayinit.solution import Solution
+from rayinit.stages import align, images, refine, sfm
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FOX8 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg", "0022.jpg", "0025.jpg", "0026.jpg", "0027.jpg"]
@@ -126,7 +127,7 @@ def test_merge_places_unregistered_images_in_the_sfm_world():
     R, t = look_at_rig(n, seed=7)
     K = intrinsics_matrix(np.full(n, 500.0), np.full(n, 510.0), 320, 240)
     image_set = fake_image_set(n)
-    sfm_sol = align.Solution.empty(n)
+    sfm_sol = Solution.empty(n)
     for i in (0, 2, 3):  # registered by SfM
         sfm_sol.R[i], sfm_sol.t[i], sfm_sol.K[i], sfm_sol.sources[i] = R[i], t[i], K[i], "sfm"
     s, Q, T = random_similarity(3)
@@ -179,7 +180,7 @@ def gt_solution(fox, deg, seed, sources):
         K[i, 0] /= im.scale[0]
         K[i, 1] /= im.scale[1]
     n = len(fox["images"])
-    sol = align.Solution(np.concatenate([R, R[:1]]), np.concatenate([t, t[:1]]), np.concatenate([K, K[:1]]),
+    sol = Solution(np.concatenate([R, R[:1]]), np.concatenate([t, t[:1]]), np.concatenate([K, K[:1]]),
                          np.concatenate([cams.dist, np.zeros((1, 4))]), list(sources) + ["rays"] * (n - 8))
     for i, s in enumerate(sources):
         if s == "sfm":
@@ -253,7 +254,7 @@ def test_refinement_on_train_real(tmp_path, scene):
     for i, im in enumerate(image_set):
         K[i, 0] /= im.scale[0]
         K[i, 1] /= im.scale[1]
-    sol = align.Solution(R, t, K, cams.dist.copy(), ["rays"] * len(R))
+    sol = Solution(R, t, K, cams.dist.copy(), ["rays"] * len(R))
     refine.prepare_database(refine.confs["default"], database, tmp_path / "r.db", sol, image_set)
     out = refine.main(refine.confs["default"], sol, image_set, tmp_path / "r.db", tmp_path / "r")
     r = image_set.names.index(out.info["refine"]["reference"])
@@ -276,7 +277,7 @@ def test_refinement_on_train_real(tmp_path, scene):
 def test_guidance_matches_verified_and_putative(fox):
     """Guidance matches: fox pairs come verified and agree with the true epipolar geometry; the noise image
     has no verified pair, and a pair appears as putative only where it has no verified geometry."""
-    from rayinit.matches import guidance_matches
+    from rayinit.stages.matches import guidance_matches
 
     pairs = guidance_matches(fox["database"], fox["images"], max_per_pair=50)
     sol = gt_solution(fox, 0.0, seed=0, sources=["sfm"] * 8)

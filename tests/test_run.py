@@ -13,11 +13,12 @@ import pytest
 from PIL import Image, ImageOps
 from scipy.spatial.transform import Rotation
 
-from rayinit import cli, confidence, drawing, export, run
+from rayinit import cli, drawing, run
 from rayinit.conventions import apply_similarity, camera_centers, world_to_camera_from_centers
 from rayinit.data.synthetic import synthesize
 from rayinit.io import read_ply, read_scene, read_transforms
 from rayinit.metrics import evaluate_cameras, rotation_angle_deg
+from rayinit.stages import confidence, export
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FOX6 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg", "0022.jpg", "0025.jpg"]
@@ -513,8 +514,8 @@ def test_a_wrong_exif_focal_is_tried_once_without(tmp_path, caplog):
 def fake_solution(n: int, tmp: Path) -> tuple:
     """``n`` posed images on a circle (portrait and landscape thumbnails, some long names) at every
     confidence level, with the longest evidence texts, for the picture alone."""
-    from rayinit.align import Solution
-    from rayinit.images import ImageSet, InputImage
+    from rayinit.solution import Solution
+    from rayinit.stages.images import ImageSet, InputImage
 
     tmp.mkdir(parents=True, exist_ok=True)
     images = []

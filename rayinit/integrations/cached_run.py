@@ -33,10 +33,10 @@ from typing import Any
 from PIL import Image
 
 from rayinit import __version__
-from rayinit.confidence import DROPPED, NO_SUPPORT
-from rayinit.images import _find_mask, list_images
 from rayinit.io import read_transforms
 from rayinit.scene import Scene
+from rayinit.stages.confidence import DROPPED, NO_SUPPORT
+from rayinit.stages.images import _find_mask, list_images
 
 KEY_LENGTH = 16
 # EXIF orientation -> the PIL transposition that makes a stored image upright (as ImageOps.exif_transpose)

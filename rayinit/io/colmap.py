@@ -36,6 +36,42 @@ def _model_and_params(model: str, K: np.ndarray, dist: np.ndarray) -> tuple[str,
     return "OPENCV", [fx, fy, cx, cy, *dist]
 
 
+def colmap_camera(K: np.ndarray, dist: np.ndarray, size: tuple[int, int], camera_id: int):
+    """A pycolmap Camera holding K (pixels) and OpenCV k1 k2 p1 p2 exactly: PINHOLE without distortion,
+    SIMPLE_RADIAL for a single k1 with fx = fy (what SfM estimates), else OPENCV."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    d = np.asarray(dist, dtype=np.float64)
+    if not np.any(d != 0):
+        model, params = "PINHOLE", [fx, fy, cx, cy]
+    elif np.all(d[1:] == 0) and np.isclose(fx, fy, rtol=1e-12):
+        model, params = "SIMPLE_RADIAL", [fx, cx, cy, d[0]]
+    else:
+        model, params = "OPENCV", [fx, fy, cx, cy, *d]
+    return pycolmap.Camera(model=model, width=int(size[0]), height=int(size[1]),
+                           params=[float(p) for p in params], camera_id=int(camera_id))
+
+
+def camera_intrinsics(camera) -> tuple[np.ndarray, np.ndarray]:
+    """K (3, 3) and OpenCV k1 k2 p1 p2 of a pycolmap camera (pinhole, simple radial, radial, OpenCV)."""
+    model, p = camera.model.name, [float(v) for v in camera.params]
+    if model == "SIMPLE_PINHOLE":
+        f, cx, cy, d = p[0], p[1], p[2], [0.0] * 4
+        fx = fy = f
+    elif model == "PINHOLE":
+        fx, fy, cx, cy, d = p[0], p[1], p[2], p[3], [0.0] * 4
+    elif model == "SIMPLE_RADIAL":
+        fx = fy = p[0]
+        cx, cy, d = p[1], p[2], [p[3], 0.0, 0.0, 0.0]
+    elif model == "RADIAL":
+        fx = fy = p[0]
+        cx, cy, d = p[1], p[2], [p[3], p[4], 0.0, 0.0]
+    elif model == "OPENCV":
+        fx, fy, cx, cy, d = p[0], p[1], p[2], p[3], p[4:8]
+    else:
+        raise ValueError(f"camera model {model} is not supported (pinhole, simple radial, radial, OpenCV)")
+    return intrinsics_matrix(fx, fy, cx, cy)[0], np.asarray(d, dtype=np.float64)
+
+
 def image_names(scene: Scene, image_root: str | os.PathLike) -> list[str]:
     """Image paths relative to ``image_root`` (posix); ValueError for images outside it or duplicates."""
     root = Path(image_root).absolute()

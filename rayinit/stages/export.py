@@ -18,9 +18,9 @@ OUT_DIR holds
   keypoints of the processing copies scaled to the original pixels, tracks of the final points.
 - ``points3D.ply``: the sparse points with colours (only written when there are points).
 - ``report.json``: per image (every one, written or not) name, source, ``confidence`` (level and its
-  numbers, ``rayinit.confidence``), ``written``, pose, intrinsics, reprojection error (original pixels),
-  observations; stage timings; versions; what was skipped and why.
-- ``cameras.png`` (matplotlib) and ``cameras.html`` (plotly, JavaScript embedded, works offline):
+  numbers, ``rayinit.stages.confidence``), ``written``, pose, intrinsics, reprojection error (original
+  pixels), observations; stage timings; versions; what was skipped and why.
+- ``cameras.png`` (Pillow) and ``cameras.html`` (plotly.js embedded, works offline):
   camera frustums of every posed image coloured by confidence (legend: count per level, how many
   were left out), the points, and the input thumbnails.
 
@@ -46,13 +46,14 @@ import numpy as np
 import pycolmap
 from PIL import Image, ImageOps
 
-from rayinit import confidence, drawing
-from rayinit.align import Solution, colmap_camera
-from rayinit.images import ImageSet, plain_8bit, to_rgb
+from rayinit import drawing
 from rayinit.io import atomic_output, check_writable, write_transforms
-from rayinit.io.colmap import write_checked
+from rayinit.io.colmap import colmap_camera, write_checked
 from rayinit.io.nerfstudio import json_default
 from rayinit.scene import Cameras, Scene
+from rayinit.solution import Solution
+from rayinit.stages import confidence
+from rayinit.stages.images import ImageSet, plain_8bit, to_rgb
 
 log = logging.getLogger("rayinit")
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
-from rayinit.images import ImageSet
+from rayinit.stages.images import ImageSet
 
 # two-view geometries whose inliers say nothing about the relative pose
 UNINFORMATIVE = ("UNDEFINED", "DEGENERATE", "WATERMARK", "MULTIPLE")

@@ -1,7 +1,7 @@
 """Relative poses of image pairs from their verified matches, chained into a start for the cameras.
 
 Conventions: world-to-camera OpenCV poses (``X_cam = R X + t``), ``K`` in pixels of the processing
-copies, pixels with the top-left pixel's centre at (0.5, 0.5) (as ``rayinit.matches``). A relative pose
+copies, pixels with the top-left pixel's centre at (0.5, 0.5) (as ``rayinit.stages.matches``). A relative pose
 (i, j) maps camera i's frame to camera j's: ``X_j = R_ji X_i + t_ji``, |t_ji| = 1.
 
 Why: the learned prior is at chance (BENCHMARKS section 5), and from a start at chance neither the
@@ -22,7 +22,7 @@ import numpy as np
 import pycolmap
 
 from rayinit.conventions import camera_centers, nearest_rotation, world_to_camera_from_centers
-from rayinit.matches import PairMatches
+from rayinit.stages.matches import PairMatches
 
 __all__ = ["RelativePose", "chain", "confs", "relative_poses"]
 

@@ -1,6 +1,6 @@
 """Confidence per image: the evidence that placed its pose, as one of five levels (strongest first).
 
-- ``sfm``: registered by SfM and passed the checks of ``rayinit.sfm_checks``; the record names the
+- ``sfm``: registered by SfM and passed the checks of ``rayinit.stages.sfm_checks``; the record names the
   ``strategy`` that posed it and the ``checks`` it passed (None where SfM ran without checks).
 - ``refined``: the prediction bundle-adjusted on the matches (source "rays+ba") and linked to the fixed
   images (SfM-posed, or the reference) through shared points (``anchored`` True); ``inliers_to_fixed``
@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from rayinit.align import Solution
+from rayinit.solution import Solution
 
 LEVELS = ("sfm", "refined", "guided", "unanchored", "unsupported")
 DROPPED = ("unanchored", "unsupported")  # the levels ``--unsupported drop`` leaves out

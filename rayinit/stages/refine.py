@@ -27,7 +27,7 @@ The recipe, in order:
    Accepting by "reprojection error went down" is not used: BA lowers it also when it fails.
 4. A last triangulation at the final poses (thresholds of the last round, no BA) gives the points,
    the observations and the reprojection errors reported per image, and the evidence
-   ``rayinit.confidence`` grades: per refined image ``inliers_to_fixed``, its points that a fixed image
+   ``rayinit.stages.confidence`` grades: per refined image ``inliers_to_fixed``, its points that a fixed image
    also sees; for the reference, ``inliers_to_refined``, its points that an anchored refined image sees.
 
 ``select_sample`` picks among several predicted samples the one most consistent with the verified
@@ -46,10 +46,12 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from rayinit.align import Solution, colmap_camera, fit_similarity, merge, set_points
 from rayinit.epipolar import fundamental_matrix
-from rayinit.images import ImageSet
+from rayinit.io.colmap import colmap_camera
 from rayinit.metrics import rotation_angle_deg
+from rayinit.solution import Solution, linked_components, set_points, shared_points
+from rayinit.stages.align import fit_similarity, merge
+from rayinit.stages.images import ImageSet
 
 log = logging.getLogger("rayinit")
 
@@ -311,39 +313,6 @@ def _reanchor(rec: pycolmap.Reconstruction, fixed_ids: list[int], R0: dict, t0: 
     rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(Q), T))
     for i in fixed_ids:
         _set_pose(rec, i, R0[i], t0[i])
-
-
-def linked_components(rec: pycolmap.Reconstruction, min_shared: int) -> list[set[int]]:
-    """Groups of image ids connected by pairs sharing >= ``min_shared`` 3-D points (all posed images)."""
-    shared: dict[tuple[int, int], int] = {}
-    for point in rec.points3D.values():
-        ids = sorted({el.image_id for el in point.track.elements})
-        for a in range(len(ids)):
-            for b in range(a + 1, len(ids)):
-                key = (ids[a], ids[b])
-                shared[key] = shared.get(key, 0) + 1
-    parent = {iid: iid for iid in rec.images}
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for (a, b), count in shared.items():
-        if count >= min_shared:
-            parent[find(a)] = find(b)
-    groups: dict[int, set[int]] = {}
-    for iid in rec.images:
-        groups.setdefault(find(iid), set()).add(iid)
-    return list(groups.values())
-
-
-def shared_points(rec: pycolmap.Reconstruction, image_id: int, others: set[int]) -> int:
-    """How many of the 3-D points image ``image_id`` sees are also seen by an image in ``others``."""
-    points = rec.points3D
-    return sum(1 for p in rec.images[image_id].points2D if p.has_point3D()
-               and any(el.image_id in others for el in points[p.point3D_id].track.elements))
 
 
 def _strong_inliers(database: str | os.PathLike) -> dict[int, int]:

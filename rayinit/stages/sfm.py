@@ -1,13 +1,14 @@
-"""Stage 2b: structure from motion with pycolmap on the features stage's database (``rayinit.features``).
+"""Stage 2b: structure from motion with pycolmap on the database of the features stage
+(``rayinit.stages.features``).
 
 CPU only, ``num_threads`` threads (2 on the target machine), pycolmap logging quiet (errors only).
-``features`` names the features conf (``rayinit.features.confs``; default ``sift``). One camera per
+``features`` names the features conf (``rayinit.stages.features.confs``; default ``sift``). One camera per
 image (COLMAP's default camera mode: photos may differ in size and zoom), model
 ``SIMPLE_RADIAL``, focal prior from the EXIF 35 mm equivalent of the input file where it has one
 (also for rotated / downscaled processing copies), else COLMAP's 1.2 x the longer side. The largest
 model is kept; ``SfMResult.complete`` tells whether it holds every image.
 
-Trust rule: every registered image is checked on its own evidence (``rayinit.sfm_checks``, with the
+Trust rule: every registered image is checked on its own evidence (``rayinit.stages.sfm_checks``, with the
 thresholds of the features conf): an image that fails is treated as unregistered (COLMAP can register
 from two-view geometry alone, or from a degenerate initial pair whose points were all filtered, e.g. a
 static background behind a turntable); with fewer than two trusted images the model counts as failed.
@@ -25,11 +26,11 @@ from pathlib import Path
 
 import pycolmap
 
-from rayinit import features, sfm_checks
-from rayinit.align import Solution
-from rayinit.features import set_option
-from rayinit.images import ImageSet
-from rayinit.matches import guidance_matches
+from rayinit.solution import Solution
+from rayinit.stages import features, sfm_checks
+from rayinit.stages.features import set_option
+from rayinit.stages.images import ImageSet
+from rayinit.stages.matches import guidance_matches
 
 log = logging.getLogger("rayinit")
 
@@ -55,7 +56,8 @@ _BASE = {"camera_model": "SIMPLE_RADIAL", "single_camera": False, "num_threads":
          # two-view verification: 10 inliers keep the pairs few-view strategies need; the default
          # strategies still ignore pairs under their own min_num_matches (15)
          "two_view": {"min_num_inliers": 10},
-         # checks: the rayinit.sfm_checks conf (None: the one of the features conf, sfm_checks.for_features)
+         # checks: the rayinit.stages.sfm_checks conf (None: the one of the features conf,
+         # sfm_checks.for_features)
          "strategy": "auto", "verify": True, "checks": None,
          "max_image_size": 3200, "first_octave": -1, "features": "sift"}
 confs = {

@@ -31,19 +31,16 @@ prediction's K.
 
 from __future__ import annotations
 
-import copy
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from rayinit.conventions import apply_similarity, camera_centers, intrinsics_matrix, nearest_rotation
 from rayinit.metrics import rotation_angle_deg, umeyama
+from rayinit.solution import Solution
 
 log = logging.getLogger("rayinit")
-
-SOURCES = ("sfm", "rays", "rays+ba")
-NONE = "none"
 
 confs = {
     "default": {"intrinsics": "default", "focal_range": (0.2, 10.0), "refit_rotation": True,
@@ -51,157 +48,6 @@ confs = {
     "predicted": {"intrinsics": "predicted", "focal_range": (0.2, 10.0), "refit_rotation": False,
                   "min_spread": 0.2},
 }
-
-
-@dataclass
-class Solution:
-    """Cameras for the N images of an ImageSet, in processing (work) pixels.
-
-    Poses: world-to-camera ``R`` (N, 3, 3), ``t`` (N, 3), OpenCV axes, one world for all posed images.
-    ``K`` (N, 3, 3) in work pixels (top-left pixel centre (0.5, 0.5)); ``dist`` (N, 4) OpenCV k1 k2 p1 p2;
-    ``sources[i]`` in SOURCES or "none" (no pose). ``points`` (M, 3) / ``colors`` (M, 3) uint8 the sparse
-    points; ``observations`` / ``errors`` (N,) per image: 2-D points with a 3-D point, and their mean
-    reprojection error in work pixels (NaN without). ``reconstruction``: the pycolmap model the points
-    come from (image names = work names), kept for its tracks.
-    """
-
-    R: np.ndarray
-    t: np.ndarray
-    K: np.ndarray
-    dist: np.ndarray
-    sources: list[str]
-    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
-    observations: np.ndarray | None = None
-    errors: np.ndarray | None = None
-    reconstruction: object | None = None
-    info: dict = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        n = len(self.R)
-        if self.observations is None:
-            self.observations = np.zeros(n, dtype=np.int64)
-        if self.errors is None:
-            self.errors = np.full(n, np.nan)
-
-    @classmethod
-    def empty(cls, n: int) -> Solution:
-        K = np.tile(np.eye(3), (n, 1, 1))
-        return cls(np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), K, np.zeros((n, 4)), [NONE] * n)
-
-    def __len__(self) -> int:
-        return len(self.R)
-
-    @property
-    def posed(self) -> np.ndarray:
-        """Boolean mask (N,) of images with a pose."""
-        return np.array([s != NONE for s in self.sources], dtype=bool)
-
-    @property
-    def centers(self) -> np.ndarray:
-        return camera_centers(self.R, self.t)
-
-    def scene_scale(self) -> float:
-        """Distance from the centroid of the posed cameras to the farthest one (1 if they coincide)."""
-        c = self.centers[self.posed]
-        scale = float(np.max(np.linalg.norm(c - c.mean(axis=0), axis=1))) if len(c) else 0.0
-        return scale if scale > 0 else 1.0
-
-    def copy(self) -> Solution:
-        rec, self.reconstruction = self.reconstruction, None
-        try:
-            out = copy.deepcopy(self)
-        finally:
-            self.reconstruction = rec
-        out.reconstruction = rec
-        return out
-
-
-def colmap_camera(K: np.ndarray, dist: np.ndarray, size: tuple[int, int], camera_id: int):
-    """A pycolmap Camera holding K (pixels) and OpenCV k1 k2 p1 p2 exactly: PINHOLE without distortion,
-    SIMPLE_RADIAL for a single k1 with fx = fy (what SfM estimates), else OPENCV."""
-    import pycolmap
-
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    d = np.asarray(dist, dtype=np.float64)
-    if not np.any(d != 0):
-        model, params = "PINHOLE", [fx, fy, cx, cy]
-    elif np.all(d[1:] == 0) and np.isclose(fx, fy, rtol=1e-12):
-        model, params = "SIMPLE_RADIAL", [fx, cx, cy, d[0]]
-    else:
-        model, params = "OPENCV", [fx, fy, cx, cy, *d]
-    return pycolmap.Camera(model=model, width=int(size[0]), height=int(size[1]),
-                           params=[float(p) for p in params], camera_id=int(camera_id))
-
-
-def camera_intrinsics(camera) -> tuple[np.ndarray, np.ndarray]:
-    """K (3, 3) and OpenCV k1 k2 p1 p2 of a pycolmap camera (pinhole, simple radial, radial, OpenCV)."""
-    model, p = camera.model.name, [float(v) for v in camera.params]
-    if model == "SIMPLE_PINHOLE":
-        f, cx, cy, d = p[0], p[1], p[2], [0.0] * 4
-        fx = fy = f
-    elif model == "PINHOLE":
-        fx, fy, cx, cy, d = p[0], p[1], p[2], p[3], [0.0] * 4
-    elif model == "SIMPLE_RADIAL":
-        fx = fy = p[0]
-        cx, cy, d = p[1], p[2], [p[3], 0.0, 0.0, 0.0]
-    elif model == "RADIAL":
-        fx = fy = p[0]
-        cx, cy, d = p[1], p[2], [p[3], p[4], 0.0, 0.0]
-    elif model == "OPENCV":
-        fx, fy, cx, cy, d = p[0], p[1], p[2], p[3], p[4:8]
-    else:
-        raise ValueError(f"camera model {model} is not supported (pinhole, simple radial, radial, OpenCV)")
-    return intrinsics_matrix(fx, fy, cx, cy)[0], np.asarray(d, dtype=np.float64)
-
-
-def reconstruction_stats(rec, image_set) -> tuple[np.ndarray, np.ndarray]:
-    """Per image of ``image_set``: number of 2-D points with a 3-D point in ``rec`` in front of the camera
-    and their mean reprojection error (pixels of the model, NaN without observations)."""
-    n = len(image_set)
-    obs, err = np.zeros(n, dtype=np.int64), np.full(n, np.nan)
-    names = {name: i for i, name in enumerate(image_set.work_names)}
-    points = rec.points3D
-    for im in rec.images.values():
-        if not im.has_pose or im.name not in names:
-            continue
-        seen = im.get_observation_points2D()
-        if not len(seen):
-            continue
-        X = np.array([points[p.point3D_id].xyz for p in seen])
-        xy = np.array([p.xy for p in seen])
-        proj = rec.cameras[im.camera_id].img_from_cam(im.cam_from_world() * X)  # NaN behind the camera
-        residuals = np.linalg.norm(proj - xy, axis=1)
-        residuals = residuals[np.isfinite(residuals)]
-        obs[names[im.name]] = len(residuals)
-        if len(residuals):
-            err[names[im.name]] = float(residuals.mean())
-    return obs, err
-
-
-def solution_from_reconstruction(rec, image_set, source: str = "sfm") -> Solution:
-    """A Solution with the posed images of a pycolmap model (names = work names) and its points."""
-    sol = Solution.empty(len(image_set))
-    names = {name: i for i, name in enumerate(image_set.work_names)}
-    for im in rec.images.values():
-        if not im.has_pose or im.name not in names:
-            continue
-        i = names[im.name]
-        pose = im.cam_from_world().matrix()
-        sol.R[i], sol.t[i] = pose[:, :3], pose[:, 3]
-        sol.K[i], sol.dist[i] = camera_intrinsics(rec.cameras[im.camera_id])
-        sol.sources[i] = source
-    set_points(sol, rec, image_set)
-    return sol
-
-
-def set_points(sol: Solution, rec, image_set) -> None:
-    """Take the points, colours, per-image statistics and tracks of ``rec`` into ``sol``."""
-    ids = sorted(rec.point3D_ids())
-    sol.points = np.array([rec.points3D[i].xyz for i in ids], dtype=np.float64).reshape(-1, 3)
-    sol.colors = np.array([rec.points3D[i].color for i in ids], dtype=np.uint8).reshape(-1, 3)
-    sol.observations, sol.errors = reconstruction_stats(rec, image_set)
-    sol.reconstruction = rec
 
 
 # ----------------------------------------------------------------------------------------------------

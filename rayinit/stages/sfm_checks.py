@@ -60,12 +60,17 @@ from dataclasses import dataclass, field
 import numpy as np
 import pycolmap
 
-from rayinit import two_view
-from rayinit.align import NONE, Solution, reconstruction_stats, solution_from_reconstruction
-from rayinit.images import ImageSet
-from rayinit.matches import PairMatches
 from rayinit.metrics import rotation_angle_deg
-from rayinit.refine import linked_components
+from rayinit.solution import (
+    NONE,
+    Solution,
+    linked_components,
+    reconstruction_stats,
+    solution_from_reconstruction,
+)
+from rayinit.stages import two_view
+from rayinit.stages.images import ImageSet
+from rayinit.stages.matches import PairMatches
 
 _SIFT = {
     "min_observations": 20, "max_reprojection_px": 2.0, "min_in_front": 0.99, "min_tri_angle_deg": 2.0,
@@ -86,7 +91,7 @@ _SIFT = {
     # fox, vetoed two right images of 363 and 152 points; on the training evidence the same as no limit)
     "two_view_veto_deg": 20.0, "two_view_veto_max_observations": 60,
 }
-# per features conf (rayinit.features); "default" for the others (for_features). XFeat + LighterGlue
+# per features conf (rayinit.stages.features); "default" for the others (for_features). XFeat + LighterGlue
 # matches 3-10 times as many points as SIFT: two images count as linked where they share 50 3-D points
 # (the rest as for SIFT; on its training evidence: rot@15 42.7 vs 45.6 %, wrong 6.3 vs 22.0 % of posed
 # images against the SIFT-tuned rule before the two-view evidence)
@@ -227,7 +232,7 @@ def _track_angles(rec: pycolmap.Reconstruction) -> tuple[dict[int, float], dict[
 
 def _group_ranks(rec: pycolmap.Reconstruction, min_shared: int) -> dict[int, int]:
     """Image id -> rank of its group among the groups of registered images linked by pairs that share
-    >= ``min_shared`` 3-D points (``refine.linked_components``; 0: the largest group; ties: more
+    >= ``min_shared`` 3-D points (``solution.linked_components``; 0: the largest group; ties: more
     observations first)."""
     posed = {im.image_id for im in rec.images.values() if im.has_pose}
     groups = [g & posed for g in linked_components(rec, min_shared) if g & posed]
