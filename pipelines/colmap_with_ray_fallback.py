@@ -1,6 +1,7 @@
 """An existing COLMAP workspace (database.db + images/, optionally sparse/N models) -> a complete model:
 the images COLMAP did not register are placed from the learned prediction, aligned to the model, then
-refined by bundle adjustment on the workspace's matches. The workspace is only read.
+refined by bundle adjustment on the workspace's matches (stages 3-5 of ``rayinit run``: match guidance,
+the two-view start, the choice of start, ``--unsupported``). The workspace is only read.
 
     .venv/bin/python pipelines/colmap_with_ray_fallback.py WORKSPACE OUT_DIR [--model PATH]
 
@@ -23,7 +24,7 @@ import pycolmap
 
 from rayinit import cli, run
 from rayinit.solution import Solution, solution_from_reconstruction
-from rayinit.stages import align, export, images, refine, sfm
+from rayinit.stages import confidence, export, fallback, images, refine, sfm
 from rayinit.workspace import session, tidy
 
 
@@ -37,7 +38,8 @@ def largest_model(workspace: Path) -> pycolmap.Reconstruction | None:
     return max(models, key=lambda r: r.num_reg_images(), default=None)
 
 
-def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = False) -> Solution:
+def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = False,
+         unsupported: str = "drop", seed: int = 0) -> Solution:
     workspace = Path(workspace)
     if not (workspace / "database.db").is_file() or not (workspace / "images").is_dir():
         raise FileNotFoundError(f"{workspace}: expected database.db and images/ (a COLMAP workspace)")
@@ -45,17 +47,21 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
     with session() as work:
         database = work / "database.db"
         shutil.copyfile(workspace / "database.db", database)  # never touch the user's database
-        image_set = images.main(images.confs["colmap"], workspace / "images", work / "images")
-        rec = largest_model(workspace)
+        image_set = images.main(images.confs["colmap"], workspace / "images", work / "images")  # 1
+        rec = largest_model(workspace)  # 2: the workspace's features, matches and model
         if rec is None:
             rec, _ = sfm.reconstruct(sfm.confs["default"], image_set, database, work / "sfm")
-        partial = solution_from_reconstruction(rec, image_set) if rec is not None else None
-        solution = partial
-        if partial is None or not partial.posed.all():
-            predictions = run.predict(image_set, model=model)
-            solution = refine.place_and_refine(align.confs["default"], refine.confs["default"], predictions,
-                                               image_set, database, partial, work)
-        export.main(export.confs["default"], solution, image_set, out, overwrite=overwrite)
+        n = len(image_set)
+        posed = Solution.empty(n) if rec is None else solution_from_reconstruction(rec, image_set)
+        result = sfm.SfMResult(database, rec, posed)
+        solution, report = posed, {}
+        if not result.complete:  # 3: the learned fallback for the rest, 4: refined, the start chosen
+            conf = {**fallback.confs["default"], "model": model, "seed": seed}
+            starts = fallback.main(conf, image_set, result, work, report, {})
+            solution = refine.main(refine.confs["default"], starts, image_set, work, report, {})
+        levels, write = confidence.main(unsupported, solution, image_set.names)  # 5: confidence, outputs
+        export.main(export.confs["default"], solution, image_set, out, report=report, overwrite=overwrite,
+                    write=write, levels=levels)
     return solution
 
 
@@ -65,12 +71,15 @@ if __name__ == "__main__":
     parser.add_argument("workspace", type=Path, help="COLMAP workspace: database.db, images/, sparse/")
     parser.add_argument("out", type=Path, help="output folder (the layout of rayinit run)")
     parser.add_argument("--model", default="default", help="learned model name or file (default: default)")
+    parser.add_argument("--unsupported", choices=confidence.POLICIES, default="drop",
+                        help="poses without support: drop (default) leaves them out, keep writes them")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     run.setup_logging()
 
     def command() -> None:
-        sol = main(args.workspace, args.out, args.model, args.overwrite)
+        sol = main(args.workspace, args.out, args.model, args.overwrite, args.unsupported, args.seed)
         print(", ".join(f"{sol.sources.count(s)} {s}" for s in ("sfm", "rays+ba", "rays")
                         if sol.sources.count(s)) + f" -> {args.out}/sparse/0")
 

@@ -301,10 +301,10 @@ def _model(name: str):
 
 
 def _learned(method: Method, image_set, work: Path, run_conf: dict, seed: int) -> tuple:
-    from rayinit import run
+    from rayinit.stages import fallback
 
     kind = "regression" if method.kind in ("regression", "rt") else "diffusion"
-    pred = run.predict(image_set, model=_model(method.model), method=kind, seed=seed)[0]
+    pred = fallback.predict(image_set, model=_model(method.model), method=kind, seed=seed)[0]
     return pred["R"], pred["t"], np.ones(len(image_set), bool), {}
 
 
@@ -314,9 +314,10 @@ _VIEWS: dict[tuple[str, int], object] = {}
 def _exact(method: Method, bench: BenchScene, ids: list[int], image_set, run_conf: dict, seed: int) -> tuple:
     """The learned prediction (the run's sampler) guided by exact matches from the rendered depth of a
     synthetic scene (re-rendered from its seed: same seed, same views)."""
-    from rayinit import run, synth
+    from rayinit import synth
     from rayinit.data.correspondences import exact_matches
     from rayinit.data.synthetic import synthesize
+    from rayinit.stages import fallback
 
     if bench.group != "synthetic":
         raise ValueError(f"{bench.name}: exact matches need a synthetic scene (rendered depth)")
@@ -329,8 +330,9 @@ def _exact(method: Method, bench: BenchScene, ids: list[int], image_set, run_con
         _VIEWS.clear()  # one scene at a time: the draws of a scene follow each other
         _VIEWS[key] = synthesize(scene_seed, len(bench.scene), size)
     matches = exact_matches(_VIEWS[key], seed, ids=ids)
-    pred = run.predict(image_set, model=_model(method.model), seed=seed, steps=run_conf["predict"]["steps"],
-                       matches=matches, guidance=method.guidance or "final")[0]
+    pred = fallback.predict(image_set, model=_model(method.model), seed=seed,
+                            steps=run_conf["fallback"]["predict"]["steps"], matches=matches,
+                            guidance=method.guidance or "final")[0]
     return pred["R"], pred["t"], np.ones(len(image_set), bool), {
         "pairs": len(matches), "matches": int(sum(len(p) for p, _ in matches.values())),
         "energy": pred.get("energy")}
@@ -414,7 +416,7 @@ def _pipeline(method: Method, images_dir: Path, masks_dir: Path | None, work: Pa
 
     conf = {**copy.deepcopy(run_conf), "export": export.confs["minimal"]}
     if threads:
-        conf["sfm"]["num_threads"] = conf["matches"]["num_threads"] = threads
+        conf["sfm"]["num_threads"] = conf["fallback"]["matches"]["num_threads"] = threads
     out = work / f"run_{method.kind}_{len(list(work.glob('run_*')))}"
     # every pose scored; "supported" says which have support
     report = run.main(images_dir, out, mode=method.kind, masks=masks_dir, model=method.model, seed=seed,

@@ -89,6 +89,16 @@ def fundamental_matrix(
     return np.linalg.inv(K_b).T @ E @ np.linalg.inv(K_a)
 
 
+def sampson_distances(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
+    """Sampson distances (M,) in pixels of matches x_a <-> x_b (M, 2) under F (x_b^T F x_a = 0)."""
+    xa = np.concatenate([x_a, np.ones((len(x_a), 1))], axis=1)
+    xb = np.concatenate([x_b, np.ones((len(x_b), 1))], axis=1)
+    Fa, Fb = xa @ F.T, xb @ F
+    num = np.sum(xb * Fa, axis=1) ** 2
+    den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Fb[:, 0] ** 2 + Fb[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-300))
+
+
 def symmetric_epipolar_distance(F: np.ndarray, pts_a: np.ndarray, pts_b: np.ndarray) -> np.ndarray:
     """Mean of the distances of x_b to the line F x_a and of x_a to F^T x_b, per match (M,), pixels."""
     xa = np.concatenate([np.asarray(pts_a, np.float64).reshape(-1, 2), np.ones((len(pts_a), 1))], axis=1)

@@ -92,7 +92,7 @@ output (see ``rayinit.io.atomic``).
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import copy
 import logging
 import sys
 import time
@@ -105,37 +105,23 @@ from rayinit import __version__, workspace
 from rayinit.io import check_writable
 from rayinit.io.colmap import check_text_names
 from rayinit.solution import Solution
-from rayinit.stages import align, confidence, export, images, refine, sfm
+from rayinit.stages import confidence, export, fallback, images, refine, sfm
 from rayinit.stages import features as features_stage
 
 log = logging.getLogger("rayinit")
 
 MODES = ("auto", "rays", "sfm")
-METHODS = ("diffusion", "regression")
-# --guidance NAME: the ``rayinit.guidance`` conf of the steps inside the sampler (after every x0
-# prediction) and of the final pass on each sample; None: not done
-GUIDANCE = {"final": {"sampler": None, "final": "default"},
-            "sampler": {"sampler": "sampler", "final": "default"},
-            "off": {"sampler": None, "final": None}}
-GUIDANCE_NAMES = tuple(GUIDANCE)
-# which matches guide the prediction (rayinit.stages.matches) and when a guided image counts as supported: at
-# least min_inliers of its matches, and min_share of them, within inlier_px (Sampson, processing pixels)
-# of the guided cameras' epipolar lines (a share, as a turn about the baseline's normal keeps many matches
-# on their lines); another start replaces the first (the prediction as the model made it) only where its
-# refined cameras put at least min_gain more matches within inlier_px and support one of its images
-_GUIDE = {"min_verified": 15, "min_putative": 8, "max_per_pair": 400, "min_inliers": 30, "min_share": 0.5,
-          "inlier_px": 2.0, "min_gain": 30}
+METHODS = fallback.METHODS
+GUIDANCE_NAMES = fallback.GUIDANCE_NAMES
 
 confs = {
     "default": {"images": images.confs["default"], "sfm": sfm.confs["default"],
-                "matches": sfm.confs["matches_only"], "predict": {"steps": 10}, "guide": _GUIDE,
-                "align": align.confs["default"], "refine": refine.confs["default"],
+                "fallback": fallback.confs["default"], "refine": refine.confs["default"],
                 "export": export.confs["default"],
                 # None: rayinit.stages.features.default_for(number of images)
                 "features": {"name": None}},
     # smaller processing copies, SIFT with fewer features: about 3x faster, for tests and quick looks
-    "fast": {"images": images.confs["fast"], "sfm": sfm.confs["fast"], "matches": sfm.confs["matches_only"],
-             "predict": {"steps": 10}, "guide": _GUIDE, "align": align.confs["default"],
+    "fast": {"images": images.confs["fast"], "sfm": sfm.confs["fast"], "fallback": fallback.confs["default"],
              "refine": refine.confs["default"], "export": export.confs["default"],
              "features": {"name": "sift"}},
 }
@@ -177,32 +163,10 @@ def versions() -> dict:
     return out
 
 
-def predict(image_set: images.ImageSet, model: str = "default", method: str = "diffusion", samples: int = 1,
-            device: str = "cpu", seed: int = 0, steps: int | None = None, matches: dict | None = None,
-            guidance: str = "off") -> list[dict]:
-    """Learned predictions (best first: model score, or energy when guided) for the processing copies:
-    dicts with R, t world-to-camera OpenCV in the model's normalised world, K in processing pixels, rays,
-    crop boxes. ``steps``: DDIM steps (None: DDPM to the model's stop step); ``matches`` {(i, j): (p, q)}
-    in processing pixels guide it as ``GUIDANCE[guidance]`` says."""
-    from PIL import Image
-
-    from rayinit import models
-
-    arrays = []
-    for image in image_set:
-        with Image.open(image.work) as img:
-            arrays.append(np.asarray(img.convert("RGB")))
-    mode = GUIDANCE[guidance]
-    if mode["final"] is None and mode["sampler"] is None:
-        matches = None
-    return models.predict_cameras(arrays, boxes=image_set.boxes, model=model, method=method, samples=samples,
-                                  device=device, seed=seed, steps=steps, matches=matches or None,
-                                  guidance=mode["final"], sampler_guidance=mode["sampler"])
-
-
 def _merge_conf(conf: str | dict) -> dict:
-    base = confs["default"]
-    given = confs[conf] if isinstance(conf, str) else conf
+    """A named conf of ``confs`` (or a dict of overrides per stage) over the default, as a new dict."""
+    base = copy.deepcopy(confs["default"])
+    given = copy.deepcopy(confs[conf] if isinstance(conf, str) else conf)
     return {key: {**base[key], **given.get(key, {})} for key in base}
 
 
@@ -214,29 +178,93 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
          steps: int | None = None, features: str | None = None, conf: str | dict = "default") -> dict:
     """The whole pipeline (module docstring) from IMAGES_DIR to OUT_DIR. Returns the report (as written to
     report.json). Raises ValueError / FileNotFoundError / FileExistsError with a one-line message."""
+    conf = configure(conf, mode=mode, sfm_strategy=sfm_strategy, refine_poses=refine_poses, model=model,
+                     method=method, samples=samples, device=device, seed=seed, guidance=guidance,
+                     steps=steps, features=features, unsupported=unsupported)
+    check_inputs(images_dir, out_dir, overwrite, text, mode, model, device)
+    timings: dict[str, float] = {}
+    t_run = time.perf_counter()
+    report: dict = {"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),
+                    "options": {"sfm": conf["sfm"]["strategy"], "refine": refine_poses,
+                                "bboxes": str(bboxes) if bboxes else None,
+                                "masks": str(masks) if masks else None, "model": str(model),
+                                "method": method, "samples": samples, "device": device, "seed": seed,
+                                "unsupported": unsupported, "guidance": guidance,
+                                "steps": conf["fallback"]["predict"]["steps"], "features": features}}
+    with workspace.session() as work:
+        t0 = time.perf_counter()  # 1. images
+        image_set = images.main(conf["images"], images_dir, work / "images", bboxes=bboxes, masks=masks)
+        timings["images"] = time.perf_counter() - t0
+        # pycolmap aborts on a full disk: check the room first
+        workspace.check(work, len(image_set), conf["sfm"]["max_num_features"])
+        chosen = features or conf["features"]["name"] or features_stage.default_for(len(image_set))
+        conf["sfm"]["features"] = conf["fallback"]["matches"]["features"] = chosen
+        report["options"]["features"] = chosen
+        result = None
+        if mode in ("auto", "sfm"):  # 2. features and SfM
+            t0 = time.perf_counter()
+            image_set, result, prior = sfm.main_with_focal_retry(conf["sfm"], image_set, work)
+            timings["sfm"] = time.perf_counter() - t0
+            report["sfm"] = sfm.report_record(result, prior, timings["sfm"], len(image_set))
+        if mode == "sfm":
+            solution = _sfm_only(result, image_set, images_dir)
+        elif mode == "auto" and result.complete:
+            solution = result.solution
+        else:  # 3. the learned fallback, 4. refinement and the choice of start
+            starts = fallback.main(conf["fallback"], image_set, result, work, report, timings)
+            solution = refine.main(conf["refine"], starts, image_set, work, report, timings,
+                                   enabled=refine_poses, guide=conf["fallback"]["guide"])
+        if result is not None and "images" in result.report:
+            solution.info["sfm_checks"] = dict(zip(image_set.names, result.report["images"], strict=True))
+        levels, write = confidence.main(unsupported, solution, image_set.names)  # 5. confidence, outputs
+        timings["total_before_export"] = time.perf_counter() - t_run
+        report["timings"] = timings
+        log.info("[export] writing %s ...", out_dir)
+        export.main(conf["export"], solution, image_set, out_dir, report=report, overwrite=overwrite,
+                    text=text, write=write, levels=levels)
+    timings["total"] = time.perf_counter() - t_run
+    return report
+
+
+def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_poses: bool, model: str,
+              method: str, samples: int, device: str, seed: int, guidance: str, steps: int | None,
+              features: str | None, unsupported: str) -> dict:
+    """The run's conf per stage: ``conf`` (a name of ``confs`` or overrides) with the command line's
+    options; ValueError naming a bad option."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not isinstance(samples, int) or samples < 1:
         raise ValueError(f"samples must be a positive integer, got {samples!r}")
-    if guidance not in GUIDANCE:
+    if guidance not in GUIDANCE_NAMES:
         raise ValueError(f"--guidance must be one of {', '.join(GUIDANCE_NAMES)}, got {guidance!r}")
     if unsupported not in confidence.POLICIES:
         raise ValueError(f"--unsupported must be one of {', '.join(confidence.POLICIES)}, "
                          f"got {unsupported!r}")
     if features is not None:
         features_stage.spec(features)  # ValueError naming the choices
+    if steps is not None and (not isinstance(steps, int) or steps < 0):
+        raise ValueError(f"--steps must be a non-negative integer, got {steps!r}")
+    if sfm_strategy is not None and sfm_strategy not in sfm.STRATEGY_NAMES:
+        raise ValueError(f"--sfm must be one of {', '.join(sfm.STRATEGY_NAMES)}, got {sfm_strategy!r}")
     conf = _merge_conf(conf)
     conf["sfm"]["seed"] = seed
-    if steps is not None:
-        if not isinstance(steps, int) or steps < 0:
-            raise ValueError(f"--steps must be a non-negative integer, got {steps!r}")
-        conf["predict"]["steps"] = steps or None
     if sfm_strategy is not None:
-        if sfm_strategy not in sfm.STRATEGY_NAMES:
-            raise ValueError(f"--sfm must be one of {', '.join(sfm.STRATEGY_NAMES)}, got {sfm_strategy!r}")
         conf["sfm"]["strategy"] = sfm_strategy
+    if steps is not None:
+        conf["fallback"]["predict"]["steps"] = steps or None
+    conf["fallback"] |= {"model": model, "method": method, "samples": samples, "device": device, "seed": seed,
+                         "guidance": guidance, "refine": refine_poses,
+                         "sample_min_inliers": conf["refine"]["min_inliers"]}
+    return conf
+
+
+def check_inputs(images_dir: str | Path, out_dir: str | Path, overwrite: bool, text: bool, mode: str,
+                 model: str, device: str) -> None:
+    """Before any work: OUT_DIR apart from the photos and writable, names a text model can hold, the
+    learned model's file (where it may run) present and whole; ValueError / FileNotFoundError /
+    FileExistsError with one line."""
     src, dst, cwd = Path(images_dir).resolve(), Path(out_dir).resolve(), Path.cwd().resolve()
     if src == dst or dst in src.parents or src in dst.parents:
         raise ValueError(f"OUT_DIR {out_dir} is the image folder, holds it or lies inside it: choose another "
@@ -247,378 +275,32 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
     check_writable(out_dir, overwrite)
     if text:
         check_text_names(p.name for p in images.list_images(images_dir))
-    if mode != "sfm":
-        from rayinit.models import check_model
+    if mode == "sfm":
+        return
+    from rayinit.models import check_model
 
-        if device != "cpu":  # torch's import (2 s) only where the learned model runs on something else
-            from rayinit.models import check_device
+    if device != "cpu":  # torch's import (2 s) only where the learned model runs on something else
+        from rayinit.models import check_device
 
-            check_device(device)
-        try:  # a missing or damaged file found now, not after SfM
-            check_model(model)
-        except (FileNotFoundError, ValueError) as err:
-            hint = "; --mode sfm runs without the learned model" if mode == "auto" else ""
-            raise type(err)(f"{err}{hint}") from None
-    timings: dict[str, float] = {}
-    t_run = time.perf_counter()
-    report: dict = {"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),
-                    "options": {"sfm": conf["sfm"]["strategy"], "refine": refine_poses,
-                                "bboxes": str(bboxes) if bboxes else None,
-                                "masks": str(masks) if masks else None, "model": str(model),
-                                "method": method, "samples": samples, "device": device, "seed": seed,
-                                "unsupported": unsupported, "guidance": guidance,
-                                "steps": conf["predict"]["steps"], "features": features}}
-    with workspace.session() as work:
-        t0 = time.perf_counter()
-        image_set = images.main(conf["images"], images_dir, work / "images", bboxes=bboxes, masks=masks)
-        timings["images"] = time.perf_counter() - t0
-        n = len(image_set)
-        workspace.check(work, n, conf["sfm"]["max_num_features"])  # pycolmap aborts on a full disk
-        resized = sum(tuple(im.work_size) != tuple(im.size) for im in image_set)
-        rotated = sum(im.rotated for im in image_set)
-        skipped = len(image_set.skipped)
-        log.info("[images] %d images%s%s%s", n, f", {skipped} skipped" if skipped else "",
-                 f", {resized} downscaled for processing" if resized else "",
-                 f", {rotated} EXIF-rotated" if rotated else "")
-        chosen = features or conf["features"]["name"] or features_stage.default_for(n)
-        conf["sfm"]["features"] = conf["matches"]["features"] = chosen
-        report["options"]["features"] = chosen
-        result = None
-        if mode in ("auto", "sfm"):
-            log.info("[sfm] %s features, matching every pair, mapping (strategy %s) ...", chosen,
-                     conf["sfm"]["strategy"])
-            t0 = time.perf_counter()
-            result = sfm.main(conf["sfm"], image_set, work / "sfm")
-            image_set, result, prior = _exif_retry(conf["sfm"], image_set, result, work)
-            timings["sfm"] = time.perf_counter() - t0
-            report["sfm"] = {"registered": result.n_registered, "models": result.n_models,
-                             "strategy": result.strategy, "timings": result.timings,
-                             "candidates": result.report.get("candidates", []), "focal_prior": prior}
-            tried = ", ".join(f"{c['strategy']} {c.get('passed', c['registered'])}/{n}"
-                              for c in result.report.get("candidates", []))
-            log.info("[sfm] posed %d of %d images (%s) in %.1f s", result.n_registered, n, tried or "-",
-                     timings["sfm"])
-        if mode == "sfm":
-            if result.reconstruction is None:
-                raise RunError(f"SfM built no usable model from the {n} images of {images_dir} (fewer than 2 "
-                               "images registered with enough matched points); use --mode auto or --mode "
-                               "rays for the learned prediction")
-            solution = result.solution
-            missing = [image_set[i].name for i in np.flatnonzero(~solution.posed)]
-            if missing:
-                log.warning("SfM did not register %d image(s), left out: %s (use --mode auto to place "
-                            "them from the learned prediction)", len(missing), ", ".join(missing))
-        elif mode == "auto" and result.complete:
-            solution = result.solution
-        else:
-            solution = _rays(conf, image_set, result, work, timings, report, refine_poses, model, method,
-                             samples, device, seed, guidance)
-        if result is not None and "images" in result.report:
-            solution.info["sfm_checks"] = dict(zip(image_set.names, result.report["images"], strict=True))
-        write = _written(solution, image_set, unsupported)
-        timings["total_before_export"] = time.perf_counter() - t_run
-        report["timings"] = timings
-        log.info("[export] writing %s ...", out_dir)
-        export.main(conf["export"], solution, image_set, out_dir, report=report, overwrite=overwrite,
-                    text=text, write=write)
-    timings["total"] = time.perf_counter() - t_run
-    return report
+        check_device(device)
+    try:  # a missing or damaged file found now, not after SfM
+        check_model(model)
+    except (FileNotFoundError, ValueError) as err:
+        hint = "; --mode sfm runs without the learned model" if mode == "auto" else ""
+        raise type(err)(f"{err}{hint}") from None
 
 
-def _exif_retry(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult, work: Path
-                ) -> tuple[images.ImageSet, sfm.SfMResult, dict]:
-    """Where images carry an EXIF focal and SfM with that prior built no model or its checks rejected
-    images, SfM once more without it (COLMAP's 1.2 x the longer side): a wrong EXIF focal (a 2000 mm
-    "35 mm equivalent") otherwise poses nothing. The run with more images passing the checks is kept (ties:
-    the EXIF one), and with it its image set (the later stages use the same prior). Returns the image
-    set, the result and the report's ``focal_prior`` record: the prior "used", and each try's count."""
-    if not any(im.focal_35mm for im in image_set):
-        return image_set, result, {"used": "default"}
-    rejected = result.solution.info.get("sfm_untrusted", [])
-    if result.reconstruction is not None and not rejected:
-        return image_set, result, {"used": "exif"}
-    plain = dataclasses.replace(image_set, images=[dataclasses.replace(im, focal_35mm=None)
-                                                   for im in image_set])
-    log.info("[sfm] %s with the EXIF focal prior: once more without it (1.2 x the longer side) ...",
-             "no model" if result.reconstruction is None else
-             f"{len(rejected)} image(s) rejected by the checks")
-    retry = sfm.main(conf, plain, work / "sfm_no_exif")
-    better = retry.n_registered > result.n_registered
-    record = {"used": "default" if better else "exif", "retried": True,
-              "posed_with_exif": result.n_registered, "posed_without_exif": retry.n_registered}
-    log.info("[sfm] focal prior: %s (posed %d of %d with the EXIF focal, %d without)",
-             "COLMAP's default, 1.2 x the longer side (the EXIF focal is ignored)" if better else "EXIF",
-             result.n_registered, len(image_set), retry.n_registered)
-    return (plain, retry, record) if better else (image_set, result, record)
-
-
-def _written(solution: Solution, image_set: images.ImageSet, policy: str) -> np.ndarray:
-    """The images to write under ``--unsupported policy`` (``confidence.written``), with a warning for
-    every pose without support (an unsupported guess, or an unanchored BA group) written or left out."""
-    levels = confidence.assess(solution, image_set.names)
-    write = confidence.written(levels, policy)
-    weak = [i for i, c in enumerate(levels) if c is not None and c.level in confidence.DROPPED]
-    if not weak:
-        return write
-    names = ", ".join(image_set[i].name for i in weak)
-    what = _weak_words([levels[i].level for i in weak])
-    if policy == "keep":
-        log.warning("%d pose(s) are %s, written as asked (--unsupported keep): %s", len(weak), what, names)
-    elif write[weak[0]]:
-        log.warning("NO pose is supported by the images: all %d are %s; they are written so that you can "
-                    "look (exit code %d), but a NeRF trained on them may be wrong: %s", len(weak), what,
-                    confidence.NO_SUPPORT, names)
-    else:
-        log.warning("%d pose(s) are %s, left out of the outputs (--unsupported drop; report.json keeps "
-                    "them): %s", len(weak), what, names)
-    return write
-
-
-def _weak_words(levels: list[str]) -> str:
-    """What the poses without support are, in words: "unsupported learned guesses" and / or "in BA groups
-    anchored to no fixed image (placed by the guess)"."""
-    words = {"unsupported": "unsupported learned guesses",
-             "unanchored": "in BA groups anchored to no fixed image (placed by the guess)"}
-    return " or ".join(text for level, text in words.items() if level in levels)
-
-
-def _rays(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, work: Path, timings: dict,
-          report: dict, refine_poses: bool, model: str, method: str, samples: int, device: str,
-          seed: int, guidance: str) -> Solution:
-    """The learned prediction (guided by the matches), sample choice, alignment to partial SfM and
-    refinement."""
-    from rayinit.stages.matches import by_pair, guidance_matches
-
-    n = len(image_set)
-    guided = GUIDANCE[guidance]["final"] is not None or GUIDANCE[guidance]["sampler"] is not None
-    database = result.database if result is not None else None
-    if database is None and (refine_poses or samples > 1 or guided):
-        log.info("[features] %s features, matching every pair (for guidance / refinement) ...",
-                 conf["matches"]["features"])
-        t0 = time.perf_counter()
-        database = sfm.main(conf["matches"], image_set, work / "sfm", mapping=False).database
-        timings["features"] = time.perf_counter() - t0
-    g = conf["guide"]
-    pairs = guidance_matches(database, image_set, g["min_verified"], g["min_putative"], g["max_per_pair"],
-                             seed) if database is not None and guided else []
-    registered = result.n_registered if result is not None else 0
-    steps = conf["predict"]["steps"]
-    log.info("[rays] predicting %d camera%s with model %s (%s%s, %d sample%s%s) ...", n, "s" if n > 1 else "",
-             model, method, f", DDIM {steps} steps" if steps and method == "diffusion" else "", samples,
-             "s" if samples > 1 else "", f", guided by {sum(map(len, pairs))} matches of {len(pairs)} pairs"
-             if pairs else "")
-    t0 = time.perf_counter()
-    try:
-        predictions = predict(image_set, model, method, samples, device, seed, steps,
-                              by_pair(pairs), guidance)
-    except FileNotFoundError as err:
-        if registered:
-            raise FileNotFoundError(f"SfM registered {registered} of {n} images; placing the others needs "
-                                    f"the learned model: {err}. Use --mode sfm to keep only the registered "
-                                    "images") from None
-        raise
-    except RuntimeError as err:
-        raise RunError(f"the learned prediction failed: {err}") from None
-    timings["predict"] = time.perf_counter() - t0
-    matches = refine.verified_matches(database, image_set, conf["refine"]["min_inliers"]) if database else []
-    chosen, consistency = refine.select_sample(predictions, matches)
-    if pairs:  # guided: sorted by energy, the lowest first
-        chosen = 0
-    report["prediction"] = {"samples": len(predictions), "chosen": chosen, "steps": steps,
-                            "match_consistency_px": consistency,
-                            "model_scores": [float(p["score"]) for p in predictions],
-                            "verified_pairs": len(matches)}
-    support = _guided_support(predictions[chosen], pairs, image_set, g) if pairs else {}
-    if pairs:
-        report["prediction"]["guidance"] = {
-            "name": guidance, "pairs": len(pairs), "verified_pairs": sum(p.verified for p in pairs),
-            "matches": sum(map(len, pairs)), "energy": [p.get("energy") for p in predictions],
-            **_support_record(support, image_set)}
-        log.info("[rays] guided sample %d of %d: energy %.3g; %d of %d images supported (>= %d matches and "
-                 "%.0f %% of theirs within %.0f px)", chosen, len(predictions),
-                 predictions[chosen].get("energy", np.nan), sum(s["supported"] for s in support.values()), n,
-                 g["min_inliers"], 100 * g["min_share"], g["inlier_px"])
-    elif len(predictions) > 1 and matches:
-        log.info("[rays] sample %d of %d is the most consistent with the matches (median Sampson %.2f px)",
-                 chosen, len(predictions), consistency[chosen])
-    sfm_solution = result.solution if result is not None and registered >= 2 else None
-    if result is not None and registered < 2:
-        log.info("[rays] SfM registered no model: the learned prediction alone")
-    solution = align.merge(conf["align"], predictions[chosen], image_set, sfm_solution)
-    report["alignment"] = solution.info["merge"]["alignment"]
-    # candidates, each refined; the one whose refined cameras put the most matches on their epipolar lines
-    # is kept where it beats the first by g["min_gain"] and supports one of its images. The first is the
-    # chosen sample before the final guidance pass ("start": where the matches do not clearly favour
-    # another, the prediction stays as the model made it; from a prior at chance the energy has wrong
-    # minima that trap bundle adjustment, e.g. on forward-facing captures), then the guided one, then the
-    # cameras chained from the strong pairs' own relative poses (rayinit.stages.two_view)
-    first = "guided" if pairs else "prediction"
-    candidates, supports = {}, {}
-    if "start" in predictions[chosen]:
-        before = {**predictions[chosen], **predictions[chosen]["start"]}
-        candidates["start"] = align.merge(conf["align"], before, image_set, sfm_solution)
-        supports["start"] = {}
-    candidates[first], supports[first] = solution, support
-    if pairs and sfm_solution is not None and GUIDANCE[guidance]["final"] is not None:
-        support = _anchored_guidance(solution, pairs, GUIDANCE[guidance]["final"], seed, report, image_set, g)
-        supports[first] = support
-        report["prediction"]["guidance"] |= _support_record(support, image_set)
-    if pairs and GUIDANCE[guidance]["final"] is not None:
-        t0 = time.perf_counter()
-        chained = _two_view_start(solution, pairs, GUIDANCE[guidance]["final"], seed, report)
-        timings["two_view"] = time.perf_counter() - t0
-        if chained is not None:
-            candidates["two-view"] = chained
-            supports["two-view"] = _guided_support({"R": chained.R, "t": chained.t, "K": chained.K}, pairs,
-                                                   image_set, g)
-    refining = refine_poses and database is not None
-    if refining:
-        log.info("[refine] bundle adjustment of the predicted poses on the verified matches ...")
-        t0 = time.perf_counter()
-        all_stats = {}
-        for k, (name, candidate) in enumerate(candidates.items()):
-            # each its own database: preparing it drops pairs that contradict the poses
-            suffix = "" if k == 0 else f"_{name}"
-            all_stats[name] = refine.prepare_database(conf["refine"], database, work / f"refine{suffix}.db",
-                                                      candidate, image_set)
-            candidates[name] = refine.main(conf["refine"], candidate, image_set, work / f"refine{suffix}.db",
-                                           work / f"refine{suffix}")
-        timings["refine"] = time.perf_counter() - t0
-    kept = next(iter(candidates))
-    if len(candidates) > 1:
-        fits = {name: _matches_on_lines(sol, pairs, g["inlier_px"]) for name, sol in candidates.items()}
-        backed = {name: sol.sources.count("rays+ba") + sum(
-                      s["supported"] for i, s in supports[name].items() if sol.sources[i] == "rays")
-                  for name, sol in candidates.items()}
-        kept = choose_start(fits, backed, g["min_gain"])
-        report["prediction"]["guidance"]["refined_from"] = {"kept": kept, "matches_within_px": fits,
-                                                            "supported_images": backed,
-                                                            "min_gain": g["min_gain"]}
-        log.info("[%s] matches on the epipolar lines%s: %s; the %s kept", "refine" if refining else "rays",
-                 " after refinement" if refining else "",
-                 ", ".join(f"{name} {v}" for name, v in fits.items()), kept)
-        support = supports[kept]
-    solution = candidates[kept]
-    if refining:
-        summary = {k: v for k, v in solution.info["refine"].items() if k != "images"}
-        report["refinement"] = {**all_stats[kept], **summary}
-        predicted = solution.sources.count("rays") + solution.sources.count("rays+ba")
-        log.info("[refine] %d strong pairs; %d of %d predicted images refined in %.1f s",
-                 all_stats[kept]["strong_pairs"], solution.sources.count("rays+ba"), predicted,
-                 timings["refine"])
-    elif not matches and not pairs:
-        log.info("[rays] no matches between the images: the prediction is the answer")
-    solution.info["guided"] = {image_set[i].name: {"energy": s["energy"], "matches": s["inliers"]}
-                               for i, s in support.items() if s["supported"]}
-    return solution
-
-
-def choose_start(fits: dict[str, int], backed: dict[str, int], min_gain: int) -> str:
-    """The start kept among refined candidates (in order, the first the prediction as the model made it):
-    ``fits`` their matches within the inlier distance of their epipolar lines, ``backed`` their predicted
-    images the matches support (refined by BA, or guided). The one with the most fits replaces the first
-    only where it has at least ``min_gain`` more and backs an image (as the anchored pass takes a guided
-    pose only where the matches support it); else the first stays."""
-    first, best = next(iter(fits)), max(fits, key=fits.get)
-    return best if fits[best] >= fits[first] + min_gain and backed[best] > 0 else first
-
-
-def _two_view_start(solution: Solution, pairs: list, conf: str, seed: int, report: dict
-                    ) -> Solution | None:
-    """The cameras of ``solution`` (world-to-camera OpenCV, K in processing pixels) with the images of
-    strong verified pairs re-posed by chaining the pairs' relative poses (``rayinit.stages.two_view``; the
-    SfM-posed ones fixed), then the final guidance pass; None where no pair is strong enough."""
-    import dataclasses
-
-    import torch
-
-    from rayinit.guidance import refine_cameras
-    from rayinit.stages import two_view
-    from rayinit.stages.matches import by_pair
-
-    rel = two_view.relative_poses(pairs, solution.K)
-    fixed = np.array([s == "sfm" for s in solution.sources])
-    R, t, placed = two_view.chain(rel, solution.R, solution.t, fixed)
-    report["prediction"]["guidance"]["two_view"] = {"pairs": len(rel), "placed": int(placed.sum())}
-    if not placed.any():
-        return None
-    out = refine_cameras(*(torch.as_tensor(x) for x in (R, t, solution.K)), by_pair(pairs), conf,
-                         torch.Generator().manual_seed(int(seed)), fixed=fixed)
-    log.info("[rays] %d images re-posed from the relative poses of %d strong pairs, guided: energy %.3g",
-             int(placed.sum()), len(rel), float(out.energy))
-    return dataclasses.replace(solution, R=out.R.numpy(), t=out.t.numpy(), info=dict(solution.info))
-
-
-def _anchored_guidance(solution: Solution, pairs: list, conf: str, seed: int, report: dict,
-                       image_set: images.ImageSet, g: dict) -> dict[int, dict]:
-    """The final guidance pass again in the SfM model's world (world-to-camera OpenCV, K in processing
-    pixels), the SfM-posed cameras held fixed. A predicted camera takes the guided pose only where the
-    matches then support it (``_guided_support``): one whose matches are junk keeps the prediction.
-    Changes ``solution`` in place; returns the support of the poses it keeps."""
-    import torch
-
-    from rayinit.guidance import refine_cameras
-    from rayinit.stages.matches import by_pair
-
-    fixed = np.array([s == "sfm" for s in solution.sources])
-    cameras = (torch.as_tensor(x) for x in (solution.R, solution.t, solution.K))
-    out = refine_cameras(*cameras, by_pair(pairs), conf, torch.Generator().manual_seed(int(seed)),
-                         fixed=fixed)
-    R, t = solution.R.copy(), solution.t.copy()
-    free = ~fixed & solution.posed
-    R[free], t[free] = out.R.numpy()[free], out.t.numpy()[free]
-    support = _guided_support({"R": R, "t": t, "K": solution.K}, pairs, image_set, g)
-    take = [i for i in np.flatnonzero(free) if support.get(i, {}).get("supported")]
-    solution.R[take], solution.t[take] = R[take], t[take]
-    report["prediction"]["guidance"]["anchored"] = {
-        "fixed": int(fixed.sum()), "energy": float(out.energy), "initial_energy": float(out.initial),
-        "moved": [image_set[i].name for i in take]}
-    log.info("[rays] guidance with the %d SfM-posed cameras fixed: energy %.3g -> %.3g; %d of %d predicted "
-             "images take the guided pose (supported by the matches)", int(fixed.sum()), float(out.initial),
-             float(out.energy), len(take), int(free.sum()))
-    return _guided_support({"R": solution.R, "t": solution.t, "K": solution.K}, pairs, image_set, g)
-
-
-def _support_record(support: dict[int, dict], image_set: images.ImageSet) -> dict:
-    """The report's per-image name view of ``_guided_support``: inlier counts and shares."""
-    return {"inliers": {image_set[i].name: s["inliers"] for i, s in support.items()},
-            "inlier_share": {image_set[i].name: s["share"] for i, s in support.items()}}
-
-
-def _pair_inliers(R: np.ndarray, t: np.ndarray, K: np.ndarray, pairs: list, inlier_px: float) -> list[int]:
-    """Per guidance pair: its matches within ``inlier_px`` (Sampson, processing pixels) of the epipolar
-    lines of world-to-camera OpenCV cameras R, t with K in processing pixels."""
-    out = []
-    for p in pairs:
-        F = refine.fundamental_matrix(K[p.i], R[p.i], t[p.i], K[p.j], R[p.j], t[p.j])
-        out.append(int(np.sum(refine.sampson_distances(F, p.points_i, p.points_j) < inlier_px))
-                   if np.isfinite(F).all() else 0)
-    return out
-
-
-def _matches_on_lines(solution: Solution, pairs: list, inlier_px: float) -> int:
-    """How many guidance matches (each once) lie within ``inlier_px`` of ``solution``'s epipolar lines."""
-    return sum(_pair_inliers(solution.R, solution.t, solution.K, pairs, inlier_px))
-
-
-def _guided_support(prediction: dict, pairs: list, image_set: images.ImageSet, g: dict) -> dict[int, dict]:
-    """Per image with guidance matches: its energy (``energy_per_image``), how many of its matches lie
-    within ``inlier_px`` (Sampson, processing pixels) of the guided cameras' epipolar lines, and whether
-    that is at least ``min_inliers`` and ``min_share`` of its matches (a pose the matches support)."""
-    inliers = dict.fromkeys(range(len(image_set)), 0)
-    total = dict.fromkeys(range(len(image_set)), 0)
-    seen = set()
-    for p, good in zip(pairs, _pair_inliers(prediction["R"], prediction["t"], prediction["K"], pairs,
-                                            g["inlier_px"]), strict=True):
-        for i in (p.i, p.j):
-            inliers[i] += good
-            total[i] += len(p)
-        seen |= {p.i, p.j}
-    energy = prediction.get("energy_per_image")
-    return {i: {"energy": None if energy is None else round(float(energy[i]), 4), "inliers": inliers[i],
-                "share": round(inliers[i] / max(total[i], 1), 3),
-                "supported": inliers[i] >= g["min_inliers"] and inliers[i] >= g["min_share"] * total[i]}
-            for i in sorted(seen)}
+def _sfm_only(result: sfm.SfMResult, image_set: images.ImageSet, images_dir: str | Path) -> Solution:
+    """``--mode sfm``: the SfM model's poses, the images it left out named; RunError without a model."""
+    if result.reconstruction is None:
+        raise RunError(f"SfM built no usable model from the {len(image_set)} images of {images_dir} (fewer "
+                       "than 2 images registered with enough matched points); use --mode auto or --mode "
+                       "rays for the learned prediction")
+    missing = [image_set[i].name for i in np.flatnonzero(~result.solution.posed)]
+    if missing:
+        log.warning("SfM did not register %d image(s), left out: %s (use --mode auto to place "
+                    "them from the learned prediction)", len(missing), ", ".join(missing))
+    return result.solution
 
 
 def summary_table(report: dict) -> str:

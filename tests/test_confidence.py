@@ -20,7 +20,7 @@ from rayinit import cli, run
 from rayinit.conventions import world_to_camera_from_centers
 from rayinit.io import read_ply, read_scene
 from rayinit.solution import Solution
-from rayinit.stages import confidence
+from rayinit.stages import confidence, fallback
 
 OTHER = "zz_other.png"
 
@@ -57,7 +57,7 @@ def fox_runs(tmp_path_factory) -> dict[str, tuple[Path, dict]]:
     gt.cameras.t[-1] += np.array([0.3, 0.0, 0.1])
     runs = {}
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(run, "predict", oracle(gt, deg=5.0))
+        mp.setattr(fallback, "predict", oracle(gt, deg=5.0))
         for key, mode, policy in (("auto_keep", "auto", "keep"), ("auto_drop", "auto", None),
                                   ("rays_drop", "rays", None)):
             out = tmp / key
@@ -218,7 +218,7 @@ def test_unanchored_group_on_real_photos(tmp_path):
         (d / name).symlink_to(base / "images" / name)
     gt = read_scene(base / "transforms.json")
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(run, "predict", oracle(gt, deg=5.0))
+        mp.setattr(fallback, "predict", oracle(gt, deg=5.0))
         report = run.main(d, tmp_path / "out", mode="rays", guidance="off", conf=FAST_ONE_THREAD)
     assert levels(report) == ["refined"] * 3 + ["unanchored"] * 3
     assert [r["refinement"]["reason"] for r in report["images"][3:]] == ["fitted back"] * 3
@@ -291,7 +291,7 @@ def test_guided_level_from_the_matches(tmp_path):
 
     reports = {}
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(run, "predict", predict)
+        mp.setattr(fallback, "predict", predict)
         for guidance in ("final", "off"):
             reports[guidance] = run.main(d, tmp_path / guidance, mode="rays", refine_poses=False,
                                          guidance=guidance, unsupported="keep", conf=FAST_ONE_THREAD)

@@ -13,10 +13,11 @@ from rayinit.conventions import (
     intrinsics_matrix,
     world_to_camera_from_centers,
 )
+from rayinit.epipolar import fundamental_matrix, sampson_distances
 from rayinit.io import read_scene
 from rayinit.metrics import evaluate_cameras, rotation_angle_deg
 from rayinit.solution import Solution
-from rayinit.stages import align, images, refine, sfm
+from rayinit.stages import align, fallback, images, refine, sfm
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FOX8 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg", "0022.jpg", "0025.jpg", "0026.jpg", "0027.jpg"]
@@ -111,9 +112,9 @@ def test_select_sample_prefers_the_sample_consistent_with_matches():
     good = dict(zip("Rt", apply_similarity(R, t, s, Q, T), strict=True), K=K)  # same cameras, other world
     bad1 = dict(zip("Rt", perturb(R, t, 10, 1), strict=True), K=K)
     bad2 = dict(zip("Rt", perturb(R, t, 3, 2), strict=True), K=K)
-    k, scores = refine.select_sample([bad1, good, bad2], matches)
+    k, scores = fallback.select_sample([bad1, good, bad2], matches)
     assert k == 1 and scores[1] < 1e-6 < scores[2] < scores[0]
-    assert refine.select_sample([bad1, good], []) == (0, [np.inf, np.inf])
+    assert fallback.select_sample([bad1, good], []) == (0, [np.inf, np.inf])
 
 
 def fake_image_set(n, size=(640, 480)):
@@ -194,7 +195,7 @@ def test_refinement_recovers_perturbed_fox_poses(fox):
     sol = gt_solution(fox, 10.0, seed=0, sources=["rays"] * 8)
     db = fox["tmp"] / "refine.db"
     stats = refine.prepare_database(refine.confs["default"], fox["database"], db, sol, fox["images"])
-    out = refine.main(refine.confs["default"], sol, fox["images"], db, fox["tmp"] / "refine")
+    out = refine.refine_poses(refine.confs["default"], sol, fox["images"], db, fox["tmp"] / "refine")
     cams = fox["gt"].cameras
     before = evaluate_cameras(sol.R[:8], sol.t[:8], cams.R, cams.t)
     after = evaluate_cameras(out.R[:8], out.t[:8], cams.R, cams.t)
@@ -218,7 +219,7 @@ def test_refinement_holds_sfm_poses_fixed(fox):
     sol = gt_solution(fox, 10.0, seed=1, sources=sources)
     db = fox["tmp"] / "refine_sfm.db"
     refine.prepare_database(refine.confs["default"], fox["database"], db, sol, fox["images"])
-    out = refine.main(refine.confs["default"], sol, fox["images"], db, fox["tmp"] / "refine_sfm")
+    out = refine.refine_poses(refine.confs["default"], sol, fox["images"], db, fox["tmp"] / "refine_sfm")
     fixed = [i for i, s in enumerate(sources) if s == "sfm"]
     assert np.allclose(out.R[fixed], sol.R[fixed]) and np.allclose(out.t[fixed], sol.t[fixed])
     cams = fox["gt"].cameras
@@ -256,7 +257,7 @@ def test_refinement_on_train_real(tmp_path, scene):
         K[i, 1] /= im.scale[1]
     sol = Solution(R, t, K, cams.dist.copy(), ["rays"] * len(R))
     refine.prepare_database(refine.confs["default"], database, tmp_path / "r.db", sol, image_set)
-    out = refine.main(refine.confs["default"], sol, image_set, tmp_path / "r.db", tmp_path / "r")
+    out = refine.refine_poses(refine.confs["default"], sol, image_set, tmp_path / "r.db", tmp_path / "r")
     r = image_set.names.index(out.info["refine"]["reference"])
 
     def errors(Rs):
@@ -288,8 +289,8 @@ def test_guidance_matches_verified_and_putative(fox):
     noise = len(fox["images"]) - 1
     assert not any(p.verified for p in pairs if noise in (p.i, p.j))
     for p in fox_pairs:
-        F = refine.fundamental_matrix(sol.K[p.i], sol.R[p.i], sol.t[p.i], sol.K[p.j], sol.R[p.j], sol.t[p.j])
-        assert np.median(refine.sampson_distances(F, p.points_i, p.points_j)) < 3.0
+        F = fundamental_matrix(sol.K[p.i], sol.R[p.i], sol.t[p.i], sol.K[p.j], sol.R[p.j], sol.t[p.j])
+        assert np.median(sampson_distances(F, p.points_i, p.points_j)) < 3.0
     everything = guidance_matches(fox["database"], fox["images"], min_verified=10**6, min_putative=1)
     assert everything and not any(p.verified for p in everything)
     assert len(everything) >= len(fox_pairs)

@@ -18,7 +18,7 @@ from rayinit.conventions import apply_similarity, camera_centers, world_to_camer
 from rayinit.data.synthetic import synthesize
 from rayinit.io import read_ply, read_scene, read_transforms
 from rayinit.metrics import evaluate_cameras, rotation_angle_deg
-from rayinit.stages import confidence, export
+from rayinit.stages import confidence, export, fallback, refine
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FOX6 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg", "0022.jpg", "0025.jpg"]
@@ -330,7 +330,7 @@ def test_fallback_when_sfm_fails(tmp_path, monkeypatch):
     for name in HEAD3:
         (d / name).symlink_to(base / "images" / name)
     gt = read_scene(base)
-    monkeypatch.setattr(run, "predict", oracle(gt, deg=5.0))
+    monkeypatch.setattr(fallback, "predict", oracle(gt, deg=5.0))
     report = run.main(d, tmp_path / "out", mode="auto", features="sift")
     assert report["sfm"]["registered"] == 0
     assert {r["source"] for r in report["images"]} <= {"rays", "rays+ba"}
@@ -369,7 +369,7 @@ def test_partial_registration_places_the_rest_by_similarity(tmp_path, monkeypatc
     sfm_only = run.main(d, tmp_path / "sfm_only", mode="sfm", conf="fast")  # leaves the image out
     assert [r["source"] for r in sfm_only["images"]] == ["sfm"] * 6 + ["none"]
     validate_outputs(tmp_path / "sfm_only", FOX6)
-    monkeypatch.setattr(run, "predict", oracle(gt, deg=0.0))
+    monkeypatch.setattr(fallback, "predict", oracle(gt, deg=0.0))
     report = run.main(d, tmp_path / "out", mode="auto", unsupported="keep", conf="fast")
     assert [r["source"] for r in report["images"]] == ["sfm"] * 6 + ["rays"]
     assert report["alignment"]["method"] == "rotations"  # a short arc: centres nearly on a line
@@ -453,7 +453,7 @@ def test_guided_refinement_keeps_the_start_that_fits_the_matches(tmp_path, monke
     for name in FOX6:
         (d / name).symlink_to(base / "images" / name)
     gt = read_scene(base / "transforms.json")
-    monkeypatch.setattr(run, "predict", wrong_prediction(oracle(gt, deg=0.0), start))
+    monkeypatch.setattr(fallback, "predict", wrong_prediction(oracle(gt, deg=0.0), start))
     conf = {**run.confs["fast"], "matches": {**run.confs["fast"]["matches"], "num_threads": 1}}
     report = run.main(d, tmp_path / "out", mode="rays", guidance="final", conf=conf)
     fits = report["prediction"]["guidance"]["refined_from"]
@@ -472,11 +472,12 @@ def test_choose_start_needs_a_clear_gain_and_a_supported_image():
     """The first start (the unguided prediction) stays unless another has min_gain more matches on its
     epipolar lines and supports an image; ties go to the first."""
     backed = {"start": 0, "guided": 2, "two-view": 3}
-    assert run.choose_start({"start": 100, "guided": 129, "two-view": 90}, backed, 30) == "start"
-    assert run.choose_start({"start": 100, "guided": 130, "two-view": 90}, backed, 30) == "guided"
-    assert run.choose_start({"start": 100, "guided": 130, "two-view": 500}, backed, 30) == "two-view"
-    assert run.choose_start({"start": 9, "guided": 41, "two-view": 4}, {**backed, "guided": 0}, 30) == "start"
-    assert run.choose_start({"guided": 50, "two-view": 50}, backed, 0) == "guided"
+    assert refine.choose_start({"start": 100, "guided": 129, "two-view": 90}, backed, 30) == "start"
+    assert refine.choose_start({"start": 100, "guided": 130, "two-view": 90}, backed, 30) == "guided"
+    assert refine.choose_start({"start": 100, "guided": 130, "two-view": 500}, backed, 30) == "two-view"
+    assert refine.choose_start({"start": 9, "guided": 41, "two-view": 4}, {**backed, "guided": 0}, 30) == \
+        "start"
+    assert refine.choose_start({"guided": 50, "two-view": 50}, backed, 0) == "guided"
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -565,6 +566,7 @@ def test_camera_captions_do_not_overlap(tmp_path, n):
         assert ("left out" in text) == (not write[i])
     if n > 2:
         assert "BA group, not anchored" in " ".join(cells[2].lines)
-    export.plot_png(tmp_path / "cameras.png", sol, image_set, export.confs["default"], write)
+    export.plot_png(tmp_path / "cameras.png", sol, image_set, export.confs["default"], write,
+                    confidence.assess(sol, image_set.names))
     with Image.open(tmp_path / "cameras.png") as png:
         assert png.size == (1700, 900)

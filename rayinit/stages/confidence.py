@@ -1,4 +1,5 @@
-"""Confidence per image: the evidence that placed its pose, as one of five levels (strongest first).
+"""Stage 5a: confidence per image, the evidence that placed its pose as one of five levels (strongest
+first), and which images ``--unsupported`` writes (``main``).
 
 - ``sfm``: registered by SfM and passed the checks of ``rayinit.stages.sfm_checks``; the record names the
   ``strategy`` that posed it and the ``checks`` it passed (None where SfM ran without checks).
@@ -9,8 +10,8 @@
   such image exists: it is the frame the others were adjusted in.
 - ``guided``: placed by the match-guided prediction (``rayinit run --guidance``) and not refined by BA:
   ``matches`` of its guidance matches lie on the guided cameras' epipolar lines (at least the run's
-  ``min_inliers``), ``energy`` its epipolar energy. ``rayinit.run`` reports that evidence per image
-  name in ``Solution.info["guided"]`` as ``{"energy": e, "matches": m}``.
+  ``min_inliers``), ``energy`` its epipolar energy; stage 4 (``rayinit.stages.refine``) records that
+  evidence per image name in ``Solution.info["guided"]`` as ``{"energy": e, "matches": m}``.
 - ``unanchored``: bundle-adjusted (source "rays+ba") in a group of images linked to each other but to no
   fixed image (``anchored`` False, k as for ``refined``): the group was fitted back onto the prediction,
   so its internal geometry is BA's but its placement in the world is the learned guess's.
@@ -22,11 +23,14 @@ leaves out the levels in ``DROPPED`` (``unanchored``, ``unsupported``).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from rayinit.solution import Solution
+
+log = logging.getLogger("rayinit")
 
 LEVELS = ("sfm", "refined", "guided", "unanchored", "unsupported")
 DROPPED = ("unanchored", "unsupported")  # the levels ``--unsupported drop`` leaves out
@@ -125,3 +129,34 @@ def written(confidences: list[Confidence | None], policy: str) -> np.ndarray:
     posed = np.array([c is not None for c in confidences], dtype=bool)
     keep = supported([c.level if c is not None else None for c in confidences])
     return keep if policy == "drop" and keep.any() else posed
+
+
+def main(policy: str, solution: Solution, names: list[str]) -> tuple[list[Confidence | None], np.ndarray]:
+    """The stage: every image's confidence (``assess``, once per run) and the images to write under
+    ``--unsupported policy`` (``written``), with a warning for every pose without support (an unsupported
+    guess, or an unanchored BA group) written or left out."""
+    levels = assess(solution, names)
+    write = written(levels, policy)
+    weak = [i for i, c in enumerate(levels) if c is not None and c.level in DROPPED]
+    if not weak:
+        return levels, write
+    listed = ", ".join(names[i] for i in weak)
+    what = _weak_words([levels[i].level for i in weak])
+    if policy == "keep":
+        log.warning("%d pose(s) are %s, written as asked (--unsupported keep): %s", len(weak), what, listed)
+    elif write[weak[0]]:
+        log.warning("NO pose is supported by the images: all %d are %s; they are written so that you can "
+                    "look (exit code %d), but a NeRF trained on them may be wrong: %s", len(weak), what,
+                    NO_SUPPORT, listed)
+    else:
+        log.warning("%d pose(s) are %s, left out of the outputs (--unsupported drop; report.json keeps "
+                    "them): %s", len(weak), what, listed)
+    return write
+
+
+def _weak_words(levels: list[str]) -> str:
+    """What the poses without support are, in words: "unsupported learned guesses" and / or "in BA groups
+    anchored to no fixed image (placed by the guess)"."""
+    words = {"unsupported": "unsupported learned guesses",
+             "unanchored": "in BA groups anchored to no fixed image (placed by the guess)"}
+    return " or ".join(text for level, text in words.items() if level in levels)

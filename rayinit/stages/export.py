@@ -173,14 +173,14 @@ IDENTITY_3X4 = np.eye(4)[:3].tolist()
 # report
 
 
-def image_records(solution: Solution, image_set: ImageSet, write: np.ndarray) -> list[dict]:
-    """One report entry per image (posed or not): source, confidence (None unposed), whether it was
-    ``written`` (bool mask), pose world-to-camera OpenCV, K in original pixels; where SfM ran with checks,
-    "sfm": the strategy that posed it and each candidate's checks and evidence."""
+def image_records(solution: Solution, image_set: ImageSet, write: np.ndarray,
+                  levels: list[confidence.Confidence | None]) -> list[dict]:
+    """One report entry per image (posed or not): source, confidence (``levels``, None unposed), whether
+    it was ``written`` (bool mask), pose world-to-camera OpenCV, K in original pixels; where SfM ran with
+    checks, "sfm": the strategy that posed it and each candidate's checks and evidence."""
     refine = solution.info.get("refine", {}).get("images", {})
     intrinsics = solution.info.get("merge", {}).get("intrinsics", {})
     checks = solution.info.get("sfm_checks", {})
-    levels = confidence.assess(solution, image_set.names)
     records = []
     for i, image in enumerate(image_set):
         rec: dict[str, Any] = {"name": image.name, "source": solution.sources[i],
@@ -317,11 +317,11 @@ def captions(solution: Solution, image_set: ImageSet, write: np.ndarray,
     return out
 
 
-def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray) -> None:
+def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray,
+             conf_all: list[confidence.Confidence | None]) -> None:
     """cameras.png: 3-D frustums of the posed images coloured by confidence with the points (left),
     thumbnails with captions (right); ``write`` marks the images written to the outputs (dashed: left
-    out). Drawn with Pillow (``rayinit.drawing``)."""
-    conf_all = confidence.assess(solution, image_set.names)
+    out; ``conf_all`` each image's ``confidence.assess``). Drawn with Pillow (``rayinit.drawing``)."""
     levels = [c.level if c else None for c in conf_all]
     index = np.flatnonzero(solution.posed)
     cams = original_cameras(solution, image_set, index)
@@ -349,10 +349,10 @@ def plot_png(path: Path, solution: Solution, image_set: ImageSet, conf: dict, wr
     drawing.save_png(img, path)
 
 
-def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray) -> None:
+def plot_html(path: Path, solution: Solution, image_set: ImageSet, conf: dict, write: np.ndarray,
+              conf_all: list[confidence.Confidence | None]) -> None:
     """cameras.html: the same scene, interactive (plotly, JavaScript embedded: opens offline); one legend
     entry per confidence level (click to hide), hover: source, evidence, error, written or left out."""
-    conf_all = confidence.assess(solution, image_set.names)
     levels = [c.level if c else None for c in conf_all]
     index = np.flatnonzero(solution.posed)
     cams = original_cameras(solution, image_set, index)
@@ -433,10 +433,11 @@ def _write_plotly_html(path: Path, traces: list[dict], layout: dict) -> None:
 
 def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.PathLike,
          report: dict | None = None, overwrite: bool = False, text: bool = False,
-         write: np.ndarray | None = None) -> Path:
+         write: np.ndarray | None = None, levels: list[confidence.Confidence | None] | None = None) -> Path:
     """Write every output of the module docstring into ``out_dir`` (atomically; never over an existing
     folder without ``overwrite``). ``write`` (bool per image; default every posed one): the images that go
-    into images/, transforms.json and sparse/0. ``report`` (run-level facts: mode, timings, ...) goes into
+    into images/, transforms.json and sparse/0; ``levels`` each image's ``confidence.assess`` (None:
+    assessed here). ``report`` (run-level facts: mode, timings, ...) goes into
     report.json, and gets its per-image records and point count added, as written."""
     conf = {**confs["default"], **conf}
     t_start = time.perf_counter()
@@ -446,6 +447,7 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
     if len(index) == 0:
         raise ValueError("no image has a pose: nothing to write")
     report = {} if report is None else report
+    levels = confidence.assess(solution, image_set.names) if levels is None else levels
     with atomic_output(out_dir, overwrite=overwrite) as tmp:
         tmp.mkdir()
         paths = copy_images(image_set, index, tmp / "images", conf["jpeg_quality"])
@@ -464,9 +466,10 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
         if text:
             write_checked(rec, model_dir, text=True)
         if conf["pictures"]:
-            plot_png(tmp / "cameras.png", solution, image_set, conf, write)
-            plot_html(tmp / "cameras.html", solution, image_set, conf, write)
-        report.update({"images": image_records(solution, image_set, write), "skipped": image_set.skipped,
+            plot_png(tmp / "cameras.png", solution, image_set, conf, write, levels)
+            plot_html(tmp / "cameras.html", solution, image_set, conf, write, levels)
+        report.update({"images": image_records(solution, image_set, write, levels),
+                       "skipped": image_set.skipped,
                        "warnings": image_set.warnings, "points": len(ids),
                        "convention": "R, t world-to-camera (x_cam = R x_world + t), OpenCV camera axes (x "
                                      "right, y down, z forward); K in pixels of the upright original image, "

@@ -1,6 +1,7 @@
-"""Matches that guide the learned prediction: per image pair, the verified two-view inliers of the SfM
-database and, where a pair has no usable verified geometry, its putative matches (COLMAP's SIFT ratio
-test and cross check, before geometric verification).
+"""Stage 2a, the one reader of the matching database the features stage writes: per image pair, its
+verified two-view inliers and, where a pair has no usable verified geometry, its putative matches
+(before geometric verification), for the checks (2b), the guidance and the two-view start (3) and
+bundle adjustment (4).
 
 Pixels of the processing copies, top-left pixel centre at (0.5, 0.5) (COLMAP's and rayinit's
 convention). Putative matches hold outliers: they are meant for a robust energy
@@ -80,3 +81,41 @@ def guidance_matches(database: str | os.PathLike, image_set: ImageSet, min_verif
             i, j, pi, pj = j, i, pj, pi
         out.append(PairMatches(i, j, pi, pj, is_verified, config))
     return sorted(out, key=lambda p: (p.i, p.j))
+
+
+def verified_matches(database: str | os.PathLike, image_set: ImageSet, min_inliers: int = 30,
+                     drop_configs: tuple[str, ...] = ("DEGENERATE", "UNDEFINED", "WATERMARK"),
+                     ) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+    """Inlier matches of the verified pairs: (i, j, points of i (M, 2), points of j (M, 2)), indices into
+    ``image_set``, pixels of the processing copies (top-left pixel centre (0.5, 0.5))."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        index = {im.image_id: image_set.index(im.name) for im in db.read_all_images()
+                 if im.name in image_set.work_names}
+        keypoints = {iid: db.read_keypoints(iid)[:, :2].astype(np.float64) for iid in index}
+        ids, geometries = db.read_two_view_geometries()
+    finally:
+        db.close()
+    out = []
+    for pair_id, geometry in zip(ids, geometries, strict=True):
+        a, b = pycolmap.pair_id_to_image_pair(pair_id)
+        m = np.asarray(geometry.inlier_matches)
+        config = pycolmap.TwoViewGeometryConfiguration(geometry.config).name
+        if a not in index or b not in index or len(m) < min_inliers or config in drop_configs:
+            continue
+        out.append((index[a], index[b], keypoints[a][m[:, 0]], keypoints[b][m[:, 1]]))
+    return out
+
+
+def strong_inliers(database: str | os.PathLike) -> dict[int, int]:
+    """Image id -> the verified inliers of all its pairs in ``database`` (pose-bearing or not)."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        ids, counts = db.read_two_view_geometry_num_inliers()
+    finally:
+        db.close()
+    total: dict[int, int] = {}
+    for pair_id, count in zip(ids, counts, strict=True):
+        for iid in pycolmap.pair_id_to_image_pair(pair_id):
+            total[iid] = total.get(iid, 0) + int(count)
+    return total

@@ -12,7 +12,7 @@ The recipe, in order:
    off end within 5 deg in a third of cases) or its matches lie on something that does not move with
    the object (the static background of a turntable capture, a symmetric part): BA would pull the
    image onto the wrong answer. Like the other rules this removes evidence, it never judges results.
-2. ``main``: the posed images go into a pycolmap model at their current poses; three rounds of
+2. ``refine_poses``: the posed images go into a pycolmap model at their current poses; three rounds of
    triangulation (``ignore_two_view_tracks=False``) + bundle adjustment with loosening-to-tightening
    thresholds (max angle error 10 -> 4 -> 2 deg, max reprojection error 100 -> 16 -> 4 px, Cauchy loss
    scale 10 -> 2 -> 1 px). Intrinsics are fixed; the SfM-registered images (or, without any, one
@@ -29,10 +29,6 @@ The recipe, in order:
    the observations and the reprojection errors reported per image, and the evidence
    ``rayinit.stages.confidence`` grades: per refined image ``inliers_to_fixed``, its points that a fixed image
    also sees; for the reference, ``inliers_to_refined``, its points that an anchored refined image sees.
-
-``select_sample`` picks among several predicted samples the one most consistent with the verified
-matches: the median over image pairs of the median Sampson distance (px) of the pair's inlier matches
-under the sample's cameras.
 """
 
 from __future__ import annotations
@@ -46,12 +42,13 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from rayinit.epipolar import fundamental_matrix
 from rayinit.io.colmap import colmap_camera
 from rayinit.metrics import rotation_angle_deg
 from rayinit.solution import Solution, linked_components, set_points, shared_points
-from rayinit.stages.align import fit_similarity, merge
+from rayinit.stages.align import fit_similarity
+from rayinit.stages.fallback import GUIDE, Starts, pair_inliers
 from rayinit.stages.images import ImageSet
+from rayinit.stages.matches import strong_inliers
 
 log = logging.getLogger("rayinit")
 
@@ -77,64 +74,6 @@ _KEEP = ("CALIBRATED", "PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC", "UNCALIBRAT
 
 def _config_name(geometry) -> str:
     return pycolmap.TwoViewGeometryConfiguration(geometry.config).name
-
-
-# ----------------------------------------------------------------------------------------------------
-# matches
-
-
-def verified_matches(database: str | os.PathLike, image_set: ImageSet, min_inliers: int = 30,
-                     drop_configs: tuple[str, ...] = ("DEGENERATE", "UNDEFINED", "WATERMARK"),
-                     ) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
-    """Inlier matches of the verified pairs: (i, j, points of i (M, 2), points of j (M, 2)), indices into
-    ``image_set``, pixels of the processing copies (top-left pixel centre (0.5, 0.5))."""
-    db = pycolmap.Database.open(str(database))
-    try:
-        index = {im.image_id: image_set.index(im.name) for im in db.read_all_images()
-                 if im.name in image_set.work_names}
-        keypoints = {iid: db.read_keypoints(iid)[:, :2].astype(np.float64) for iid in index}
-        ids, geometries = db.read_two_view_geometries()
-    finally:
-        db.close()
-    out = []
-    for pair_id, geometry in zip(ids, geometries, strict=True):
-        a, b = pycolmap.pair_id_to_image_pair(pair_id)
-        m = np.asarray(geometry.inlier_matches)
-        if a not in index or b not in index or len(m) < min_inliers or _config_name(geometry) in drop_configs:
-            continue
-        out.append((index[a], index[b], keypoints[a][m[:, 0]], keypoints[b][m[:, 1]]))
-    return out
-
-
-def sampson_distances(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
-    """Sampson distances (M,) in pixels of matches x_a <-> x_b (M, 2) under F (x_b^T F x_a = 0)."""
-    xa = np.concatenate([x_a, np.ones((len(x_a), 1))], axis=1)
-    xb = np.concatenate([x_b, np.ones((len(x_b), 1))], axis=1)
-    Fa, Fb = xa @ F.T, xb @ F
-    num = np.sum(xb * Fa, axis=1) ** 2
-    den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Fb[:, 0] ** 2 + Fb[:, 1] ** 2
-    return np.sqrt(num / np.maximum(den, 1e-300))
-
-
-def match_consistency(matches: list, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> float:
-    """World-to-camera OpenCV (R, t), K (work pixels) of all images -> the median over pairs of the median
-    Sampson distance (px) of their verified matches (``verified_matches``); inf without matches."""
-    per_pair = []
-    for i, j, x_i, x_j in matches:
-        F = fundamental_matrix(K[i], R[i], t[i], K[j], R[j], t[j])
-        if np.isfinite(F).all():
-            per_pair.append(float(np.median(sampson_distances(F, x_i, x_j))))
-    return float(np.median(per_pair)) if per_pair else float("inf")
-
-
-def select_sample(predictions: list[dict], matches: list) -> tuple[int, list[float]]:
-    """Predictions (dicts: world-to-camera OpenCV R, t; K in work pixels) -> the index of the one most
-    consistent with the matches (lowest ``match_consistency``) and every sample's value. Without
-    matches: 0 (the model's best)."""
-    scores = [match_consistency(matches, p["R"], p["t"], p["K"]) for p in predictions]
-    if not matches or not np.isfinite(scores).any():
-        return 0, scores
-    return int(np.argmin(scores)), scores
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -315,21 +254,8 @@ def _reanchor(rec: pycolmap.Reconstruction, fixed_ids: list[int], R0: dict, t0: 
         _set_pose(rec, i, R0[i], t0[i])
 
 
-def _strong_inliers(database: str | os.PathLike) -> dict[int, int]:
-    db = pycolmap.Database.open(str(database))
-    try:
-        ids, counts = db.read_two_view_geometry_num_inliers()
-    finally:
-        db.close()
-    total: dict[int, int] = {}
-    for pair_id, count in zip(ids, counts, strict=True):
-        for iid in pycolmap.pair_id_to_image_pair(pair_id):
-            total[iid] = total.get(iid, 0) + int(count)
-    return total
-
-
-def main(conf: dict, solution: Solution, image_set: ImageSet, database: str | os.PathLike,
-         work_dir: str | os.PathLike) -> Solution:
+def refine_poses(conf: dict, solution: Solution, image_set: ImageSet, database: str | os.PathLike,
+                 work_dir: str | os.PathLike) -> Solution:
     """Refine the images whose source is "rays" against the prepared ``database`` (``prepare_database``);
     see the module docstring. World-to-camera OpenCV poses, K in work pixels, as ``Solution``."""
     conf = {**confs["default"], **conf}
@@ -344,7 +270,7 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, database: str | os
         sol.info["refine"] = info
         return sol
     if not fixed_ids:
-        inliers = _strong_inliers(database)
+        inliers = strong_inliers(database)
         fixed_ids = [max(refine_ids, key=lambda iid: (inliers.get(iid, 0), -iid))]
         refine_ids = [iid for iid in refine_ids if iid not in fixed_ids]
         info["reference"] = image_set[ids[fixed_ids[0]]].name
@@ -414,13 +340,68 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, database: str | os
     return sol
 
 
-def place_and_refine(align_conf: dict, conf: dict, predictions: list[dict], image_set: ImageSet,
-                     database: str | os.PathLike, partial: Solution | None, work: Path) -> Solution:
-    """Learned predictions (world-to-camera OpenCV, best first) -> the sample most consistent with the
-    verified matches of ``database``, merged with the ``partial`` SfM solution (None: prediction alone)
-    and refined by bundle adjustment (``main``); ``work`` holds the refinement database and models."""
-    chosen, _ = select_sample(predictions, verified_matches(database, image_set, conf["min_inliers"]))
-    solution = merge(align_conf, predictions[chosen], image_set, partial)
-    work = Path(work)
-    prepare_database(conf, database, work / "refine.db", solution, image_set)
-    return main(conf, solution, image_set, work / "refine.db", work / "refine")
+def main(conf: dict, starts: Starts, image_set: ImageSet, work: Path, report: dict, timings: dict,
+         enabled: bool = True, guide: dict | None = None) -> Solution:
+    """The stage on stage 3's ``starts``: each candidate refined (``prepare_database`` + ``refine_poses``,
+    each in its own database: preparing it drops pairs that contradict its poses; not where ``enabled``
+    is False or there are no matches), then the one kept (``choose_start`` on the guidance matches
+    within ``guide["inlier_px"]`` of each one's epipolar lines). ``report`` and ``timings`` get this
+    stage's records."""
+    g = {**GUIDE, **(guide or {})}
+    candidates = dict(starts.candidates)
+    refining = enabled and starts.database is not None
+    all_stats = {}
+    if refining:
+        log.info("[refine] bundle adjustment of the predicted poses on the verified matches ...")
+        t0 = time.perf_counter()
+        for k, (name, candidate) in enumerate(candidates.items()):
+            suffix = "" if k == 0 else f"_{name}"
+            all_stats[name] = prepare_database(conf, starts.database, work / f"refine{suffix}.db", candidate,
+                                               image_set)
+            candidates[name] = refine_poses(conf, candidate, image_set, work / f"refine{suffix}.db",
+                                            work / f"refine{suffix}")
+        timings["refine"] = time.perf_counter() - t0
+    kept = next(iter(candidates))
+    support = starts.supports[kept]
+    if len(candidates) > 1:
+        kept = _choose(candidates, starts, g, report, refining)
+        support = starts.supports[kept]
+    solution = candidates[kept]
+    if refining:
+        summary = {k: v for k, v in solution.info["refine"].items() if k != "images"}
+        report["refinement"] = {**all_stats[kept], **summary}
+        predicted = solution.sources.count("rays") + solution.sources.count("rays+ba")
+        log.info("[refine] %d strong pairs; %d of %d predicted images refined in %.1f s",
+                 all_stats[kept]["strong_pairs"], solution.sources.count("rays+ba"), predicted,
+                 timings["refine"])
+    elif not starts.verified_pairs and not starts.pairs:
+        log.info("[rays] no matches between the images: the prediction is the answer")
+    solution.info["guided"] = {image_set[i].name: {"energy": s["energy"], "matches": s["inliers"]}
+                               for i, s in support.items() if s["supported"]}
+    return solution
+
+
+def _choose(candidates: dict[str, Solution], starts: Starts, g: dict, report: dict, refined: bool) -> str:
+    """The start kept (``choose_start``), recorded in the report's guidance record."""
+    fits = {name: sum(pair_inliers(sol.R, sol.t, sol.K, starts.pairs, g["inlier_px"]))
+            for name, sol in candidates.items()}
+    backed = {name: sol.sources.count("rays+ba") + sum(
+                  s["supported"] for i, s in starts.supports[name].items() if sol.sources[i] == "rays")
+              for name, sol in candidates.items()}
+    kept = choose_start(fits, backed, g["min_gain"])
+    report["prediction"]["guidance"]["refined_from"] = {"kept": kept, "matches_within_px": fits,
+                                                        "supported_images": backed, "min_gain": g["min_gain"]}
+    counts = ", ".join(f"{name} {v}" for name, v in fits.items())
+    log.info("[%s] matches on the epipolar lines%s: %s; the %s kept", "refine" if refined else "rays",
+             " after refinement" if refined else "", counts, kept)
+    return kept
+
+
+def choose_start(fits: dict[str, int], backed: dict[str, int], min_gain: int) -> str:
+    """The start kept among refined candidates (in order, the first the prediction as the model made it):
+    ``fits`` their matches within the inlier distance of their epipolar lines, ``backed`` their predicted
+    images the matches support (refined by BA, or guided). The one with the most fits replaces the first
+    only where it has at least ``min_gain`` more and backs an image (as the anchored pass takes a guided
+    pose only where the matches support it); else the first stays."""
+    first, best = next(iter(fits)), max(fits, key=fits.get)
+    return best if fits[best] >= fits[first] + min_gain and backed[best] > 0 else first

@@ -17,6 +17,7 @@ Structure-less registration is off.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import shutil
@@ -195,3 +196,43 @@ def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path
     for name in result.solution.info.get("sfm_untrusted", []):
         log.info("[sfm] %s failed the checks: left to the learned fallback", name)
     return result
+
+
+def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path) -> tuple[ImageSet, SfMResult, dict]:
+    """``main`` in ``work / "sfm"``, logged. Where images carry an EXIF focal and SfM with that prior built
+    no model or its checks rejected images, SfM once more without it (COLMAP's 1.2 x the longer side): a
+    wrong EXIF focal (a 2000 mm "35 mm equivalent") otherwise poses nothing. The run with more images
+    passing the checks is kept (ties: the EXIF one), and with it its image set (the later stages use the
+    same prior). Returns the image set, the result and the report's ``focal_prior`` record: the prior
+    "used", and each try's count."""
+    log.info("[sfm] %s features, matching every pair, mapping (strategy %s) ...", conf["features"],
+             conf["strategy"])
+    result = main(conf, image_set, work / "sfm")
+    if not any(im.focal_35mm for im in image_set):
+        return image_set, result, {"used": "default"}
+    rejected = result.solution.info.get("sfm_untrusted", [])
+    if result.reconstruction is not None and not rejected:
+        return image_set, result, {"used": "exif"}
+    plain = dataclasses.replace(image_set, images=[dataclasses.replace(im, focal_35mm=None)
+                                                   for im in image_set])
+    log.info("[sfm] %s with the EXIF focal prior: once more without it (1.2 x the longer side) ...",
+             "no model" if result.reconstruction is None else
+             f"{len(rejected)} image(s) rejected by the checks")
+    retry = main(conf, plain, work / "sfm_no_exif")
+    better = retry.n_registered > result.n_registered
+    record = {"used": "default" if better else "exif", "retried": True,
+              "posed_with_exif": result.n_registered, "posed_without_exif": retry.n_registered}
+    log.info("[sfm] focal prior: %s (posed %d of %d with the EXIF focal, %d without)",
+             "COLMAP's default, 1.2 x the longer side (the EXIF focal is ignored)" if better else "EXIF",
+             result.n_registered, len(image_set), retry.n_registered)
+    return (plain, retry, record) if better else (image_set, result, record)
+
+
+def report_record(result: SfMResult, prior: dict, seconds: float, n: int) -> dict:
+    """The report's "sfm" record of a run (logged as one line): registered images, models, the strategy
+    kept, timings, every candidate's counts and the focal prior used."""
+    candidates = result.report.get("candidates", [])
+    tried = ", ".join(f"{c['strategy']} {c.get('passed', c['registered'])}/{n}" for c in candidates)
+    log.info("[sfm] posed %d of %d images (%s) in %.1f s", result.n_registered, n, tried or "-", seconds)
+    return {"registered": result.n_registered, "models": result.n_models, "strategy": result.strategy,
+            "timings": result.timings, "candidates": candidates, "focal_prior": prior}
