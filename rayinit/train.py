@@ -35,6 +35,7 @@ import random
 import sys
 import time
 from contextlib import nullcontext
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -518,6 +519,205 @@ def init_weights(model: torch.nn.Module, source: str) -> None:
 # main
 
 
+@dataclass
+class _Session:
+    """One training session's state: what ``_set_up`` builds and ``main``'s loop reads and advances."""
+
+    conf: dict
+    out: Path
+    rank: int
+    world: int
+    local: int
+    dev: torch.device
+    owns_group: bool  # this session initialised the process group (and so destroys it)
+    end: int  # the step this session stops at
+    batches: StepBatches
+    model: torch.nn.Module
+    params: list[torch.nn.Parameter]
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LambdaLR
+    scaler: torch.amp.GradScaler
+    use_amp: bool
+    amp_dtype: torch.dtype
+    net: torch.nn.Module | None = None  # the model, or its DistributedDataParallel wrapper
+    step: int = 0
+    totals: dict = field(default_factory=lambda: {"wall_s": 0.0, "cpu_s": 0.0})
+    val_keys: list[str] = field(default_factory=list)
+    log: MetricsLog | None = None  # rank 0 only
+    val_scenes: list | None = None  # loaded at the first validation
+
+    @property
+    def ckpt_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    def checkpoint(self) -> None:
+        """Rank 0: ``checkpoint.pt`` (atomic) and the ``latest`` weights."""
+        if self.rank != 0:
+            return
+        state = {"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                 "scheduler": self.sched.state_dict(), "scaler": self.scaler.state_dict(), "step": self.step,
+                 "totals": self.totals, "rng": rng_states(), "config": self.conf, "world_size": self.world}
+        save_checkpoint(self.ckpt_path, state)
+        info = _training_info(self.conf, self.step, self.totals, self.world)
+        export_model(self.model, self.out / "latest", info)
+
+    def validate(self) -> dict:
+        """The validation metrics of the model now (the scenes loaded once)."""
+        if self.val_scenes is None:
+            self.val_scenes = val_lib.load_scenes(self.conf["val"])
+        self.model.eval()
+        res = val_lib.evaluate(self.model, self.conf["val"], scenes=self.val_scenes, device=self.dev)
+        self.model.train()
+        return res
+
+
+def _check_checkpoint(ckpt_path: Path, resume: bool) -> None:
+    """``--resume`` needs a checkpoint; a fresh run must not overwrite one."""
+    if resume and not ckpt_path.is_file():
+        raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+    if not resume and ckpt_path.is_file():
+        raise FileExistsError(f"{ckpt_path} exists: pass --resume to continue it, or choose another --out")
+
+
+def _optimiser(model: torch.nn.Module, conf: dict, dev: torch.device) -> dict:
+    """The ``_Session`` fields of the optimisation: params, opt (AdamW), sched, scaler, use_amp, amp_dtype."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    o = conf["optim"]
+    opt = torch.optim.AdamW(params, lr=o["lr"], betas=tuple(o["betas"]), weight_decay=o["weight_decay"])
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, conf))
+    use_amp = dev.type == "cuda" and conf["amp"] != "none"
+    amp_dtype = torch.float16 if conf["amp"] == "fp16" else torch.bfloat16
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and conf["amp"] == "fp16")
+    return {"params": params, "opt": opt, "sched": sched, "scaler": scaler, "use_amp": use_amp,
+            "amp_dtype": amp_dtype}
+
+
+def _load_checkpoint(s: _Session) -> None:
+    """``--resume``: model, optimiser, scheduler, scaler, step, totals and RNG states from the checkpoint."""
+    state = torch.load(s.ckpt_path, map_location="cpu", weights_only=False)
+    s.model.load_state_dict(state["model"])
+    s.opt.load_state_dict(state["optimizer"])
+    s.sched.load_state_dict(state["scheduler"])
+    s.scaler.load_state_dict(state["scaler"])
+    s.step, s.totals = state["step"], state["totals"]
+    set_rng_states(state["rng"])
+    if state.get("world_size", 1) != s.world and s.rank == 0:
+        print(f"note: checkpoint written with {state['world_size']} processes, resuming with {s.world}: "
+              "data continue from the same step but the per-rank split differs", file=sys.stderr)
+
+
+def _open_outputs(s: _Session, resume: bool) -> None:
+    """Rank 0: the output folder, config.json and metrics.csv (kept up to the resumed step); the banner."""
+    from rayinit.models import count_parameters
+
+    s.out.mkdir(parents=True, exist_ok=True)
+    (s.out / "config.json").write_text(json.dumps(s.conf, indent=2) + "\n")
+    s.log = MetricsLog(s.out / "metrics.csv", s.val_keys, s.step if resume else None)
+    n_par = count_parameters(s.model)["total"]
+    conf = s.conf
+    print(f"rayinit train {conf['name']}: mode {conf['mode']}, {n_par / 1e6:.2f} M parameters, "
+          f"{s.world} process(es) on {s.dev}, batch {conf['batch_size']} x {s.world}, steps {s.step} -> "
+          f"{s.end}, out {s.out}", file=sys.stderr)
+
+
+def _set_up(conf: dict, out: str | os.PathLike | None, resume: bool, max_steps: int | None,
+            device: str | None) -> _Session:
+    """Device and process group, the output checks, data, seeded model, optimiser, the checkpoint's state
+    (``resume``), the DDP wrapper (several processes); rank 0 also opens the outputs."""
+    from rayinit.models import build_model
+
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("--device cuda requested but CUDA is not available")
+    import torch.distributed as dist
+
+    owns_group = not (dist.is_available() and dist.is_initialized())
+    rank, world, local = dist_setup(device)
+    dev = torch.device(f"cuda:{local}" if device == "cuda" else device)
+    if conf["threads"]:
+        torch.set_num_threads(int(conf["threads"]))
+    out = Path(out or REPO / "runs" / conf["name"])
+    _check_checkpoint(out / "checkpoint.pt", resume)
+    end = conf["steps"] if max_steps is None else max_steps
+    batches = StepBatches(conf, rank, world)  # checks data roots early
+
+    torch.manual_seed(conf["seed"])
+    np.random.seed(conf["seed"])  # noqa: NPY002 - the legacy global generator, for third-party code
+    random.seed(conf["seed"])
+    model = build_model(conf["model"], conf["dinov2_weights"])
+    if conf["init_from"] and not resume:
+        init_weights(model, conf["init_from"])
+    model = model.to(dev)
+    s = _Session(conf=conf, out=out, rank=rank, world=world, local=local, dev=dev, owns_group=owns_group,
+                 end=end, batches=batches, model=model, **_optimiser(model, conf, dev))
+    if resume:
+        _load_checkpoint(s)
+    s.net = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        s.net = DDP(model, device_ids=[local] if dev.type == "cuda" else None,
+                    find_unused_parameters=conf["find_unused_parameters"])
+    s.val_keys = val_lib.metric_keys(conf["val"])
+    if rank == 0:
+        _open_outputs(s, resume)
+    return s
+
+
+def _loader(s: _Session) -> torch.utils.data.DataLoader:
+    """The batches of steps ``s.step`` .. ``s.end - 1``, made ahead by ``num_workers`` workers."""
+    workers = s.conf["num_workers"]
+    return torch.utils.data.DataLoader(
+        s.batches, batch_size=None, sampler=range(s.step, s.end), num_workers=workers,
+        pin_memory=s.dev.type == "cuda", prefetch_factor=2 if workers else None,
+        worker_init_fn=_worker_init if workers else None,
+        multiprocessing_context=s.conf["worker_start"] if workers else None)
+
+
+def _progress_bar(s: _Session, progress: bool):
+    """The tqdm bar of steps (rank 0 with ``progress`` only; rarer updates when stderr is no terminal)."""
+    from tqdm import tqdm
+
+    return tqdm(total=s.end, initial=s.step, desc=f"train {s.conf['name']}", unit="step",
+                disable=s.rank != 0 or not progress, file=sys.stderr,
+                mininterval=1.0 if sys.stderr.isatty() else 30.0, dynamic_ncols=True)
+
+
+def _train_step(s: _Session, data: dict) -> tuple[torch.Tensor, float]:
+    """One optimiser step on the batch ``data`` of step ``s.step``: (its loss, the lr it used)."""
+    batch = _to_device(data, s.dev)
+    ctx = torch.autocast("cuda", dtype=s.amp_dtype) if s.use_amp else nullcontext()
+    with ctx:
+        loss = s.net(batch, generator=step_generator(s.conf["seed"], s.step, s.rank))["loss"]
+    s.opt.zero_grad(set_to_none=True)
+    s.scaler.scale(loss).backward()
+    clip = s.conf["optim"]["clip_grad"]
+    if clip:
+        s.scaler.unscale_(s.opt)
+        torch.nn.utils.clip_grad_norm_(s.params, clip)
+    s.scaler.step(s.opt)
+    s.scaler.update()
+    lr = s.opt.param_groups[0]["lr"]
+    s.sched.step()
+    return loss, lr
+
+
+def _finish(s: _Session, export: str | os.PathLike | None, export_dtype: str) -> None:
+    """After the loop: a checkpoint if none exists yet, the ``export`` (rank 0), the process group closed."""
+    if s.step > 0 and not s.ckpt_path.is_file() and s.rank == 0:
+        s.checkpoint()
+    if export is not None and s.rank == 0:
+        dtype = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}[export_dtype]
+        paths = export_model(s.model, export, _training_info(s.conf, s.step, s.totals, s.world), dtype)
+        print(f"exported {paths[0]} ({paths[0].stat().st_size / 1e6:.1f} MB)", file=sys.stderr)
+    if s.world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+        if s.owns_group:
+            dist.destroy_process_group()
+
+
 def main(conf: dict | str | os.PathLike, out: str | os.PathLike | None = None, resume: bool = False,
          max_steps: int | None = None, device: str | None = None, max_minutes: float | None = None,
          export: str | os.PathLike | None = None, export_dtype: str = "float32",
@@ -533,170 +733,56 @@ def main(conf: dict | str | os.PathLike, out: str | os.PathLike | None = None, r
         if steps < 1:
             raise ValueError(f"steps must be >= 1, got {steps}")
         conf["steps"] = steps
-    from tqdm import tqdm
-
-    from rayinit.models import build_model, count_parameters
-
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError("--device cuda requested but CUDA is not available")
-    import torch.distributed as dist
-
-    owns_group = not (dist.is_available() and dist.is_initialized())
-    rank, world, local = dist_setup(device)
-    dev = torch.device(f"cuda:{local}" if device == "cuda" else device)
-    if conf["threads"]:
-        torch.set_num_threads(int(conf["threads"]))
-    out = Path(out or REPO / "runs" / conf["name"])
-    ckpt_path = out / "checkpoint.pt"
-    if resume and not ckpt_path.is_file():
-        raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
-    if not resume and ckpt_path.is_file():
-        raise FileExistsError(f"{ckpt_path} exists: pass --resume to continue it, or choose another --out")
-    end = conf["steps"] if max_steps is None else max_steps
-    batches = StepBatches(conf, rank, world)  # checks data roots early
-
-    torch.manual_seed(conf["seed"])
-    np.random.seed(conf["seed"])  # noqa: NPY002 - the legacy global generator, for third-party code
-    random.seed(conf["seed"])
-    model = build_model(conf["model"], conf["dinov2_weights"])
-    if conf["init_from"] and not resume:
-        init_weights(model, conf["init_from"])
-    model = model.to(dev)
-    params = [p for p in model.parameters() if p.requires_grad]
-    o = conf["optim"]
-    opt = torch.optim.AdamW(params, lr=o["lr"], betas=tuple(o["betas"]), weight_decay=o["weight_decay"])
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, conf))
-    use_amp = dev.type == "cuda" and conf["amp"] != "none"
-    amp_dtype = torch.float16 if conf["amp"] == "fp16" else torch.bfloat16
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and conf["amp"] == "fp16")
-    step, totals = 0, {"wall_s": 0.0, "cpu_s": 0.0}
-    if resume:
-        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        scaler.load_state_dict(state["scaler"])
-        step, totals = state["step"], state["totals"]
-        set_rng_states(state["rng"])
-        if state.get("world_size", 1) != world and rank == 0:
-            print(f"note: checkpoint written with {state['world_size']} processes, resuming with {world}: "
-                  "data continue from the same step but the per-rank split differs", file=sys.stderr)
-    net = model
-    if world > 1:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        net = DDP(model, device_ids=[local] if dev.type == "cuda" else None,
-                  find_unused_parameters=conf["find_unused_parameters"])
-
-    val_keys = val_lib.metric_keys(conf["val"])
-    log = None
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(conf, indent=2) + "\n")
-        log = MetricsLog(out / "metrics.csv", val_keys, step if resume else None)
-        n_par = count_parameters(model)["total"]
-        print(f"rayinit train {conf['name']}: mode {conf['mode']}, {n_par / 1e6:.2f} M parameters, "
-              f"{world} process(es) on {dev}, batch {conf['batch_size']} x {world}, steps {step} -> {end}, "
-              f"out {out}", file=sys.stderr)
-    val_scenes = None
-
-    def checkpoint() -> None:
-        if rank != 0:
-            return
-        state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                 "scaler": scaler.state_dict(), "step": step, "totals": totals, "rng": rng_states(),
-                 "config": conf, "world_size": world}
-        save_checkpoint(ckpt_path, state)
-        export_model(model, out / "latest", _training_info(conf, step, totals, world))
-
-    def validate() -> dict:
-        nonlocal val_scenes
-        if val_scenes is None:
-            val_scenes = val_lib.load_scenes(conf["val"])
-        model.eval()
-        res = val_lib.evaluate(model, conf["val"], scenes=val_scenes, device=dev)
-        model.train()
-        return res
-
-    loader = torch.utils.data.DataLoader(
-        batches, batch_size=None, sampler=range(step, end), num_workers=conf["num_workers"],
-        pin_memory=dev.type == "cuda", prefetch_factor=2 if conf["num_workers"] else None,
-        worker_init_fn=_worker_init if conf["num_workers"] else None,
-        multiprocessing_context=conf["worker_start"] if conf["num_workers"] else None)
+    s = _set_up(conf, out, resume, max_steps, device)
+    loader = _loader(s)
     t_session = time.perf_counter()
-    bar = tqdm(total=end, initial=step, desc=f"train {conf['name']}", unit="step",
-               disable=rank != 0 or not progress, file=sys.stderr,
-               mininterval=1.0 if sys.stderr.isatty() else 30.0, dynamic_ncols=True)
+    bar = _progress_bar(s, progress)
     losses, times, last_val, loss_avg = [], [], None, float("nan")
-    model.train()
+    s.model.train()
     t_prev, c_prev = time.perf_counter(), time.process_time()
     stopped_early = False
     for data in loader:
-        batch = _to_device(data, dev)
-        ctx = torch.autocast("cuda", dtype=amp_dtype) if use_amp else nullcontext()
-        with ctx:
-            loss = net(batch, generator=step_generator(conf["seed"], step, rank))["loss"]
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        if o["clip_grad"]:
-            scaler.unscale_(opt)
-            torch.nn.utils.clip_grad_norm_(params, o["clip_grad"])
-        scaler.step(opt)
-        scaler.update()
-        lr = opt.param_groups[0]["lr"]
-        sched.step()
-        step += 1
+        loss, lr = _train_step(s, data)
+        s.step += 1
         now, cnow = time.perf_counter(), time.process_time()
         times.append(now - t_prev)
-        totals["wall_s"] += now - t_prev
-        totals["cpu_s"] += cnow - c_prev
+        s.totals["wall_s"] += now - t_prev
+        s.totals["cpu_s"] += cnow - c_prev
         t_prev, c_prev = now, cnow
         losses.append(float(loss.detach()))
         if not math.isfinite(losses[-1]):
-            raise FloatingPointError(f"loss is {losses[-1]} at step {step}")
+            raise FloatingPointError(f"loss is {losses[-1]} at step {s.step}")
         bar.update(1)
         timeout = max_minutes is not None and (now - t_session) / 60 >= max_minutes
-        stop = _any(timeout, world, dev) and step < end
+        stop = _any(timeout, s.world, s.dev) and s.step < s.end
+        last = s.step == s.end or stop
         row = None
-        if step % conf["log_every"] == 0 or step == end or stop:
-            loss_avg = _all_mean(float(np.mean(losses)), world, dev)
-            row = {"step": step, "loss": loss_avg, "lr": lr, "sec_per_step": float(np.mean(times))}
+        if s.step % conf["log_every"] == 0 or last:
+            loss_avg = _all_mean(float(np.mean(losses)), s.world, s.dev)
+            row = {"step": s.step, "loss": loss_avg, "lr": lr, "sec_per_step": float(np.mean(times))}
             bar.set_postfix(loss=f"{loss_avg:.4f}", lr=f"{lr:.2e}", s_step=f"{np.mean(times):.2f}")
             losses, times = [], []
-        periodic = bool(conf["val_every"]) and step % conf["val_every"] == 0
-        do_val = periodic or (val_at_end and (step == end or stop))
-        if do_val and rank == 0:
+        periodic = bool(conf["val_every"]) and s.step % conf["val_every"] == 0
+        if (periodic or (val_at_end and last)) and s.rank == 0:
             t_val = time.perf_counter()
-            last_val = validate()
-            row = row or {"step": step}
-            row.update({f"val_{k}": last_val[k] for k in val_keys})
-            summary = ", ".join(f"{k} {last_val[k]:.3f}" for k in val_keys if k.endswith("mean"))
-            bar.write(f"step {step}: validation {summary} ({time.perf_counter() - t_val:.0f} s)")
+            last_val = s.validate()
+            row = row or {"step": s.step}
+            row.update({f"val_{k}": last_val[k] for k in s.val_keys})
+            summary = ", ".join(f"{k} {last_val[k]:.3f}" for k in s.val_keys if k.endswith("mean"))
+            bar.write(f"step {s.step}: validation {summary} ({time.perf_counter() - t_val:.0f} s)")
             t_prev += time.perf_counter() - t_val  # validation time is not step time
-        if row is not None and rank == 0:
-            log.write(row)
-        if step % conf["checkpoint_every"] == 0 or step == end or stop:
-            checkpoint()
+        if row is not None and s.rank == 0:
+            s.log.write(row)
+        if s.step % conf["checkpoint_every"] == 0 or last:
+            s.checkpoint()
         if stop:
             stopped_early = True
-            bar.write(f"stopping at step {step}: --max-minutes {max_minutes} reached")
+            bar.write(f"stopping at step {s.step}: --max-minutes {max_minutes} reached")
             break
     bar.close()
-    if step > 0 and not ckpt_path.is_file() and rank == 0:
-        checkpoint()
-    if export is not None and rank == 0:
-        dtype = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}[export_dtype]
-        paths = export_model(model, export, _training_info(conf, step, totals, world), dtype)
-        print(f"exported {paths[0]} ({paths[0].stat().st_size / 1e6:.1f} MB)", file=sys.stderr)
-    if world > 1:
-        import torch.distributed as dist
-
-        dist.barrier()
-        if owns_group:
-            dist.destroy_process_group()
-    return {"step": step, "loss": loss_avg, "out": out, "val": last_val, "stopped_early": stopped_early,
-            **totals, "model": model, "rank": rank, "world_size": world}
+    _finish(s, export, export_dtype)
+    return {"step": s.step, "loss": loss_avg, "out": s.out, "val": last_val, "stopped_early": stopped_early,
+            **s.totals, "model": s.model, "rank": s.rank, "world_size": s.world}
 
 
 def _training_info(conf: dict, step: int, totals: dict, world: int) -> dict:
