@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pycolmap
 
-from rayinit import cli, run
+from rayinit import cli
 from rayinit.solution import Solution, solution_from_reconstruction
 from rayinit.stages import confidence, export, fallback, images, refine, sfm
 from rayinit.workspace import session, tidy
@@ -76,7 +76,7 @@ if __name__ == "__main__":
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
-    run.setup_logging()
+    cli.setup_logging()
 
     def command() -> None:
         sol = main(args.workspace, args.out, args.model, args.overwrite, args.unsupported, args.seed)

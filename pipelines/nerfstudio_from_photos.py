@@ -19,7 +19,7 @@ import logging
 import sys
 from pathlib import Path
 
-from rayinit import cli, run, workspace
+from rayinit import cli, workspace
 from rayinit.solution import Solution
 from rayinit.stages import confidence, export, fallback, features, images, refine, sfm
 
@@ -60,7 +60,7 @@ if __name__ == "__main__":
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
-    run.setup_logging()
+    cli.setup_logging()
 
     def command() -> None:
         sol = main(args.photos, args.out, args.model, args.bboxes, args.overwrite, args.features,

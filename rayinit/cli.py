@@ -11,10 +11,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import signal
 import sys
 import threading
 from collections.abc import Callable, Iterable
+
+log = logging.getLogger("rayinit")
 
 # sub-command name -> module exposing ``register(subparsers)``; the parser it adds sets ``func``
 COMMANDS = {
@@ -105,3 +108,25 @@ def guarded(prog: str, work: Callable[[], int | None]) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is at the time (it may be replaced after set-up)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
+def setup_logging(quiet: bool = False) -> None:
+    """Stage lines of the "rayinit" logger on stderr (idempotent)."""
+    if not any(isinstance(h, _StderrHandler) for h in log.handlers):
+        handler = _StderrHandler()
+        handler.setFormatter(logging.Formatter("rayinit: %(message)s"))
+        log.addHandler(handler)
+    log.setLevel(logging.WARNING if quiet else logging.INFO)
+    log.propagate = False

@@ -102,6 +102,7 @@ from pathlib import Path
 import numpy as np
 
 from rayinit import __version__, workspace
+from rayinit.cli import setup_logging
 from rayinit.io import check_writable
 from rayinit.io.colmap import check_text_names
 from rayinit.solution import Solution
@@ -129,28 +130,6 @@ confs = {
 
 class RunError(ValueError):
     """A run that cannot produce an answer (e.g. ``--mode sfm`` and SfM built no model)."""
-
-
-class _StderrHandler(logging.StreamHandler):
-    """Writes to whatever ``sys.stderr`` is at the time (it may be replaced after set-up)."""
-
-    @property
-    def stream(self):
-        return sys.stderr
-
-    @stream.setter
-    def stream(self, value) -> None:
-        pass
-
-
-def setup_logging(quiet: bool = False) -> None:
-    """Stage lines of the "rayinit" logger on stderr (idempotent)."""
-    if not any(isinstance(h, _StderrHandler) for h in log.handlers):
-        handler = _StderrHandler()
-        handler.setFormatter(logging.Formatter("rayinit: %(message)s"))
-        log.addHandler(handler)
-    log.setLevel(logging.WARNING if quiet else logging.INFO)
-    log.propagate = False
 
 
 def versions() -> dict:

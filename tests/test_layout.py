@@ -1,6 +1,7 @@
 """The code's layout: no function in ``rayinit/`` longer than 80 lines unless the line above it says why."""
 
 import ast
+import importlib.util
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -10,10 +11,6 @@ REASON = "# long:"
 
 # being rewritten on another branch; remove when merged
 EXCLUDED = {
-    "rayinit/run.py",
-    "rayinit/stages/refine.py",
-    "rayinit/stages/export.py",
-    "rayinit/stages/images.py",
     "rayinit/io/colmap.py",
     "rayinit/solution.py",
     "rayinit/data/scene_dataset.py",
@@ -64,3 +61,43 @@ def test_no_long_functions():
         f"functions over {MAX_LINES} lines; split them, or say why in a '{REASON}' comment above the def:\n"
         + "\n".join(offenders)
     )
+
+
+def _layout():
+    spec = importlib.util.spec_from_file_location("code_layout", ROOT / "scripts" / "code_layout.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_no_import_cycle_and_no_import_runs_back_up():
+    """scripts/code_layout.py's rules on the real tree: no cycles, a stage imports only earlier stages
+    and infrastructure, infrastructure no stage, nothing but tools the recipe, pipelines not the recipe."""
+    assert _layout().violations() == []
+
+
+def test_layout_rules_catch_each_break(tmp_path):
+    files = {
+        "rayinit/__init__.py": "",
+        "rayinit/run.py": "from rayinit.stages import images\nfrom rayinit import benchmark\n",
+        "rayinit/benchmark.py": "from rayinit import run\n",
+        "rayinit/geometry.py": "from rayinit.stages import export\n",
+        "rayinit/stages/__init__.py": '"""The stages."""\n',
+        "rayinit/stages/images.py": '"""Stage 1: images."""\nfrom rayinit.stages import export\n',
+        "rayinit/stages/export.py": '"""Stage 5b: outputs."""\nfrom rayinit.stages.images import ImageSet\n',
+        "rayinit/stages/nameless.py": '"""No number."""\n',
+        "rayinit/stages/confidence.py": '"""Stage 5a: levels."""\n\ndef f():\n    from rayinit import run\n',
+        "pipelines/recipe.py": "from rayinit import run\n",
+    }
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(text)
+    found = _layout().violations(tmp_path)
+    assert any(v.startswith("import cycle: rayinit.stages.export -> rayinit.stages.images") or
+               v.startswith("import cycle: rayinit.stages.images -> rayinit.stages.export") for v in found)
+    assert "rayinit.stages.images (stage 1) imports the later stage rayinit.stages.export (5.2)" in found
+    assert "rayinit.geometry (infrastructure) imports the stage rayinit.stages.export" in found
+    assert "rayinit.run (the recipe) imports the tool rayinit.benchmark" in found
+    assert "rayinit.stages.confidence (stage) imports the recipe rayinit.run" in found
+    assert "rayinit.stages.nameless: a stage without 'Stage N:' at the start of its docstring" in found
+    assert "pipelines/recipe.py imports the recipe rayinit.run" in found

@@ -1,8 +1,4 @@
-"""The per-image solution the stages pass along, and similarity alignment of predicted cameras to SfM.
-
-``Solution`` holds one pose per input image (or none) with where it came from: ``"sfm"`` (registered
-by incremental SfM), ``"rays"`` (the learned prediction, aligned to the SfM world where there is one),
-``"rays+ba"`` (the prediction refined by bundle adjustment on the matches, see ``refine``).
+"""Stage 3: similarity alignment of predicted cameras to the SfM model, and their intrinsics.
 
 Aligning a prediction to a partial SfM model (``merge``): the prediction lives in its own normalised
 world, so a similarity X_sfm = s Q X_pred + T is fitted on the images both have:

@@ -1,4 +1,4 @@
-"""Stage 5: write the outputs, atomically: a temporary folder beside OUT_DIR, moved into place at the end.
+"""Stage 5b: write the outputs, atomically: a temporary folder beside OUT_DIR, moved into place at the end.
 
 OUT_DIR holds
 

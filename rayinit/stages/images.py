@@ -378,6 +378,24 @@ def _mask_box(mask_path: Path, image: InputImage, stored: tuple[int, int]) -> np
     return None if box is None else box / np.tile(image.scale, 2)
 
 
+def _checked_box(given: np.ndarray, image: InputImage, stored: tuple[int, int], frame: str, name: str
+                 ) -> np.ndarray:
+    """A --bboxes box [x0, y0, x1, y1] (pixels of the stored file where ``frame`` is "stored", else of the
+    upright image) in processing pixels; ValueError where it lies outside the image, reaches more than
+    one image size beyond it, or is smaller than ``MIN_BOX_SIDE`` a side."""
+    box = orient_box(given, image.orientation, stored) if frame == "stored" and image.rotated else given
+    W, H = image.size
+    if box[2] <= 0 or box[3] <= 0 or box[0] >= W or box[1] >= H:
+        raise ValueError(f"bbox of {name} {given.tolist()} lies outside the {stored[0]} x {stored[1]} image")
+    if box[0] < -W or box[1] < -H or box[2] > 2 * W or box[3] > 2 * H:
+        raise ValueError(f"bbox of {name} {given.tolist()} reaches more than one image size beyond the "
+                         f"{stored[0]} x {stored[1]} image")
+    if min(box[2] - box[0], box[3] - box[1]) < MIN_BOX_SIDE:
+        raise ValueError(f"bbox of {name} {given.tolist()} is {box[2] - box[0]:.3g} x {box[3] - box[1]:.3g} "
+                         f"px; a box needs at least {MIN_BOX_SIDE} px a side")
+    return box / np.tile(image.scale, 2)
+
+
 def main(
     conf: dict, images_dir: str | os.PathLike, work_dir: str | os.PathLike,
     bboxes: str | os.PathLike | None = None, masks: str | os.PathLike | None = None,
@@ -440,20 +458,7 @@ def main(
         digests.setdefault(digest, path.name)
         stored = (image.size[1], image.size[0]) if image.orientation in (5, 6, 7, 8) else image.size
         if boxes is not None:
-            box = boxes[k]
-            if conf["boxes_frame"] == "stored" and image.rotated:
-                box = orient_box(box, image.orientation, stored)
-            W, H = image.size
-            if box[2] <= 0 or box[3] <= 0 or box[0] >= W or box[1] >= H:
-                raise ValueError(f"bbox of {path.name} {boxes[k].tolist()} lies outside the {stored[0]} x "
-                                 f"{stored[1]} image")
-            if box[0] < -W or box[1] < -H or box[2] > 2 * W or box[3] > 2 * H:
-                raise ValueError(f"bbox of {path.name} {boxes[k].tolist()} reaches more than one image size "
-                                 f"beyond the {stored[0]} x {stored[1]} image")
-            if min(box[2] - box[0], box[3] - box[1]) < MIN_BOX_SIDE:
-                raise ValueError(f"bbox of {path.name} {boxes[k].tolist()} is {box[2] - box[0]:.3g} x "
-                                 f"{box[3] - box[1]:.3g} px; a box needs at least {MIN_BOX_SIDE} px a side")
-            image.box = box / np.tile(image.scale, 2)
+            image.box = _checked_box(boxes[k], image, stored, conf["boxes_frame"], path.name)
         elif masks_dir is not None:
             mask_path = _find_mask(masks_dir, path)
             if mask_path is None:

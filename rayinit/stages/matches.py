@@ -1,4 +1,4 @@
-"""Stage 2a, the one reader of the matching database the features stage writes: per image pair, its
+"""Stage 2a: the one reader of the matching database the features stage writes: per image pair, its
 verified two-view inliers and, where a pair has no usable verified geometry, its putative matches
 (before geometric verification), for the checks (2b), the guidance and the two-view start (3) and
 bundle adjustment (4).

@@ -1,4 +1,5 @@
-"""Stage 4: refine predicted poses by bundle adjustment where the images have matches (FACTS section 7).
+"""Stage 4: refine predicted poses by bundle adjustment where the images have matches, and keep the
+start the matches favour (``main``).
 
 The recipe, in order:
 
@@ -254,6 +255,27 @@ def _reanchor(rec: pycolmap.Reconstruction, fixed_ids: list[int], R0: dict, t0: 
         _set_pose(rec, i, R0[i], t0[i])
 
 
+def _linked_groups(conf: dict, rec: pycolmap.Reconstruction, ids: dict[int, int], fixed_ids: set[int],
+                   R0: dict, t0: dict, R_ba: np.ndarray, t_ba: np.ndarray) -> tuple[set[int], set[int]]:
+    """The image ids linked (``min_shared_points``) to the fixed images, and those of other groups of >= 2,
+    whose bundle-adjusted world-to-camera poses ``R_ba``, ``t_ba`` (per image index) are fitted back, in
+    place, onto their initial poses ``R0``, ``t0`` (per image id) by a similarity."""
+    anchored: set[int] = set()
+    fitted: set[int] = set()
+    for group in linked_components(rec, conf["min_shared_points"]):
+        if group & fixed_ids:
+            anchored |= group
+        elif len(group) >= 2:
+            members = sorted(group)
+            idx = [ids[iid] for iid in members]
+            R_init = np.stack([R0[iid] for iid in members])
+            t_init = np.stack([t0[iid] for iid in members])
+            sim = fit_similarity(R_ba[idx], t_ba[idx], R_init, t_init)
+            R_ba[idx], t_ba[idx] = sim.apply(R_ba[idx], t_ba[idx])
+            fitted |= group
+    return anchored, fitted
+
+
 def refine_poses(conf: dict, solution: Solution, image_set: ImageSet, database: str | os.PathLike,
                  work_dir: str | os.PathLike) -> Solution:
     """Refine the images whose source is "rays" against the prepared ``database`` (``prepare_database``);
@@ -292,19 +314,7 @@ def refine_poses(conf: dict, solution: Solution, image_set: ImageSet, database: 
     # structural acceptance
     R_ba, t_ba = _poses(rec, ids, len(image_set))
     obs = {iid: rec.images[iid].num_points3D for iid in ids}
-    anchored: set[int] = set()
-    fitted: set[int] = set()
-    for group in linked_components(rec, conf["min_shared_points"]):
-        if group & set(fixed_ids):
-            anchored |= group
-        elif len(group) >= 2:
-            members = sorted(group)
-            idx = [ids[iid] for iid in members]
-            R_init = np.stack([R0[iid] for iid in members])
-            t_init = np.stack([t0[iid] for iid in members])
-            sim = fit_similarity(R_ba[idx], t_ba[idx], R_init, t_init)
-            R_ba[idx], t_ba[idx] = sim.apply(R_ba[idx], t_ba[idx])
-            fitted |= group
+    anchored, fitted = _linked_groups(conf, rec, ids, set(fixed_ids), R0, t0, R_ba, t_ba)
     for iid in refine_ids:
         i = ids[iid]
         linked = iid in anchored or iid in fitted

@@ -1,4 +1,4 @@
-"""Relative poses of image pairs from their verified matches, chained into a start for the cameras.
+"""Stage 2b: relative poses of image pairs from their verified matches, chained into a start for the cameras.
 
 Conventions: world-to-camera OpenCV poses (``X_cam = R X + t``), ``K`` in pixels of the processing
 copies, pixels with the top-left pixel's centre at (0.5, 0.5) (as ``rayinit.stages.matches``). A relative pose
