@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rayinit import evaluate, train
+from rayinit import train, validation
 from rayinit.metrics import evaluate_cameras
 
 VAL_SYNTH = {"scenes": 10, "seed": 0, "views": 8, "n_views": [3, 5, 8], "draws": 1, "method": "auto",
@@ -39,14 +39,14 @@ VAL_REAL = {"split": "train_real", "scenes": 11, "seed": 0, "views": 8, "n_views
 
 def no_information(scenes: list[dict], conf: dict, image_size: int, grid: int) -> float:
     """rot@15 (mean over N) of the answer that gives every image the same rotation, on the draws that
-    ``evaluate.evaluate`` scores."""
-    conf = evaluate.resolve_conf(conf)
+    ``validation.evaluate`` scores."""
+    conf = validation.resolve_conf(conf)
     per_n = []
     for n in conf["n_views"]:
         scores = []
         for k, scene in enumerate(scenes):
             for d in range(conf["draws"]):
-                s = evaluate.draw_sample(scene, n, d, conf, image_size, grid, k)
+                s = validation.draw_sample(scene, n, d, conf, image_size, grid, k)
                 eye = np.tile(np.eye(3), (n, 1, 1))
                 res = evaluate_cameras(eye, np.zeros((n, 3)), s["R"].double(), s["t"].double())
                 scores.append(res["rot@15"])
@@ -64,7 +64,7 @@ def run(config: str, stops: list[int], out_dir: Path, max_minutes: float | None)
     conf["steps"] = math.ceil(max(stops) / per_step)  # one lr schedule that ends at the last stop
     conf["val_every"] = 0
     vals = {"synthetic": VAL_SYNTH, "real": VAL_REAL}
-    scenes = {key: evaluate.load_scenes(v) for key, v in vals.items()}
+    scenes = {key: validation.load_scenes(v) for key, v in vals.items()}
     m = conf["model"]
     chance = {key: no_information(scenes[key], vals[key], m["image_size"], m["grid"]) for key in vals}
     t0 = time.perf_counter()
@@ -83,7 +83,7 @@ def run(config: str, stops: list[int], out_dir: Path, max_minutes: float | None)
         row = {"recipe": name, "scenes_seen": seen, "step": res["step"], "loss": res["loss"],
                "cpu_s": res["cpu_s"], "wall_s": res["wall_s"], "threads": torch.get_num_threads()}
         for key, v in vals.items():
-            r = evaluate.evaluate(model, v, scenes=scenes[key])
+            r = validation.evaluate(model, v, scenes=scenes[key])
             row[key] = {"rot@15": r["rot@15_mean"], "cc@0.1": r["cc@0.1_mean"],
                         **{f"rot@15_N{n}": r[f"rot@15_N{n}"] for n in v["n_views"]},
                         "no_information_rot@15": chance[key], "seconds": r["seconds"]}

@@ -40,7 +40,7 @@ takes; FEATURES a ``rayinit.stages.features`` conf for the kinds that match imag
 The learned methods see the object boxes from the scene's masks (``masks/``) where it has them, else
 centre crops, exactly as ``rayinit run --masks`` does.
 
-Scenes: the held-out synthetic split (``rayinit.evaluate``'s seeds, rendered once into ``--cache``),
+Scenes: the held-out synthetic split (``rayinit.validation``'s seeds, rendered once into ``--cache``),
 scene folders with known cameras (transforms.json, COLMAP, LLFF, cameras.json), and the validation
 scenes of a split file (``configs/splits``). Outputs in ``--output``: ``draws.jsonl`` (one record per
 draw and method, appended as they finish: ``--resume`` continues from it), then ``results.json``,

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rayinit import evaluate as val_lib
+from rayinit import validation as val_lib
 from rayinit.config_files import read_json_config
 from rayinit.data import STYLES
 
@@ -71,7 +71,7 @@ DEFAULT_CONF: dict = {
         "real_split": "train_real",  # mix: the split (configs/splits) whose train scenes are the real ones
         "real_ratio": 0.5,  # mix: probability that a sample is real (else synthetic)
         "wide_prob": 0.5,  # mix: probability that a real sample's views are wide-baseline ones
-        "scenes": 16,  # fixed: the synthetic scenes of seeds seed .. seed + scenes - 1 (as rayinit.evaluate)
+        "scenes": 16,  # fixed: the synthetic scenes of seeds seed .. seed + scenes - 1, as rayinit.validation
         "views": 8,  # fixed: views rendered per scene; each sample is a random ordered subset of them
     },
     "batch_size": 4,  # scenes per step per process

@@ -10,7 +10,7 @@ import torch
 
 pytest.importorskip("open3d")
 
-from rayinit import evaluate  # noqa: E402
+from rayinit import validation  # noqa: E402
 from rayinit.data.collate import pad_collate  # noqa: E402
 from rayinit.metrics import evaluate_cameras  # noqa: E402
 from rayinit.models import build_model, rays_to_prediction  # noqa: E402
@@ -37,10 +37,10 @@ def _accuracy(model, samples: list[dict]) -> float:
 
 
 def test_a_fixed_batch_is_learnt():
-    conf = evaluate.resolve_conf({"scenes": 2, "seed": 0, "views": 4, "n_views": [4], "render_size": 96,
+    conf = validation.resolve_conf({"scenes": 2, "seed": 0, "views": 4, "n_views": [4], "render_size": 96,
                                   "draws": 2})
-    scenes = evaluate.load_scenes(conf)
-    samples = [evaluate.draw_sample(scenes[k], 4, d, conf, 64, 4, k) for k in range(2) for d in range(2)]
+    scenes = validation.load_scenes(conf)
+    samples = [validation.draw_sample(scenes[k], 4, d, conf, 64, 4, k) for k in range(2) for d in range(2)]
     batch = pad_collate(samples)
     torch.manual_seed(0)
     model = build_model(TINY)

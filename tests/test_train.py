@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from rayinit import evaluate as val_lib
 from rayinit import train
+from rayinit import validation as val_lib
 from rayinit.cli import main as cli_main
 
 REPO = Path(__file__).resolve().parents[1]

@@ -11,7 +11,7 @@ Metric keys (fractions in [0, 1]; see ``metric_keys``): ``rot@15_N{n}``, ``cc@0.
 their means over N ``rot@15_mean``, ``cc@0.1_mean``. ``evaluate`` also returns ``"seconds"`` and
 ``"per_n"`` (every metric of ``rayinit.metrics.evaluate_cameras`` averaged per N, plus ``failures``).
 
-    python -m rayinit.evaluate --model rayinit/weights/default --scenes 20 --json out.json
+    python -m rayinit.validation --model rayinit/weights/default --scenes 20 --json out.json
 """
 
 from __future__ import annotations
@@ -240,7 +240,7 @@ def main(conf: dict | None, models: dict[str, str | os.PathLike], out_json: str 
 
 
 def _cli(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m rayinit.evaluate", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m rayinit.validation", description=__doc__.splitlines()[0])
     p.add_argument("--model", action="append", required=True, metavar="[NAME=]PATH",
                    help="model (safetensors stem, name or reference folder); repeat for several")
     p.add_argument("--config", default=None,
