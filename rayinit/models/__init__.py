@@ -16,7 +16,8 @@ _WHERE = {  # public name -> its module
     "DenseSift": "sift", "DinoV2": "backbones", "SmallCNN": "backbones",
     "load_dinov2_state_dict": "backbones",
     "NoiseScheduler": "diffusion", "ddim_sample": "diffusion", "ddpm_sample": "diffusion", "RayDiT": "dit",
-    "check_model": "files", "check_device": "loading", "load_model": "loading", "predict_cameras": "loading",
+    "check_model": "files", "check_device": "loading", "load_model": "loading",
+    "predict_cameras": "inference",
     **{name: "raymodel" for name in ("RayModel", "build_model", "count_parameters", "prepare_inputs",
                                      "rays_to_prediction", "resolve_config", "save_model")},
 }
