@@ -3,8 +3,8 @@
 Renders two synthetic scenes with exact cameras and runs the whole ``rayinit run`` pipeline on each:
 
 1. 24 textured turntable views (15 deg apart): SfM registers them; the poses are compared with
-   the rendered cameras, the COLMAP model written is read back through pycolmap, and SIFT matches between
-   neighbouring views are checked against its cameras (epipolar error);
+   the rendered cameras, the COLMAP model written is read back through pycolmap, and OpenCV SIFT matches
+   between neighbouring views are checked against its cameras (epipolar error);
 2. three wide-baseline views, where SfM fails and the cameras come from the shipped ray model
    (the learned fallback); its accuracy is printed as measured, whatever it is.
 
@@ -22,7 +22,7 @@ import numpy as np
 
 from rayinit import run as run_stage
 from rayinit import synth
-from rayinit.epipolar import epipolar_errors, sift_matches
+from rayinit.epipolar import epipolar_errors, opencv_sift_matches
 from rayinit.io import read_scene
 from rayinit.metrics import evaluate_cameras
 
@@ -57,12 +57,12 @@ def _accuracy(out_dir: Path, truth_dir: Path) -> dict:
 
 
 def _epipolar_medians(out_dir: Path) -> list[float]:
-    """Median epipolar error (px) of SIFT matches between neighbouring views under OUT/sparse/0."""
+    """Median epipolar error (px) of OpenCV SIFT matches between neighbouring views under OUT/sparse/0."""
     scene = read_scene(out_dir / "sparse" / "0", image_root=out_dir / "images")
     medians = []
     for i in range(len(scene)):
         j = (i + 1) % len(scene)
-        errors = epipolar_errors(scene, i, j, matches=sift_matches(scene.images[i], scene.images[j]))
+        errors = epipolar_errors(scene, i, j, matches=opencv_sift_matches(scene.images[i], scene.images[j]))
         if len(errors) >= 12:
             medians.append(float(np.median(errors)))
     return medians

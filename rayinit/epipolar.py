@@ -1,4 +1,5 @@
-"""Checking cameras against their images: SIFT matches and their distance to the cameras' epipolar lines.
+"""Checking cameras against their images: OpenCV SIFT matches and their distance to the cameras'
+epipolar lines (the demo's and the tests' check; independent of the pipeline's pycolmap SIFT features).
 
 All pixel coordinates are in rayinit's convention (centre of the top-left pixel at (0.5, 0.5)), the one
 of ``Cameras.K``; cv2 keypoints (centre at (0, 0)) are shifted by +0.5 on the way in.
@@ -33,10 +34,10 @@ def _gray(image: ImageLike) -> np.ndarray:
     return img
 
 
-def sift_matches(
+def opencv_sift_matches(
     image_a: ImageLike, image_b: ImageLike, max_features: int = 4000, ratio: float = 0.75
 ) -> tuple[np.ndarray, np.ndarray]:
-    """SIFT matches between two images (Lowe ratio test both ways + mutual nearest neighbours).
+    """OpenCV SIFT matches between two images (Lowe ratio test both ways + mutual nearest neighbours).
 
     Returns matched points (M, 2) of each image in the internal pixel convention (cv2 + 0.5).
     """
@@ -112,11 +113,12 @@ def epipolar_errors(
     scene: Scene, i: int, j: int, matches: tuple[np.ndarray, np.ndarray] | None = None,
     ransac_px: float | None = 1.0, max_features: int = 4000,
 ) -> np.ndarray:
-    """Symmetric epipolar distances (px) of SIFT matches between views i and j under the scene's cameras
-    (world-to-camera OpenCV), after undistorting the points; matches kept only if a RANSAC fundamental
-    matrix of ``ransac_px`` accepts them (``None``: all). ``matches`` (internal pixels) skip SIFT."""
+    """Symmetric epipolar distances (px) of OpenCV SIFT matches between views i and j under the scene's
+    cameras (world-to-camera OpenCV), after undistorting the points; matches kept only if a RANSAC
+    fundamental matrix of ``ransac_px`` accepts them (``None``: all). ``matches`` (internal pixels) skip
+    SIFT."""
     if matches is None:
-        matches = sift_matches(scene.images[i], scene.images[j], max_features=max_features)
+        matches = opencv_sift_matches(scene.images[i], scene.images[j], max_features=max_features)
     cams = scene.cameras
     pts_a = undistort_points(matches[0], cams.K[i], cams.dist[i])
     pts_b = undistort_points(matches[1], cams.K[j], cams.dist[j])

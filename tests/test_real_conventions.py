@@ -15,7 +15,7 @@ import pycolmap
 import pytest
 
 from rayinit import conventions as C
-from rayinit.epipolar import epipolar_errors, sift_matches
+from rayinit.epipolar import epipolar_errors, opencv_sift_matches
 from rayinit.io import read_colmap, read_scene, read_transforms, write_colmap, write_transforms
 from rayinit.io.colmap import default_image_root
 from rayinit.scene import Cameras, Scene
@@ -72,7 +72,8 @@ def through_colmap_and_back(scene: Scene, tmp: Path) -> Scene:
 
 def check(scene: Scene, flipped: Scene, tmp: Path, label: str) -> None:
     pairs = neighbour_pairs(scene)
-    matches = [sift_matches(scene.images[i], scene.images[j], max_features=MAX_FEATURES) for i, j in pairs]
+    matches = [opencv_sift_matches(scene.images[i], scene.images[j], max_features=MAX_FEATURES)
+               for i, j in pairs]
     assert all(len(m[0]) >= 30 for m in matches), [len(m[0]) for m in matches]
     good = medians(scene, pairs, matches)
     back = medians(through_colmap_and_back(scene, tmp), pairs, matches)
@@ -98,7 +99,8 @@ def test_fox_distortion_helps(shared_data):
     """The k1 k2 p1 p2 as read (OpenCV model, normalised coordinates) lower the epipolar error."""
     scene = read_scene(shared_data / "fox")
     pairs = neighbour_pairs(scene)
-    matches = [sift_matches(scene.images[i], scene.images[j], max_features=MAX_FEATURES) for i, j in pairs]
+    matches = [opencv_sift_matches(scene.images[i], scene.images[j], max_features=MAX_FEATURES)
+               for i, j in pairs]
     c = scene.cameras
     no_dist = Scene(Cameras(c.R, c.t, c.K, c.sizes, np.zeros_like(c.dist)), scene.images)
     neg_dist = Scene(Cameras(c.R, c.t, c.K, c.sizes, -c.dist), scene.images)

@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from rayinit import cli, synth
 from rayinit.data import STYLES
 from rayinit.data.synthetic import RIGS, build_capture_scene, build_scene, limit_arc, mask_boxes, synthesize
-from rayinit.epipolar import epipolar_errors, sift_matches
+from rayinit.epipolar import epipolar_errors, opencv_sift_matches
 from rayinit.io.nerfstudio import read_transforms
 from rayinit.scene import Cameras, Scene
 
@@ -133,7 +133,7 @@ def test_epipolar_constraint_of_written_cameras(tmp_path, style):
     scene = read_transforms(folder / "transforms.json")
     medians, wrong = [], []
     for i, j in [(0, 1), (5, 6), (12, 13)]:
-        matches = sift_matches(scene.images[i], scene.images[j])
+        matches = opencv_sift_matches(scene.images[i], scene.images[j])
         err = epipolar_errors(scene, i, j, matches=matches)
         assert len(err) >= 12, f"too few RANSAC-consistent matches for pair {i}, {j}"
         medians.append(np.median(err))

@@ -13,7 +13,7 @@ from __future__ import annotations
 import importlib
 
 _WHERE = {  # public name -> its module
-    "DenseSift": "sift", "DinoV2": "backbones", "SmallCNN": "backbones",
+    "DenseSift": "dense_sift", "DinoV2": "backbones", "SmallCNN": "backbones",
     "load_dinov2_state_dict": "backbones",
     "NoiseScheduler": "diffusion", "ddim_sample": "diffusion", "ddpm_sample": "diffusion", "RayDiT": "dit",
     "check_model": "files", "check_device": "loading", "load_model": "loading",

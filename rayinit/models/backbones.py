@@ -4,7 +4,7 @@
   names; weights come from a local file in one of three layouts (see ``load_dinov2_state_dict``),
   never from the network. Output: ``x_norm_patchtokens`` (16 x 16 at 224).
 - ``SmallCNN``: a small residual CNN trained from scratch (CPU training), pooled to g x g.
-- ``DenseSift`` (rayinit/models/sift.py): hand-crafted, no parameters: dense multi-scale RootSIFT and
+- ``DenseSift`` (rayinit/models/dense_sift.py): hand-crafted, no parameters: dense multi-scale RootSIFT and
   cell colour statistics.
 
 All expose ``feature_dim``, ``grid`` and ``frozen``.
@@ -18,8 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from rayinit.models.dense_sift import DenseSift
 from rayinit.models.feature_cache import FeatureCache
-from rayinit.models.sift import DenseSift
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -1,5 +1,9 @@
 """Dense SIFT: a frozen, hand-crafted backbone (no parameters) giving features on the ray grid.
 
+A model backbone (model config ``"backbone": {"name": "sift"}``); not the pipeline's pycolmap SIFT
+features (``rayinit run --features sift``, ``rayinit.stages.features``) nor the OpenCV SIFT matches that
+check cameras against images (``rayinit.epipolar.opencv_sift_matches``).
+
 At every cell centre of the g x g grid and for every support width in ``scales`` (in cells; OpenCV's
 keypoint size for the same window is width / 6): an upright SIFT descriptor (4 x 4 spatial bins x 8
 orientations, bilinear binning in space and angle, Gaussian window of sigma 2 bins, Lowe's 0.2
