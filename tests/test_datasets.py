@@ -46,7 +46,8 @@ def _similarity(s: dict) -> SceneSimilarity:
 
 
 def _check_normalised(s: dict) -> None:
-    """FACTS 1: camera 0 has R = I and |t| = 1; the origin is nearest (LS) to all optical axes."""
+    """The paper's scene normalisation: camera 0 has R = I and |t| = 1; the origin is nearest (LS) to all
+    optical axes."""
     R, t = s["R"].double(), s["t"].double()
     assert torch.allclose(R[0], torch.eye(3, dtype=R.dtype), atol=1e-5)
     assert abs(t[0].norm().item() - 1) < 1e-5

@@ -235,8 +235,8 @@ def test_refinement_holds_sfm_poses_fixed(fox):
 def test_refinement_on_train_real(tmp_path, scene):
     """8 views (every 3rd frame), 10 deg rotation noise. Errors are relative to the reference image (held
     fixed): images linked to it ("anchored") end within 1 deg; groups fitted back onto their initial poses
-    keep the initial placement (one of a pair may end worse, as FACTS section 7 measured); the median
-    over all images does not get worse."""
+    keep the initial placement (one of a pair may end worse: bundle adjustment leaves a few per cent
+    of images > 2 deg worse than they started); the median over all images does not get worse."""
     base = SHARED / "train_real" / scene
     if not base.is_dir():
         pytest.skip(f"shared data not found at {SHARED}")

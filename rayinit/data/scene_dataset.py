@@ -5,8 +5,8 @@ Every dataset here returns one scene's N views as a dict of tensors (``make_samp
 - ``images`` (N, 3, S, S) float32 in [-1, 1]; ``crop_boxes`` (N, 4) float32, the crop boxes used, in
   full-image pixels; ``image_sizes`` (N, 2) int64 as (W, H); ``ndc`` (N, g*g, 2) cell centres in
   PyTorch3D NDC of the uncropped image; ``rays`` (N, g*g, 6) of the normalised cameras;
-- ``R``, ``t``, ``K`` (float32): world-to-camera OpenCV cameras in the normalised world (FACTS 1:
-  origin nearest all optical axes, view 0 has R = I and |t| = 1), K in full-image pixels;
+- ``R``, ``t``, ``K`` (float32): world-to-camera OpenCV cameras in the normalised world (the paper's
+  normalisation: origin nearest all optical axes, view 0 has R = I and |t| = 1), K in full-image pixels;
 - ``valid`` (N,) bool (all True; False marks padding after ``pad_collate``); ``view_ids`` (N,) int64
   frame indices in the scene; ``norm_scale`` (), ``norm_rotation`` (3, 3), ``norm_translation`` (3,):
   the world similarity X_norm = scale (rotation X + translation) (``geometry.SceneSimilarity``);

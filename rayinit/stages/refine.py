@@ -1,4 +1,4 @@
-"""Stage 4: refine predicted poses by bundle adjustment where the images have matches (FACTS section 7).
+"""Stage 4: refine predicted poses by bundle adjustment where the images have matches.
 
 The recipe, in order:
 
@@ -8,10 +8,11 @@ The recipe, in order:
    configuration in ``drop_configs``, e.g. UNCALIBRATED: the intrinsics do not explain the matches),
    and contradicting ones: pairs whose two-view relative rotation differs from the current poses'
    by more than ``max_pair_disagreement_deg`` (60). A strong pair's own relative rotation is accurate
-   (fox: < 0.3 deg), so such a pair either starts far outside the basin of BA (FACTS: starts > 30 deg
-   off end within 5 deg in a third of cases) or its matches lie on something that does not move with
-   the object (the static background of a turntable capture, a symmetric part): BA would pull the
-   image onto the wrong answer. Like the other rules this removes evidence, it never judges results.
+   (fox: < 0.3 deg), so such a pair either starts far outside the basin of BA (with this recipe on real
+   sparse sets, starts > 30 deg off ended within 5 deg in a third of cases) or its matches lie on
+   something that does not move with the object (the static background of a turntable capture, a
+   symmetric part): BA would pull the image onto the wrong answer. Like the other rules this removes
+   evidence, it never judges results.
 2. ``main``: the posed images go into a pycolmap model at their current poses; three rounds of
    triangulation (``ignore_two_view_tracks=False``) + bundle adjustment with loosening-to-tightening
    thresholds (max angle error 10 -> 4 -> 2 deg, max reprojection error 100 -> 16 -> 4 px, Cauchy loss

@@ -40,7 +40,8 @@ _INCREMENTAL = {"min_model_size": 2, "structure_less_registration_fallback": Fal
 strategies = {
     # COLMAP's incremental mapper with its dense-video thresholds (only tiny models allowed)
     "incremental": {"mapper": "incremental", "options": dict(_INCREMENTAL)},
-    # the same with thresholds for few views (FACTS section 8)
+    # the same with thresholds for few views (pycolmap's defaults: min_num_matches 15, init_min_num_inliers
+    # 100, abs_pose_min_num_inliers 30, init_min_tri_angle 16 deg; measured in BENCHMARKS section 4)
     "incremental_fewview": {"mapper": "incremental", "options": {
         **_INCREMENTAL, "min_num_matches": 10, "mapper.init_min_num_inliers": 15,
         "mapper.abs_pose_min_num_inliers": 12, "mapper.init_min_tri_angle": 4.0}},

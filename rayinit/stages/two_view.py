@@ -5,8 +5,9 @@ copies, pixels with the top-left pixel's centre at (0.5, 0.5) (as ``rayinit.stag
 (i, j) maps camera i's frame to camera j's: ``X_j = R_ji X_i + t_ji``, |t_ji| = 1.
 
 Why: the learned prior is at chance (BENCHMARKS section 5), and from a start at chance neither the
-epipolar energy (``rayinit.guidance``) nor bundle adjustment (basin about 15 deg, FACTS section 7)
-finds the right rotations. A pair with enough verified inliers fixes its relative rotation by itself
+epipolar energy (``rayinit.guidance``) nor bundle adjustment (basin about 15 deg: starts
+15-30 deg off end within 5 deg in about half the cases, ``rayinit.stages.refine``) finds the right
+rotations. A pair with enough verified inliers fixes its relative rotation by itself
 (its essential matrix under the current intrinsics): ``chain`` joins the strongest pairs in a maximum
 spanning forest (by inliers) and places each tree onto the given cameras by the rotation and similarity
 that fit them best, or onto the fixed cameras (SfM-posed) where the tree holds any. Images in no strong
