@@ -488,7 +488,7 @@ def run_draw(job: dict) -> list[dict]:
     from rayinit.stages import images
 
     bench, ids, conf = job["scene"], job["ids"], job["conf"]
-    run_conf = run._merge_conf(conf["run_conf"])
+    run_conf = run.merged_conf(conf["run_conf"])
     gt = bench.scene.cameras.subset(ids)
     order = np.argsort([bench.scene.images[i].name for i in ids], kind="stable")
     gt_R, gt_t = gt.R[order], gt.t[order]

@@ -142,7 +142,7 @@ def versions() -> dict:
     return out
 
 
-def _merge_conf(conf: str | dict) -> dict:
+def merged_conf(conf: str | dict) -> dict:
     """A named conf of ``confs`` (or a dict of overrides per stage) over the default, as a new dict."""
     base = copy.deepcopy(confs["default"])
     given = copy.deepcopy(confs[conf] if isinstance(conf, str) else conf)
@@ -227,7 +227,7 @@ def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_p
         raise ValueError(f"--steps must be a non-negative integer, got {steps!r}")
     if sfm_strategy is not None and sfm_strategy not in sfm.STRATEGY_NAMES:
         raise ValueError(f"--sfm must be one of {', '.join(sfm.STRATEGY_NAMES)}, got {sfm_strategy!r}")
-    conf = _merge_conf(conf)
+    conf = merged_conf(conf)
     conf["sfm"]["seed"] = seed
     if sfm_strategy is not None:
         conf["sfm"]["strategy"] = sfm_strategy

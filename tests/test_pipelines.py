@@ -61,8 +61,9 @@ def test_evaluate_scene_on_fox(capsys):
 
 
 def test_colmap_workspace_completed_with_ray_fallback(tmp_path, tiny_model):
-    """A COLMAP workspace where one image is not registered: the model keeps COLMAP's poses and the
-    missing image gets a (tiny-model) prediction placed by the similarity; the database is untouched."""
+    """A COLMAP workspace where one image is not registered: the model keeps COLMAP's poses, the missing
+    image gets a (tiny-model) prediction placed by the similarity and, unsupported by any match, is left
+    out of the outputs (``--unsupported drop``) but reported; the database is untouched."""
     ws = tmp_path / "ws"
     images_dir = fox_folder(ws, FOX5, extra_noise=True)
     db = ws / "database.db"
@@ -76,7 +77,7 @@ def test_colmap_workspace_completed_with_ray_fallback(tmp_path, tiny_model):
     assert sol.sources == ["sfm"] * 5 + ["rays"]
     assert db.read_bytes() == before
     rec = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0"))
-    assert rec.num_reg_images() == 6 and rec.num_points3D() > 500
+    assert rec.num_reg_images() == 5 and rec.num_points3D() > 500
     original = max(recs.values(), key=lambda r: r.num_reg_images())
     by_name = {im.name: im for im in rec.images.values()}
     for im in original.images.values():  # COLMAP's poses kept as they were
@@ -84,6 +85,7 @@ def test_colmap_workspace_completed_with_ray_fallback(tmp_path, tiny_model):
         assert np.allclose(kept, im.cam_from_world().matrix(), atol=1e-9)
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert [r["source"] for r in report["images"]] == ["sfm"] * 5 + ["rays"]
+    assert [r["written"] for r in report["images"]] == [True] * 5 + [False]
 
 
 def test_nerfstudio_from_photos(tmp_path, tiny_model):
@@ -91,8 +93,57 @@ def test_nerfstudio_from_photos(tmp_path, tiny_model):
     sol = load("nerfstudio_from_photos").main(images_dir, tmp_path / "out", model=str(tiny_model))
     assert sol.sources[:5] == ["sfm"] * 5 and sol.sources[5] in ("rays", "rays+ba")
     scene = read_transforms(tmp_path / "out" / "transforms.json")
-    assert scene.names == [*FOX5, "zz_noise.jpg"] and all(p.is_file() for p in scene.images)
+    assert scene.names == FOX5 and all(p.is_file() for p in scene.images)  # the noise image: dropped
     assert scene.points is not None and len(scene.points) > 500
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert [r["written"] for r in report["images"]] == [True] * 5 + [False]
+
+
+def _cameras(out: Path) -> tuple[list[bool], np.ndarray, np.ndarray]:
+    """Per image of a run's report (file order): written, and the camera-to-world OpenGL matrices and K
+    of the written ones (transforms.json)."""
+    report = json.loads((out / "report.json").read_text())
+    meta = json.loads((out / "transforms.json").read_text())
+    c2w = np.array([f["transform_matrix"] for f in meta["frames"]])
+    K = np.array([[f["fl_x"], f["fl_y"], f["cx"], f["cy"]] for f in meta["frames"]])
+    return [r["written"] for r in report["images"]], c2w, K
+
+
+def test_pipelines_give_the_cameras_of_rayinit_run(tmp_path, tiny_model, monkeypatch):
+    """pipelines/ call the stages ``rayinit run`` calls: on 4 fox views where SfM (SIFT) poses 3 and the
+    learned fallback (guidance, two-view start, refinement, the choice of start) places the 4th, both
+    recipes give the cameras of ``rayinit run`` with the same seed to 1e-6, and the same written and
+    left-out images. The COLMAP recipe gets the workspace that ``rayinit run``'s own stages 1-2 write
+    (their database, checked model and processing copies). One thread each, for bit-equal SfM."""
+    from rayinit import run
+    from rayinit.stages import images, refine, sfm
+
+    for conf in (sfm.confs["default"], sfm.confs["matches_only"], refine.confs["default"]):
+        monkeypatch.setitem(conf, "num_threads", 1)
+    photos = fox_folder(tmp_path, ["0001.jpg", "0009.jpg", "0049.jpg", "0094.jpg"])
+    run.main(photos, tmp_path / "run", model=str(tiny_model), seed=1, features="sift")
+    written, c2w, K = _cameras(tmp_path / "run")
+    assert written.count(True) >= 3 and len(c2w) == written.count(True)
+    load("nerfstudio_from_photos").main(photos, tmp_path / "ns", model=str(tiny_model), features_name="sift",
+                                        seed=1)
+    work = tmp_path / "stages"
+    image_set = images.main(images.confs["default"], photos, work / "images")
+    sfm_conf = {**sfm.confs["default"], "features": "sift", "seed": 1}
+    image_set, result, _ = sfm.main_with_focal_retry(sfm_conf, image_set, work)
+    assert result.n_registered == 3
+    ws = tmp_path / "ws"
+    (ws / "images").mkdir(parents=True)
+    for image in image_set:
+        (ws / "images" / image.work_name).write_bytes(image.work.read_bytes())
+    (ws / "database.db").write_bytes(result.database.read_bytes())
+    (ws / "sparse" / "0").mkdir(parents=True)
+    result.reconstruction.write(ws / "sparse" / "0")
+    load("colmap_with_ray_fallback").main(ws, tmp_path / "colmap", model=str(tiny_model), seed=1)
+    for name in ("ns", "colmap"):
+        other = _cameras(tmp_path / name)
+        assert other[0] == written, name
+        np.testing.assert_allclose(other[1], c2w, atol=1e-6, err_msg=name)
+        np.testing.assert_allclose(other[2], K, atol=1e-6, err_msg=name)
 
 
 @pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted"),

@@ -1,19 +1,19 @@
 """The pipeline of ``rayinit run``, one module per stage, in the order the recipe (``rayinit.run``) calls
-them; each has a ``main(conf, ...)`` and a dict ``confs`` of named confs. A stage imports only earlier
-stages and the infrastructure below them (``rayinit.solution``, ``geometry``, ``conventions``, ``io``,
-``models``, ...), never a later stage or the recipe.
+them; each is numbered in the first line of its docstring and has a ``main(conf, ...)`` and a dict
+``confs`` of named confs. A stage imports only stages of the same or an earlier number and the
+infrastructure (``rayinit.solution``, ``geometry``, ``conventions``, ``epipolar``, ``guidance``, ``io``,
+``models``, ...), never a later stage or the recipe (``scripts/code_layout.py`` checks it).
 
-1. ``images``: the photos -> an ``ImageSet`` (upright, downscaled processing copies, focal priors,
-   object boxes).
-2. a. ``features``: local features and matches of every pair, verified -> the pycolmap database;
-      ``matches``: the one reader of that database (verified and putative matches per pair).
-   b. ``sfm``: the mapping strategies on the database; ``sfm_checks``: which registered images to
-      trust -> a ``Solution`` with the checked SfM poses.
-3. ``fallback``: the learned prediction for the images SfM did not pose, guided by the matches
-   (``guidance``), the two-view start (``two_view``), placed into the SfM world (``align``) -> the
-   candidate solutions and the matches' support of each.
-4. ``refine``: bundle adjustment of each candidate's predicted poses on the verified matches, and the
-   choice among them -> one ``Solution``.
-5. ``confidence``: each pose's evidence as a level, and which images ``--unsupported`` writes;
-   ``export``: transforms.json, sparse/0, images/, the PLY, cameras.png / .html, report.json.
+1. ``images``: the photos -> an ``ImageSet`` (upright processing copies, focal priors, object boxes).
+2a. ``features``: local features and matches of every pair, verified -> the pycolmap database;
+    ``matches``: the one reader of that database (verified and putative matches per pair).
+2b. ``sfm``: the mapping strategies on the database -> ``SfMResult``; ``sfm_checks``: which registered
+    images to trust; ``two_view``: the verified pairs' own relative poses (the checks' evidence, and
+    the fallback's two-view start).
+3. ``fallback``: the learned prediction for the images SfM did not pose, guided by the matches and
+   placed into the SfM world (``align``) -> ``Starts``: the candidate solutions and their support.
+4. ``refine``: each start's predicted poses bundle-adjusted on the verified matches, and the one the
+   matches favour kept -> one ``Solution``.
+5a. ``confidence``: each pose's evidence as a level, and which images ``--unsupported`` writes.
+5b. ``export``: transforms.json, sparse/0, images/, the PLY, cameras.png / .html, report.json.
 """

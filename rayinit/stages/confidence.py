@@ -151,7 +151,7 @@ def main(policy: str, solution: Solution, names: list[str]) -> tuple[list[Confid
     else:
         log.warning("%d pose(s) are %s, left out of the outputs (--unsupported drop; report.json keeps "
                     "them): %s", len(weak), what, listed)
-    return write
+    return levels, write
 
 
 def _weak_words(levels: list[str]) -> str:

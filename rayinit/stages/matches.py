@@ -1,7 +1,7 @@
-"""Stage 2a: the one reader of the matching database the features stage writes: per image pair, its
-verified two-view inliers and, where a pair has no usable verified geometry, its putative matches
-(before geometric verification), for the checks (2b), the guidance and the two-view start (3) and
-bundle adjustment (4).
+"""Stage 2a: the one reader of the matching database the features stage writes (``read``): per image
+pair, its verified two-view inliers and, where a pair has no usable verified geometry, its putative
+matches (before geometric verification), for the checks (2b), the guidance and the two-view start (3)
+and bundle adjustment (4; it edits its own copy of the database).
 
 Pixels of the processing copies, top-left pixel centre at (0.5, 0.5) (COLMAP's and rayinit's
 convention). Putative matches hold outliers: they are meant for a robust energy
@@ -49,62 +49,73 @@ def guidance_matches(database: str | os.PathLike, image_set: ImageSet, min_verif
     """Per pair of ``image_set`` images: its verified inliers where it has at least ``min_verified`` of a
     pose-bearing geometry, else its putative matches where it has at least ``min_putative``; at most
     ``max_per_pair`` per pair (a seeded random subset). Pairs with neither are left out."""
-    db = pycolmap.Database.open(str(database))
-    try:
-        index = {im.image_id: image_set.index(im.name) for im in db.read_all_images()
-                 if im.name in image_set.work_names}
-        keypoints = {iid: db.read_keypoints(iid)[:, :2].astype(np.float64) for iid in index}
-        verified = {}
-        for pair_id, geometry in zip(*db.read_two_view_geometries(), strict=True):
-            name = pycolmap.TwoViewGeometryConfiguration(geometry.config).name
-            inliers = np.asarray(geometry.inlier_matches).reshape(-1, 2)
-            if name not in UNINFORMATIVE and len(inliers) >= min_verified:
-                verified[pair_id] = (inliers, name)
-        putative = dict(zip(*db.read_all_matches(), strict=True))
-    finally:
-        db.close()
+    contents = read(database, image_set, putative=True)
     rng = np.random.default_rng(seed)
     out = []
-    for pair_id in sorted(set(verified) | set(putative)):
+    for pair_id in sorted(set(contents.verified) | set(contents.putative)):
         a, b = pycolmap.pair_id_to_image_pair(pair_id)
-        if a not in index or b not in index:
+        if a not in contents.index or b not in contents.index:
             continue
-        is_verified = pair_id in verified
-        m, config = verified[pair_id] if is_verified else (np.asarray(putative[pair_id]).reshape(-1, 2), "")
+        inliers, config = contents.verified.get(pair_id, (np.zeros((0, 2), int), ""))
+        is_verified = config not in UNINFORMATIVE and len(inliers) >= min_verified
+        m = inliers if is_verified else contents.putative.get(pair_id, np.zeros((0, 2), int))
         if not is_verified and len(m) < min_putative:
             continue
         if len(m) > max_per_pair:
             m = m[np.sort(rng.choice(len(m), max_per_pair, replace=False))]
-        i, j = index[a], index[b]
-        pi, pj = keypoints[a][m[:, 0]], keypoints[b][m[:, 1]]
+        i, j = contents.index[a], contents.index[b]
+        pi, pj = contents.keypoints[a][m[:, 0]], contents.keypoints[b][m[:, 1]]
         if i > j:
             i, j, pi, pj = j, i, pj, pi
-        out.append(PairMatches(i, j, pi, pj, is_verified, config))
+        out.append(PairMatches(i, j, pi, pj, is_verified, config if is_verified else ""))
     return sorted(out, key=lambda p: (p.i, p.j))
 
 
 def verified_matches(database: str | os.PathLike, image_set: ImageSet, min_inliers: int = 30,
                      drop_configs: tuple[str, ...] = ("DEGENERATE", "UNDEFINED", "WATERMARK"),
                      ) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
-    """Inlier matches of the verified pairs: (i, j, points of i (M, 2), points of j (M, 2)), indices into
-    ``image_set``, pixels of the processing copies (top-left pixel centre (0.5, 0.5))."""
+    """Inlier matches of the verified pairs with at least ``min_inliers`` of a geometry not in
+    ``drop_configs``: (i, j, points of i (M, 2), points of j (M, 2)), indices into ``image_set``, pixels
+    of the processing copies (top-left pixel centre (0.5, 0.5)), in the database's pair order."""
+    contents = read(database, image_set)
+    out = []
+    for pair_id, (m, config) in contents.verified.items():
+        a, b = pycolmap.pair_id_to_image_pair(pair_id)
+        known = a in contents.index and b in contents.index
+        if not known or len(m) < min_inliers or config in drop_configs:
+            continue
+        out.append((contents.index[a], contents.index[b], contents.keypoints[a][m[:, 0]],
+                    contents.keypoints[b][m[:, 1]]))
+    return out
+
+
+@dataclass
+class Contents:
+    """What the database holds for the images of an ImageSet: database image id -> index in the set,
+    id -> keypoints (K, 2) (processing pixels), pair id -> (verified inliers (M, 2) keypoint indices,
+    the geometry's configuration name) and, where read, pair id -> putative matches (M, 2)."""
+
+    index: dict[int, int]
+    keypoints: dict[int, np.ndarray]
+    verified: dict[int, tuple[np.ndarray, str]]
+    putative: dict[int, np.ndarray]
+
+
+def read(database: str | os.PathLike, image_set: ImageSet, putative: bool = False) -> Contents:
+    """The one read of the matching database (``Contents``; putative matches only with ``putative``)."""
     db = pycolmap.Database.open(str(database))
     try:
         index = {im.image_id: image_set.index(im.name) for im in db.read_all_images()
                  if im.name in image_set.work_names}
         keypoints = {iid: db.read_keypoints(iid)[:, :2].astype(np.float64) for iid in index}
-        ids, geometries = db.read_two_view_geometries()
+        verified = {int(pair_id): (np.asarray(g.inlier_matches).reshape(-1, 2),
+                                   pycolmap.TwoViewGeometryConfiguration(g.config).name)
+                    for pair_id, g in zip(*db.read_two_view_geometries(), strict=True)}
+        matches = {int(pair_id): np.asarray(m).reshape(-1, 2)
+                   for pair_id, m in zip(*db.read_all_matches(), strict=True)} if putative else {}
     finally:
         db.close()
-    out = []
-    for pair_id, geometry in zip(ids, geometries, strict=True):
-        a, b = pycolmap.pair_id_to_image_pair(pair_id)
-        m = np.asarray(geometry.inlier_matches)
-        config = pycolmap.TwoViewGeometryConfiguration(geometry.config).name
-        if a not in index or b not in index or len(m) < min_inliers or config in drop_configs:
-            continue
-        out.append((index[a], index[b], keypoints[a][m[:, 0]], keypoints[b][m[:, 1]]))
-    return out
+    return Contents(index, keypoints, verified, matches)
 
 
 def strong_inliers(database: str | os.PathLike) -> dict[int, int]:
