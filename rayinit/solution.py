@@ -120,7 +120,7 @@ def solution_from_reconstruction(rec, image_set, source: str = "sfm") -> Solutio
         i = names[im.name]
         pose = im.cam_from_world().matrix()
         sol.R[i], sol.t[i] = pose[:, :3], pose[:, 3]
-        sol.K[i], sol.dist[i] = camera_intrinsics(rec.cameras[im.camera_id])
+        sol.K[i], sol.dist[i], _ = camera_intrinsics(rec.cameras[im.camera_id])
         sol.sources[i] = source
     set_points(sol, rec, image_set)
     return sol

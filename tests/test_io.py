@@ -29,6 +29,7 @@ from rayinit.io import (
     write_scene,
     write_transforms,
 )
+from rayinit.io.colmap import camera_intrinsics, colmap_camera
 from rayinit.scene import Cameras, Scene
 
 TOL = 1e-9
@@ -296,6 +297,38 @@ def test_colmap_unsupported_model_and_broken(tmp_path):
         read_colmap(tmp_path / "f")
     with pytest.raises(ValueError, match="no COLMAP model"):
         read_colmap(tmp_path)
+
+
+CAMERA_PARAMS = {"SIMPLE_PINHOLE": [60.0, 32.0, 24.5], "PINHOLE": [60.0, 61.25, 32.0, 24.5],
+                 "SIMPLE_RADIAL": [60.0, 32.0, 24.5, 0.03], "RADIAL": [60.0, 32.0, 24.5, 0.03, -0.01],
+                 "OPENCV": [60.0, 61.25, 32.0, 24.5, 0.03, -0.01, 0.001, -0.002]}
+
+
+@pytest.mark.parametrize("model", list(CAMERA_PARAMS))
+def test_colmap_camera_conversion_is_exact_both_ways(model):
+    """pycolmap camera -> K, dist -> camera: the same params bit for bit; a wanted model that cannot hold
+    K and dist gives way to the smallest that can (here the camera's own), one that can is kept."""
+    params = CAMERA_PARAMS[model]
+    K, dist, ours = camera_intrinsics(pycolmap.Camera(model=model, width=64, height=48, params=params))
+    assert ours == (model if model in ("SIMPLE_PINHOLE", "PINHOLE", "OPENCV") else "OPENCV")
+    for wanted in ("SIMPLE_PINHOLE", model, "OPENCV"):
+        camera = colmap_camera(K, dist, (64, 48), 3, model=wanted)
+        assert camera.model.name == (model if wanted == "SIMPLE_PINHOLE" else wanted)
+        assert (camera.width, camera.height, camera.camera_id) == (64, 48, 3)
+        K2, dist2, _ = camera_intrinsics(camera)
+        assert np.array_equal(K2, K) and np.array_equal(dist2, dist)
+    assert list(colmap_camera(K, dist, (64, 48), 1, model=model).params) == params
+    default = colmap_camera(K, dist, (64, 48), 1).model.name  # PINHOLE wanted
+    assert default == ("PINHOLE" if model == "SIMPLE_PINHOLE" else model)
+    with pytest.raises(ValueError, match="FOV"):
+        colmap_camera(K, dist, (64, 48), 1, model="FOV")
+
+
+def test_unreadable_camera_model_names_the_model_and_camera():
+    camera = pycolmap.Camera(model="OPENCV_FISHEYE", width=64, height=48, params=[60, 60, 32, 24, 0, 0, 0, 0],
+                             camera_id=4)
+    with pytest.raises(ValueError, match="here: camera 4 has model OPENCV_FISHEYE; supported: SIMPLE_PIN"):
+        camera_intrinsics(camera, "here")
 
 
 def test_colmap_image_outside_root(tmp_path):

@@ -16,60 +16,46 @@ from rayinit.conventions import intrinsics_matrix
 from rayinit.io.atomic import DiskFull, atomic_output, check_writable, free_bytes
 from rayinit.io.colmapbin import check_binary_model
 from rayinit.io.nerfstudio import check_skew
-from rayinit.scene import Cameras, Scene
+from rayinit.scene import CAMERA_MODELS, Cameras, Scene
 
-READABLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
-
-
-def _model_and_params(model: str, K: np.ndarray, dist: np.ndarray) -> tuple[str, list[float]]:
-    """COLMAP model and params for (K, dist): ``model`` unless it cannot hold them exactly (then PINHOLE
-    or OPENCV)."""
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    if np.any(dist != 0):
-        model = "OPENCV"
-    elif model == "SIMPLE_PINHOLE" and fx != fy:
-        model = "PINHOLE"
-    if model == "SIMPLE_PINHOLE":
-        return model, [fx, cx, cy]
-    if model == "PINHOLE":
-        return model, [fx, fy, cx, cy]
-    return "OPENCV", [fx, fy, cx, cy, *dist]
+READABLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")  # smallest first
+_FREE_DIST = {"SIMPLE_PINHOLE": 0, "PINHOLE": 0, "SIMPLE_RADIAL": 1, "RADIAL": 2, "OPENCV": 4}
+_ONE_FOCAL = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
 
 
-def colmap_camera(K: np.ndarray, dist: np.ndarray, size: tuple[int, int], camera_id: int):
-    """A pycolmap Camera holding K (pixels) and OpenCV k1 k2 p1 p2 exactly: PINHOLE without distortion,
-    SIMPLE_RADIAL for a single k1 with fx = fy (what SfM estimates), else OPENCV."""
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+def _holds(model: str, K: np.ndarray, dist: np.ndarray) -> bool:
+    """Whether COLMAP ``model`` holds K (pixels) and OpenCV k1 k2 p1 p2 exactly."""
+    return not np.any(dist[_FREE_DIST[model]:] != 0) and (model not in _ONE_FOCAL or K[0, 0] == K[1, 1])
+
+
+def colmap_camera(K: np.ndarray, dist: np.ndarray, size: tuple[int, int], camera_id: int,
+                  model: str = "PINHOLE") -> pycolmap.Camera:
+    """A pycolmap Camera (``size`` (W, H)) holding K (pixels, pixel centre (0.5, 0.5)) and OpenCV k1 k2 p1 p2
+    exactly: ``model`` where it can, else the smallest of READABLE_MODELS that can."""
+    if model not in READABLE_MODELS:
+        raise ValueError(f"camera model {model} is not one of {', '.join(READABLE_MODELS)}")
     d = np.asarray(dist, dtype=np.float64)
-    if not np.any(d != 0):
-        model, params = "PINHOLE", [fx, fy, cx, cy]
-    elif np.all(d[1:] == 0) and np.isclose(fx, fy, rtol=1e-12):
-        model, params = "SIMPLE_RADIAL", [fx, cx, cy, d[0]]
-    else:
-        model, params = "OPENCV", [fx, fy, cx, cy, *d]
+    if not _holds(model, K, d):
+        model = next(m for m in READABLE_MODELS if _holds(m, K, d))
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    pinhole = [fx, cx, cy] if model in _ONE_FOCAL else [fx, fy, cx, cy]
+    params = [*pinhole, *d[:_FREE_DIST[model]]]
     return pycolmap.Camera(model=model, width=int(size[0]), height=int(size[1]),
                            params=[float(p) for p in params], camera_id=int(camera_id))
 
 
-def camera_intrinsics(camera) -> tuple[np.ndarray, np.ndarray]:
-    """K (3, 3) and OpenCV k1 k2 p1 p2 of a pycolmap camera (pinhole, simple radial, radial, OpenCV)."""
+def camera_intrinsics(camera: pycolmap.Camera, what: str = "COLMAP model"
+                      ) -> tuple[np.ndarray, np.ndarray, str]:
+    """K (3, 3) in pixels, OpenCV k1 k2 p1 p2 (4,) and the rayinit model (``scene.CAMERA_MODELS``: the radial
+    ones are OPENCV) of a pycolmap camera of READABLE_MODELS; ValueError naming ``what`` for another model."""
     model, p = camera.model.name, [float(v) for v in camera.params]
-    if model == "SIMPLE_PINHOLE":
-        f, cx, cy, d = p[0], p[1], p[2], [0.0] * 4
-        fx = fy = f
-    elif model == "PINHOLE":
-        fx, fy, cx, cy, d = p[0], p[1], p[2], p[3], [0.0] * 4
-    elif model == "SIMPLE_RADIAL":
-        fx = fy = p[0]
-        cx, cy, d = p[1], p[2], [p[3], 0.0, 0.0, 0.0]
-    elif model == "RADIAL":
-        fx = fy = p[0]
-        cx, cy, d = p[1], p[2], [p[3], p[4], 0.0, 0.0]
-    elif model == "OPENCV":
-        fx, fy, cx, cy, d = p[0], p[1], p[2], p[3], p[4:8]
-    else:
-        raise ValueError(f"camera model {model} is not supported (pinhole, simple radial, radial, OpenCV)")
-    return intrinsics_matrix(fx, fy, cx, cy)[0], np.asarray(d, dtype=np.float64)
+    if model not in READABLE_MODELS:
+        raise ValueError(f"{what}: camera {camera.camera_id} has model {model}; "
+                         f"supported: {', '.join(READABLE_MODELS)}")
+    fx, fy, cx, cy, *d = [p[0], *p] if model in _ONE_FOCAL else p
+    dist = np.zeros(4)
+    dist[:len(d)] = d
+    return intrinsics_matrix(fx, fy, cx, cy)[0], dist, model if model in CAMERA_MODELS else "OPENCV"
 
 
 def image_names(scene: Scene, image_root: str | os.PathLike) -> list[str]:
@@ -112,13 +98,11 @@ def scene_to_reconstruction(scene: Scene, image_root: str | os.PathLike) -> pyco
     rec = pycolmap.Reconstruction()
     camera_ids: dict[tuple, int] = {}
     for i, name in enumerate(names):
-        model, params = _model_and_params(cams.models[i], cams.K[i], cams.dist[i])
-        w, h = (int(v) for v in cams.sizes[i])
-        key = (model, w, h, tuple(params))
+        camera = colmap_camera(cams.K[i], cams.dist[i], cams.sizes[i], 0, cams.models[i])
+        key = (camera.model.name, camera.width, camera.height, tuple(camera.params))
         if key not in camera_ids:
-            camera_ids[key] = len(camera_ids) + 1
-            rec.add_camera_with_trivial_rig(pycolmap.Camera(
-                model=model, width=w, height=h, params=params, camera_id=camera_ids[key]))
+            camera.camera_id = camera_ids[key] = len(camera_ids) + 1
+            rec.add_camera_with_trivial_rig(camera)
         image = pycolmap.Image(name=name, keypoints=np.zeros((0, 2)), camera_id=camera_ids[key],
                                image_id=i + 1)
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(cams.R[i]), cams.t[i]))
@@ -127,23 +111,6 @@ def scene_to_reconstruction(scene: Scene, image_root: str | os.PathLike) -> pyco
         for xyz, rgb in zip(np.asarray(scene.points, np.float64), np.asarray(colors, np.uint8), strict=True):
             rec.add_point3D(xyz, pycolmap.Track(), rgb)
     return rec
-
-
-def _intrinsics(camera: pycolmap.Camera, what: str) -> tuple[list[float], list[float], str]:
-    """(fx, fy, cx, cy), (k1, k2, p1, p2) and the rayinit model name of a pycolmap camera."""
-    model, p = camera.model.name, [float(v) for v in camera.params]
-    if model == "SIMPLE_PINHOLE":
-        return [p[0], p[0], p[1], p[2]], [0.0] * 4, model
-    if model == "PINHOLE":
-        return p[:4], [0.0] * 4, model
-    if model == "SIMPLE_RADIAL":
-        return [p[0], p[0], p[1], p[2]], [p[3], 0.0, 0.0, 0.0], "OPENCV"
-    if model == "RADIAL":
-        return [p[0], p[0], p[1], p[2]], [p[3], p[4], 0.0, 0.0], "OPENCV"
-    if model == "OPENCV":
-        return p[:4], p[4:8], model
-    raise ValueError(f"{what}: camera {camera.camera_id} has model {model}; "
-                     f"supported: {', '.join(READABLE_MODELS)}")
 
 
 def reconstruction_to_scene(
@@ -159,19 +126,18 @@ def reconstruction_to_scene(
     posed = [im for im in images if im.has_pose]
     if not posed:
         raise ValueError(f"{what}: no registered images")
-    R, t, params, sizes, dists, models = [], [], [], [], [], []
+    R, t, K, sizes, dists, models = [], [], [], [], [], []
     for im in posed:
         pose = im.cam_from_world().matrix()
         R.append(pose[:, :3])
         t.append(pose[:, 3])
         camera = rec.cameras[im.camera_id]
-        p, d, m = _intrinsics(camera, what)
-        params.append(p)
+        k, d, m = camera_intrinsics(camera, what)
+        K.append(k)
         dists.append(d)
         models.append(m)
         sizes.append([camera.width, camera.height])
-    K = intrinsics_matrix(*np.asarray(params).T)
-    cameras = Cameras(np.asarray(R), np.asarray(t), K, np.asarray(sizes), np.asarray(dists), models)
+    cameras = Cameras(np.asarray(R), np.asarray(t), np.asarray(K), sizes, dists, models)
     points = colors = None
     if rec.num_points3D():
         pts = [rec.points3D[i] for i in sorted(rec.point3D_ids())]  # id order: the order written
