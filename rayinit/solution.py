@@ -15,7 +15,7 @@ import numpy as np
 import pycolmap
 
 from rayinit.conventions import camera_centers
-from rayinit.io.colmap import camera_intrinsics
+from rayinit.io.colmap import posed_cameras
 
 SOURCES = ("sfm", "rays", "rays+ba")
 NONE = "none"
@@ -111,17 +111,16 @@ def reconstruction_stats(rec, image_set) -> tuple[np.ndarray, np.ndarray]:
 
 
 def solution_from_reconstruction(rec, image_set, source: str = "sfm") -> Solution:
-    """A Solution with the posed images of a pycolmap model (names = work names) and its points."""
+    """A Solution (world-to-camera OpenCV, K in the model's pixels) with the posed images of a pycolmap
+    model (names = work names) and its points."""
     sol = Solution.empty(len(image_set))
-    names = {name: i for i, name in enumerate(image_set.work_names)}
-    for im in rec.images.values():
-        if not im.has_pose or im.name not in names:
-            continue
-        i = names[im.name]
-        pose = im.cam_from_world().matrix()
-        sol.R[i], sol.t[i] = pose[:, :3], pose[:, 3]
-        sol.K[i], sol.dist[i], _ = camera_intrinsics(rec.cameras[im.camera_id])
-        sol.sources[i] = source
+    index = {name: i for i, name in enumerate(image_set.work_names)}
+    names, cams = posed_cameras(rec)
+    for k, name in enumerate(names):
+        if name in index:
+            i = index[name]
+            sol.R[i], sol.t[i], sol.K[i], sol.dist[i] = cams.R[k], cams.t[k], cams.K[k], cams.dist[k]
+            sol.sources[i] = source
     set_points(sol, rec, image_set)
     return sol
 

@@ -58,6 +58,20 @@ def camera_intrinsics(camera: pycolmap.Camera, what: str = "COLMAP model"
     return intrinsics_matrix(fx, fy, cx, cy)[0], dist, model if model in CAMERA_MODELS else "OPENCV"
 
 
+def posed_cameras(rec: pycolmap.Reconstruction, what: str = "COLMAP model") -> tuple[list[str], Cameras]:
+    """The posed images of a pycolmap model, sorted by name: their names and cameras (world-to-camera OpenCV,
+    K in the model's pixels, distortion, rayinit model, size); ValueError naming ``what`` for an unreadable
+    camera model."""
+    posed = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    poses = np.array([im.cam_from_world().matrix() for im in posed]).reshape(-1, 3, 4)
+    K, dist, models = np.zeros((len(posed), 3, 3)), np.zeros((len(posed), 4)), []
+    for k, im in enumerate(posed):
+        K[k], dist[k], model = camera_intrinsics(rec.cameras[im.camera_id], what)
+        models.append(model)
+    sizes = [[rec.cameras[im.camera_id].width, rec.cameras[im.camera_id].height] for im in posed]
+    return [im.name for im in posed], Cameras(poses[:, :, :3], poses[:, :, 3], K, sizes, dist, models)
+
+
 def image_names(scene: Scene, image_root: str | os.PathLike) -> list[str]:
     """Image paths relative to ``image_root`` (posix); ValueError for images outside it or duplicates."""
     root = Path(image_root).absolute()
@@ -122,30 +136,17 @@ def reconstruction_to_scene(
     Names of images without a pose go to ``scene.extra["unregistered"]``.
     """
     root = Path(image_root)
-    images = sorted(rec.images.values(), key=lambda im: im.name)
-    posed = [im for im in images if im.has_pose]
-    if not posed:
+    names, cameras = posed_cameras(rec, what)
+    if not names:
         raise ValueError(f"{what}: no registered images")
-    R, t, K, sizes, dists, models = [], [], [], [], [], []
-    for im in posed:
-        pose = im.cam_from_world().matrix()
-        R.append(pose[:, :3])
-        t.append(pose[:, 3])
-        camera = rec.cameras[im.camera_id]
-        k, d, m = camera_intrinsics(camera, what)
-        K.append(k)
-        dists.append(d)
-        models.append(m)
-        sizes.append([camera.width, camera.height])
-    cameras = Cameras(np.asarray(R), np.asarray(t), np.asarray(K), sizes, dists, models)
     points = colors = None
     if rec.num_points3D():
         pts = [rec.points3D[i] for i in sorted(rec.point3D_ids())]  # id order: the order written
         points = np.array([p.xyz for p in pts], dtype=np.float64)
         colors = np.array([p.color for p in pts], dtype=np.uint8)
-    unregistered = [im.name for im in images if not im.has_pose]
+    unregistered = sorted(im.name for im in rec.images.values() if not im.has_pose)
     extra = {"unregistered": unregistered} if unregistered else {}
-    return Scene(cameras, [root / im.name for im in posed], None, points, colors, extra)
+    return Scene(cameras, [root / name for name in names], None, points, colors, extra)
 
 
 def _has_model(folder: Path) -> bool:
