@@ -29,7 +29,7 @@ from rayinit.io import (
     write_scene,
     write_transforms,
 )
-from rayinit.io.colmap import camera_intrinsics, colmap_camera
+from rayinit.io.colmap import camera_intrinsics, cameras_to_reconstruction, colmap_camera, posed_cameras
 from rayinit.scene import Cameras, Scene
 
 TOL = 1e-9
@@ -329,6 +329,30 @@ def test_unreadable_camera_model_names_the_model_and_camera():
                              camera_id=4)
     with pytest.raises(ValueError, match="here: camera 4 has model OPENCV_FISHEYE; supported: SIMPLE_PIN"):
         camera_intrinsics(camera, "here")
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_cameras_to_reconstruction_and_back(tmp_path, shared):
+    """The one builder and the one reader of posed pycolmap cameras undo each other (names sorted)."""
+    scene = make_scene(tmp_path, model="OPENCV", shared=shared)
+    cams = scene.cameras
+    names = [f"{c}.png" for c in "ecadb"]
+    keypoints = [np.full((i, 2), i + 0.5) for i in range(len(names))]
+    rec = cameras_to_reconstruction(names, cams, keypoints, shared=shared)
+    assert rec.num_cameras() == (1 if shared else len(names))
+    assert sorted(rec.images) == [1, 2, 3, 4, 5] and rec.images[3].name == "a.png"
+    assert np.array_equal(np.array([p.xy for p in rec.images[3].points2D]), keypoints[2])
+    rec.deregister_frame(rec.images[2].frame_id)  # c.png: no pose
+    back_names, back = posed_cameras(rec)
+    assert back_names == ["a.png", "b.png", "d.png", "e.png"]
+    order = [names.index(n) for n in back_names]
+    for name in ("R", "t", "K", "dist", "sizes"):
+        assert np.abs(getattr(back, name) - getattr(cams, name)[order]).max() < TOL, name
+    assert back.models == ["OPENCV"] * 4
+    plain = make_scene(tmp_path, model="SIMPLE_PINHOLE", shared=shared).cameras
+    for model, written in ((None, "SIMPLE_PINHOLE"), ("PINHOLE", "PINHOLE")):
+        rec = cameras_to_reconstruction(names, plain, model=model, shared=shared)
+        assert {c.model.name for c in rec.cameras.values()} == {written}
 
 
 def test_colmap_image_outside_root(tmp_path):

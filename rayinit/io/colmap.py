@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import errno
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +73,30 @@ def posed_cameras(rec: pycolmap.Reconstruction, what: str = "COLMAP model") -> t
     return [im.name for im in posed], Cameras(poses[:, :, :3], poses[:, :, 3], K, sizes, dist, models)
 
 
+def cameras_to_reconstruction(
+    names: Sequence[str], cameras: Cameras, keypoints: Sequence[np.ndarray] | None = None,
+    model: str | None = None, shared: bool = False,
+) -> pycolmap.Reconstruction:
+    """A pycolmap model of ``cameras`` (world-to-camera OpenCV, K in pixels), no points: image i named
+    ``names[i]``, id i + 1, with ``keypoints[i]`` (M, 2) in pixels (none without). Cameras by
+    ``colmap_camera`` (``model``, else ``cameras.models[i]``, kept where exact): one per image (id i + 1),
+    or with ``shared`` one per distinct (model, size, params), ids in order of first use."""
+    rec = pycolmap.Reconstruction()
+    camera_ids: dict[tuple, int] = {}
+    for i, name in enumerate(names):
+        camera = colmap_camera(cameras.K[i], cameras.dist[i], cameras.sizes[i], 0,
+                               model or cameras.models[i])
+        key = (camera.model.name, camera.width, camera.height, tuple(camera.params)) if shared else i
+        if key not in camera_ids:
+            camera.camera_id = camera_ids[key] = len(camera_ids) + 1
+            rec.add_camera_with_trivial_rig(camera)
+        xy = np.zeros((0, 2)) if keypoints is None else keypoints[i]
+        image = pycolmap.Image(name=name, keypoints=xy, camera_id=camera_ids[key], image_id=i + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(cameras.R[i]),
+                                                                 cameras.t[i]))
+    return rec
+
+
 def image_names(scene: Scene, image_root: str | os.PathLike) -> list[str]:
     """Image paths relative to ``image_root`` (posix); ValueError for images outside it or duplicates."""
     root = Path(image_root).absolute()
@@ -108,18 +133,7 @@ def scene_to_reconstruction(scene: Scene, image_root: str | os.PathLike) -> pyco
     """
     cams = scene.cameras
     check_skew(cams.K, cams.sizes, "a COLMAP model")
-    names = image_names(scene, image_root)
-    rec = pycolmap.Reconstruction()
-    camera_ids: dict[tuple, int] = {}
-    for i, name in enumerate(names):
-        camera = colmap_camera(cams.K[i], cams.dist[i], cams.sizes[i], 0, cams.models[i])
-        key = (camera.model.name, camera.width, camera.height, tuple(camera.params))
-        if key not in camera_ids:
-            camera.camera_id = camera_ids[key] = len(camera_ids) + 1
-            rec.add_camera_with_trivial_rig(camera)
-        image = pycolmap.Image(name=name, keypoints=np.zeros((0, 2)), camera_id=camera_ids[key],
-                               image_id=i + 1)
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(cams.R[i]), cams.t[i]))
+    rec = cameras_to_reconstruction(image_names(scene, image_root), cams, shared=True)
     if scene.points is not None:
         colors = np.zeros((len(scene.points), 3), np.uint8) if scene.colors is None else scene.colors
         for xyz, rgb in zip(np.asarray(scene.points, np.float64), np.asarray(colors, np.uint8), strict=True):

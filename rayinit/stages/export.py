@@ -48,7 +48,7 @@ from PIL import Image, ImageOps
 
 from rayinit import drawing
 from rayinit.io import atomic_output, check_writable, write_transforms
-from rayinit.io.colmap import colmap_camera, write_checked
+from rayinit.io.colmap import cameras_to_reconstruction, colmap_camera, write_checked
 from rayinit.io.nerfstudio import json_default
 from rayinit.scene import Cameras, Scene
 from rayinit.solution import Solution
@@ -111,26 +111,22 @@ def copy_images(image_set: ImageSet, index: np.ndarray, dest: Path, quality: int
 
 
 def colmap_model(solution: Solution, image_set: ImageSet, index: np.ndarray) -> pycolmap.Reconstruction:
-    """A pycolmap model in original pixels: one camera and image per posed image (ids 1..), the keypoints
-    of the solution's model scaled to the original pixels, its points and tracks (those still seen by
-    >= 2 exported images)."""
-    cams = original_cameras(solution, image_set, index)
-    rec = pycolmap.Reconstruction()
+    """A pycolmap model in original pixels (world-to-camera OpenCV): one camera and image per posed image
+    (ids 1..), the keypoints of the solution's model scaled to the original pixels, its points and tracks
+    (those still seen by >= 2 exported images)."""
     src = solution.reconstruction
     src_images = {im.name: im for im in src.images.values()} if src is not None else {}
-    new_ids: dict[int, int] = {}
+    keypoints, new_ids = [], {}
     for k, i in enumerate(index):
         image = image_set[i]
-        camera_id = image_id = k + 1
-        rec.add_camera_with_trivial_rig(colmap_camera(cams.K[k], cams.dist[k], image.size, camera_id))
-        keypoints = np.zeros((0, 2))
         old = src_images.get(image.work_name)
+        xy = np.zeros((0, 2))
         if old is not None:
-            keypoints = np.array([p.xy for p in old.points2D], dtype=np.float64).reshape(-1, 2) * image.scale
-            new_ids[old.image_id] = image_id
-        rec.add_image_with_trivial_frame(
-            pycolmap.Image(name=image.name, keypoints=keypoints, camera_id=camera_id, image_id=image_id),
-            pycolmap.Rigid3d(pycolmap.Rotation3d(cams.R[k]), cams.t[k]))
+            xy = np.array([p.xy for p in old.points2D], dtype=np.float64).reshape(-1, 2) * image.scale
+            new_ids[old.image_id] = k + 1
+        keypoints.append(xy)
+    rec = cameras_to_reconstruction([image_set[i].name for i in index],
+                                    original_cameras(solution, image_set, index), keypoints, model="PINHOLE")
     if src is not None:
         for pid in sorted(src.point3D_ids()):
             point = src.points3D[pid]
