@@ -106,8 +106,9 @@ def load_scenes(conf: dict | None = None) -> list[dict]:
 
 
 def _folder_scenes(folders: list[Path], conf: dict) -> list[dict]:
-    from rayinit.data.scene_dataset import load_views, masks_beside, read_bboxes
+    from rayinit.data.scene_dataset import load_views, masks_beside
     from rayinit.io import read_scene
+    from rayinit.io.bboxes import read_bboxes
 
     scenes = []
     for folder in folders:
@@ -117,7 +118,7 @@ def _folder_scenes(folders: list[Path], conf: dict) -> list[dict]:
         scene.masks = masks_beside(folder, scene)
         ids = list(range(len(scene)))
         images, masks, cams = load_views(scene, ids)
-        boxes = read_bboxes(folder, scene)
+        boxes = read_bboxes(folder / "bboxes.json", scene.images, strict=False)
         scenes.append({"name": folder.name, "images": images, "cameras": cams, "boxes": boxes,
                        "masks": masks})
     if not scenes:

@@ -25,6 +25,7 @@ from PIL import Image
 
 from rayinit import cli
 from rayinit.io import read_cameras_json, read_llff, read_transforms
+from rayinit.io.bboxes import read_bboxes
 from rayinit.models import load_model
 from rayinit.stages import images
 from rayinit.stages.confidence import NO_SUPPORT
@@ -108,7 +109,7 @@ def test_bbox_reader(scene_dir, content):
     target.write_text(json.dumps(content))
     files = [scene_dir / "0.png", scene_dir / "1.png"]
     try:
-        boxes = images.read_bboxes(target, files)
+        boxes = read_bboxes(target, files)
     except ValueError as err:
         check_error(err, target)
         return
@@ -122,7 +123,7 @@ def test_json_bytes(scene_dir, raw, cut):
     target = scene_dir / "transforms.json"
     text = json.dumps(TRANSFORMS).encode()
     target.write_bytes(raw if raw else text[:cut])
-    for reader in (read_transforms, read_cameras_json, lambda p: images.read_bboxes(p, [p, p])):
+    for reader in (read_transforms, read_cameras_json, lambda p: read_bboxes(p, [p, p])):
         try:
             reader(target)
         except (ValueError, FileNotFoundError) as err:

@@ -32,6 +32,7 @@ from rayinit.io import (
     write_transforms,
 )
 from rayinit.io.atomic import _HOST, _temp_sibling, remove_leftovers, size_text
+from rayinit.io.bboxes import read_bboxes
 from rayinit.models import check_device, load_model
 from rayinit.scene import Cameras, Scene
 from rayinit.stages import confidence, images
@@ -244,7 +245,7 @@ def json_readers(tmp_path: Path):
     return {
         "transforms.json": read_transforms,
         "cameras.json": read_cameras_json,
-        "bboxes.json": lambda p: images.read_bboxes(p, files),
+        "bboxes.json": lambda p: read_bboxes(p, files),
         "model.json": lambda p: load_model(p.with_suffix(".safetensors")),
     }
 
@@ -284,7 +285,7 @@ def test_true_is_not_a_number(tmp_path):
         read_cameras_json(tmp_path / "cameras.json")
     (tmp_path / "b.json").write_text(json.dumps([[True, 0, 5, 5]]))
     with pytest.raises(ValueError, match="box 0"):
-        images.read_bboxes(tmp_path / "b.json", [Path("a.png")])
+        read_bboxes(tmp_path / "b.json", [Path("a.png")])
 
 
 def test_boxes_far_outside_the_image_are_refused(tmp_path, capsys):

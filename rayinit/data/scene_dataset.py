@@ -18,7 +18,6 @@ any ``DataLoader`` (any ``num_workers``) is deterministic and never duplicates a
 
 from __future__ import annotations
 
-import json
 import os
 import warnings
 from collections.abc import Sequence
@@ -204,34 +203,6 @@ def find_scenes(root: str | os.PathLike) -> list[Path]:
     return found
 
 
-def read_bboxes(folder: Path, scene: Scene) -> list[np.ndarray | None] | None:
-    """Object boxes from ``folder/bboxes.json``: a list in sorted file-name order, or a dict keyed by
-    file name or stem, each [x0, y0, x1, y1] in pixels; None where the file is absent."""
-    path = folder / "bboxes.json"
-    if not path.is_file():
-        return None
-    with open(path, encoding="utf-8") as f:
-        data = json.load(f)
-    if isinstance(data, dict):
-        data = data.get("bboxes", data)
-    if isinstance(data, list):
-        order = sorted(range(len(scene)), key=lambda i: scene.images[i].name)
-        if len(data) != len(scene):
-            raise ValueError(f"{path}: {len(data)} boxes for {len(scene)} images")
-        boxes: list[np.ndarray | None] = [None] * len(scene)
-        for rank, i in enumerate(order):
-            boxes[i] = None if data[rank] is None else np.asarray(data[rank], np.float64)
-        return boxes
-    return [_lookup_box(data, p) for p in scene.images]
-
-
-def _lookup_box(data: dict, image: Path) -> np.ndarray | None:
-    for key in (image.name, image.stem, f"images/{image.name}"):
-        if data.get(key) is not None:
-            return np.asarray(data[key], np.float64)
-    return None
-
-
 def masks_beside(folder: Path, scene: Scene) -> list[Path | None] | None:
     """``folder/masks/<image name or stem>.{png,jpg,jpeg}`` for each image where the reader gave none."""
     if scene.masks is not None and any(m is not None for m in scene.masks):
@@ -286,6 +257,7 @@ class SceneFolderDataset(MultiViewDataset):
         photometric: PhotoAugConfig | None = None,
     ) -> None:
         from rayinit.io import read_scene
+        from rayinit.io.bboxes import read_bboxes
 
         super().__init__(n_views, seed, augment, crop, grid)
         if not 0.0 <= wide_prob <= 1.0:
@@ -305,7 +277,7 @@ class SceneFolderDataset(MultiViewDataset):
             scene.masks = masks_beside(folder, scene)
             self.folders.append(folder)
             self.scenes.append(scene)
-            self.bboxes.append(read_bboxes(folder, scene))
+            self.bboxes.append(read_bboxes(folder / "bboxes.json", scene.images, strict=False))
             self.axes.append(optical_axes(scene.cameras.R))
         if not self.scenes:
             raise ValueError(f"no usable scene in {roots}")

@@ -26,12 +26,13 @@ Rules (each one tested):
 - Images whose longer side exceeds ``max_size`` are downscaled for processing (SfM, prediction,
   refinement); K is scaled back to the original pixels at export (``InputImage.scale``), so nothing
   outside this package sees the processing size.
-- Object boxes (``--bboxes``: a JSON list of [x0, y0, x1, y1], one per image file in sorted
-  file-name order, or an object {file name: box}; or ``--masks DIR``: a mask per image with the
-  same stem) are given in the pixels of the file as stored, before EXIF orientation (the format of
-  the RayDiffusion example files, whose masks are stored that way too); they are rotated with the
-  image. A mask already the size of the upright image is used as it is. A box must overlap its
-  image and reach at most one image size beyond it, and be at least ``MIN_BOX_SIDE`` px on each side.
+- Object boxes (``--bboxes``, read strictly by ``rayinit.io.bboxes``: a JSON list of [x0, y0, x1, y1],
+  one per image file in sorted file-name order, or an object {file name: box}; or ``--masks DIR``: a
+  mask per image with the same stem) are given in the pixels of the file as stored, before EXIF
+  orientation (the format of the RayDiffusion example files, whose masks are stored that way too);
+  they are rotated with the image. A mask already the size of the upright image is used as it is. A
+  box must overlap its image and reach at most one image size beyond it, and be at least
+  ``MIN_BOX_SIDE`` px on each side.
   A mask that is not a readable image is bad input (an error, as a bad bbox file).
 """
 
@@ -49,7 +50,7 @@ from PIL import Image, ImageOps
 from tqdm import tqdm
 
 from rayinit.io.atomic import FULL_ERRNOS, DiskFull
-from rayinit.jsonfile import has_bool, read_json
+from rayinit.io.bboxes import read_bboxes
 
 log = logging.getLogger("rayinit")
 
@@ -172,40 +173,6 @@ def list_images(folder: str | os.PathLike) -> list[Path]:
     if not files:
         raise ValueError(f"{folder} holds no images (looked for {', '.join(IMAGE_SUFFIXES)})")
     return files
-
-
-def read_bboxes(path: str | os.PathLike, files: list[Path]) -> list[np.ndarray]:
-    """Boxes from a JSON file: a list with one [x0, y0, x1, y1] per image file in sorted name order, or an
-    object {file name: box}. Pixels of the stored file (before EXIF orientation)."""
-    path = Path(path)
-    if path.is_dir():
-        raise ValueError(f"bbox file {path} is a folder: --bboxes takes a JSON file (--masks a folder)")
-    if not path.is_file():
-        raise FileNotFoundError(f"bbox file {path} does not exist")
-    data = read_json(path, "bbox file")
-    if isinstance(data, dict):
-        missing = [f.name for f in files if f.name not in data]
-        if missing:
-            raise ValueError(f"bbox file {path}: no box for {', '.join(missing[:5])}")
-        data = [data[f.name] for f in files]
-    if not isinstance(data, list):
-        raise ValueError(f"bbox file {path}: expected a JSON list of [x0, y0, x1, y1] boxes")
-    if len(data) != len(files):
-        raise ValueError(f"bbox file {path} has {len(data)} boxes but the folder has {len(files)} images "
-                         "(one box per image, in sorted file-name order)")
-    boxes = []
-    for i, (box, f) in enumerate(zip(data, files, strict=True)):
-        try:
-            if has_bool(box):
-                raise TypeError
-            b = np.asarray(box, dtype=np.float64)
-        except (TypeError, ValueError):
-            b = np.zeros(0)
-        if b.shape != (4,) or not np.isfinite(b).all() or b[2] <= b[0] or b[3] <= b[1]:
-            raise ValueError(f"bbox file {path}: box {i} ({f.name}) must be [x0, y0, x1, y1] with x1 > x0, "
-                             f"y1 > y0; got {box!r}")
-        boxes.append(b)
-    return boxes
 
 
 def _find_mask(masks_dir: Path, image: Path) -> Path | None:
@@ -388,7 +355,7 @@ def main(
     if bboxes is not None and masks is not None:
         raise ValueError("give object boxes either as a bbox file or as a masks folder, not both")
     files = list_images(images_dir)
-    boxes = read_bboxes(bboxes, files) if bboxes is not None else None
+    boxes = read_bboxes(bboxes, files, strict=True) if bboxes is not None else None
     masks_dir = Path(masks) if masks is not None else None
     if masks_dir is not None and masks_dir.exists() and not masks_dir.is_dir():
         raise ValueError(f"masks folder {masks_dir} is a file: --masks takes the folder holding one mask per "
