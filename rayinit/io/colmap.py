@@ -82,7 +82,7 @@ def cameras_to_reconstruction(
     ``colmap_camera`` (``model``, else ``cameras.models[i]``, kept where exact): one per image (id i + 1),
     or with ``shared`` one per distinct (model, size, params), ids in order of first use."""
     rec = pycolmap.Reconstruction()
-    camera_ids: dict[tuple, int] = {}
+    camera_ids: dict[object, int] = {}
     for i, name in enumerate(names):
         camera = colmap_camera(cameras.K[i], cameras.dist[i], cameras.sizes[i], 0,
                                model or cameras.models[i])
