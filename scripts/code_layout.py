@@ -30,7 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = "rayinit.run"
 TOOLS = {"rayinit.benchmark", "rayinit.benchmark_report", "rayinit.cli", "rayinit.convert", "rayinit.demo",
-         "rayinit.device_train", "rayinit.synth", "rayinit.train", "rayinit.validation", "rayinit.evaluate",
+         "rayinit.device_train", "rayinit.synth", "rayinit.train", "rayinit.validation",
          "rayinit.integrations", "rayinit.integrations.cached_run", "rayinit.integrations.nerfstudio"}
 MEASURE_RUN = {"evaluate_scene.py"}  # the recipes that measure ``rayinit run`` itself
 # what each stage reads and writes, for the picture

@@ -32,6 +32,7 @@ from rayinit.io import (
     write_transforms,
 )
 from rayinit.io.atomic import _HOST, _temp_sibling, remove_leftovers, size_text
+from rayinit.io.bboxes import read_bboxes
 from rayinit.models import check_device, load_model
 from rayinit.scene import Cameras, Scene
 from rayinit.stages import confidence, images
@@ -91,7 +92,7 @@ def without_override(args: list[str], cwd: Path, timeout: int = 300) -> subproce
 def test_a_file_without_read_permission_is_skipped(tmp_path):
     d = photo_folder(tmp_path / "in", names=("a0.png", "a1.png", "a2.png", "secret.png"))
     (d / "secret.png").chmod(0)
-    script = ("import json; from rayinit import images; "
+    script = ("import json; from rayinit.stages import images; "
               "s = images.main(images.confs['fast'], 'in', 'tmp/work'); print(json.dumps(s.skipped))")
     out = without_override(["-c", script], tmp_path)
     assert out.returncode == 0, out.stderr
@@ -244,7 +245,7 @@ def json_readers(tmp_path: Path):
     return {
         "transforms.json": read_transforms,
         "cameras.json": read_cameras_json,
-        "bboxes.json": lambda p: images.read_bboxes(p, files),
+        "bboxes.json": lambda p: read_bboxes(p, files),
         "model.json": lambda p: load_model(p.with_suffix(".safetensors")),
     }
 
@@ -284,7 +285,7 @@ def test_true_is_not_a_number(tmp_path):
         read_cameras_json(tmp_path / "cameras.json")
     (tmp_path / "b.json").write_text(json.dumps([[True, 0, 5, 5]]))
     with pytest.raises(ValueError, match="box 0"):
-        images.read_bboxes(tmp_path / "b.json", [Path("a.png")])
+        read_bboxes(tmp_path / "b.json", [Path("a.png")])
 
 
 def test_boxes_far_outside_the_image_are_refused(tmp_path, capsys):
@@ -479,7 +480,7 @@ def test_convert_warns_when_the_images_are_not_where_the_paths_point(tmp_path, c
 def test_pycolmap_logs_nothing_and_leaves_no_log_files(tmp_path):
     photo_folder(tmp_path / "in")
     (tmp_path / "tmp").mkdir()
-    script = ("from rayinit import images, sfm; s = images.main(images.confs['fast'], 'in', 'work'); "
+    script = ("from rayinit.stages import images, sfm; s = images.main(images.confs['fast'], 'in', 'work'); "
               "r = sfm.main(sfm.confs['fast'], s, 'work/sfm'); print('registered', r.n_registered)")
     env = {**os.environ, "TMPDIR": str(tmp_path / "tmp"), "OMP_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True,
@@ -738,7 +739,7 @@ def test_a_huge_junk_file_is_refused_before_it_is_read(tmp_path):
         os.truncate(d / name, 2 << 30)
     # peak memory from VmHWM: ru_maxrss of a child keeps the high-water mark of the (pytest) process it
     # was forked from
-    script = ("import json, re; from rayinit import images; "
+    script = ("import json, re; from rayinit.stages import images; "
               "s = images.main(images.confs['fast'], 'in', 'work'); "
               "peak = int(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read())[1]); "
               "print(json.dumps([s.skipped, peak]))")

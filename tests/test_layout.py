@@ -9,12 +9,6 @@ PACKAGE = ROOT / "rayinit"
 MAX_LINES = 80
 REASON = "# long:"
 
-# being rewritten on another branch; remove when merged
-EXCLUDED = {
-    "rayinit/io/colmap.py",
-    "rayinit/solution.py",
-    "rayinit/data/scene_dataset.py",
-}
 
 
 def long_functions(source: str, max_lines: int = MAX_LINES) -> list[tuple[int, str, int]]:
@@ -53,8 +47,6 @@ def test_no_long_functions():
     offenders = []
     for path in sorted(PACKAGE.rglob("*.py")):
         relative = path.relative_to(ROOT).as_posix()
-        if relative in EXCLUDED:
-            continue
         for line, name, length in long_functions(path.read_text()):
             offenders.append(f"{relative}:{line} {name} {length} lines")
     assert not offenders, (
