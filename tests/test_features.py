@@ -19,9 +19,8 @@ import pytest
 
 from rayinit import metrics, run, synth
 from rayinit.data.synthetic import synthesize
-from rayinit.epipolar import fundamental_matrix
+from rayinit.epipolar import fundamental_matrix, sampson_distances
 from rayinit.stages import features, images, sfm
-from rayinit.stages.refine import sampson_distances
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"

@@ -454,7 +454,8 @@ def test_guided_refinement_keeps_the_start_that_fits_the_matches(tmp_path, monke
         (d / name).symlink_to(base / "images" / name)
     gt = read_scene(base / "transforms.json")
     monkeypatch.setattr(fallback, "predict", wrong_prediction(oracle(gt, deg=0.0), start))
-    conf = {**run.confs["fast"], "matches": {**run.confs["fast"]["matches"], "num_threads": 1}}
+    fast = run.confs["fast"]["fallback"]
+    conf = {**run.confs["fast"], "fallback": {**fast, "matches": {**fast["matches"], "num_threads": 1}}}
     report = run.main(d, tmp_path / "out", mode="rays", guidance="final", conf=conf)
     fits = report["prediction"]["guidance"]["refined_from"]
     within = fits["matches_within_px"]
