@@ -22,6 +22,7 @@ from rayinit.scene import CAMERA_MODELS, Cameras, Scene
 READABLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")  # smallest first
 _FREE_DIST = {"SIMPLE_PINHOLE": 0, "PINHOLE": 0, "SIMPLE_RADIAL": 1, "RADIAL": 2, "OPENCV": 4}
 _ONE_FOCAL = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
+MAX_SIDE = 2**31  # image sides a model may state: pycolmap holds any 64-bit size, rayinit's arrays int64
 
 
 def _holds(model: str, K: np.ndarray, dist: np.ndarray) -> bool:
@@ -62,7 +63,7 @@ def camera_intrinsics(camera: pycolmap.Camera, what: str = "COLMAP model"
 def posed_cameras(rec: pycolmap.Reconstruction, what: str = "COLMAP model") -> tuple[list[str], Cameras]:
     """The posed images of a pycolmap model, sorted by name: their names and cameras (world-to-camera OpenCV,
     K in the model's pixels, distortion, rayinit model, size); ValueError naming ``what`` for an unreadable
-    camera model."""
+    camera model or an image size below 1 or from MAX_SIDE up."""
     posed = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
     poses = np.array([im.cam_from_world().matrix() for im in posed]).reshape(-1, 3, 4)
     K, dist, models = np.zeros((len(posed), 3, 3)), np.zeros((len(posed), 4)), []
@@ -70,6 +71,10 @@ def posed_cameras(rec: pycolmap.Reconstruction, what: str = "COLMAP model") -> t
         K[k], dist[k], model = camera_intrinsics(rec.cameras[im.camera_id], what)
         models.append(model)
     sizes = [[rec.cameras[im.camera_id].width, rec.cameras[im.camera_id].height] for im in posed]
+    for im, (w, h) in zip(posed, sizes, strict=True):
+        if not (0 < w < MAX_SIDE and 0 < h < MAX_SIDE):
+            raise ValueError(f"{what}: camera {im.camera_id} (image {im.name}) has size {w} x {h} pixels; "
+                             f"each side must be 1 to {MAX_SIDE - 1}")
     return [im.name for im in posed], Cameras(poses[:, :, :3], poses[:, :, 3], K, sizes, dist, models)
 
 
