@@ -281,15 +281,20 @@ def test_colmap_models_upgraded_and_radial_read(tmp_path):
     assert s.images[0] == tmp_path / "b1.png"  # default image root: the model's parent
 
 
-def test_colmap_unsupported_model_and_broken(tmp_path):
+def _one_image_text_model(folder: Path, camera: pycolmap.Camera) -> None:
+    """A text COLMAP model in ``folder``: ``camera`` (id 1) and one posed image a.png at the origin."""
     rec = pycolmap.Reconstruction()
-    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="OPENCV_FISHEYE", width=64, height=48,
-                                                    params=[60, 60, 32, 24, 0, 0, 0, 0], camera_id=1))
+    rec.add_camera_with_trivial_rig(camera)
     rec.add_image_with_trivial_frame(pycolmap.Image(name="a.png", keypoints=np.zeros((0, 2)), camera_id=1,
                                                     image_id=1),
                                      pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)), np.zeros(3)))
-    (tmp_path / "f").mkdir()
-    rec.write_text(str(tmp_path / "f"))
+    folder.mkdir()
+    rec.write_text(str(folder))
+
+
+def test_colmap_unsupported_model_and_broken(tmp_path):
+    _one_image_text_model(tmp_path / "f", pycolmap.Camera(model="OPENCV_FISHEYE", width=64, height=48,
+                                                          params=[60, 60, 32, 24, 0, 0, 0, 0], camera_id=1))
     with pytest.raises(ValueError, match="OPENCV_FISHEYE"):
         read_colmap(tmp_path / "f")
     (tmp_path / "f" / "cameras.txt").write_text("1 PINHOLE garbage\n")
@@ -299,23 +304,17 @@ def test_colmap_unsupported_model_and_broken(tmp_path):
         read_colmap(tmp_path)
 
 
-
 @pytest.mark.parametrize("width", [0, 2**31, 2**63])
 def test_colmap_camera_size_out_of_range_is_refused(tmp_path, width):
     """A model stating an image side of 0 or one no int64 array of rayinit holds is refused by name."""
-    rec = pycolmap.Reconstruction()
-    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=64, height=48,
-                                                    params=[60, 60, 32, 24], camera_id=1))
-    rec.add_image_with_trivial_frame(pycolmap.Image(name="a.png", keypoints=np.zeros((0, 2)), camera_id=1,
-                                                    image_id=1),
-                                     pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)), np.zeros(3)))
-    (tmp_path / "f").mkdir()
-    rec.write_text(str(tmp_path / "f"))
+    _one_image_text_model(tmp_path / "f", pycolmap.Camera(model="PINHOLE", width=64, height=48,
+                                                          params=[60, 60, 32, 24], camera_id=1))
     cameras = tmp_path / "f" / "cameras.txt"
     cameras.write_text(cameras.read_text().replace("PINHOLE 64 48", f"PINHOLE {width} 48"))
     assert pycolmap.Reconstruction(str(tmp_path / "f")).cameras[1].width == width
     with pytest.raises(ValueError, match=f"camera 1 \\(image a.png\\) has size {width} x 48 pixels"):
         read_colmap(tmp_path / "f")
+
 
 CAMERA_PARAMS = {"SIMPLE_PINHOLE": [60.0, 32.0, 24.5], "PINHOLE": [60.0, 61.25, 32.0, 24.5],
                  "SIMPLE_RADIAL": [60.0, 32.0, 24.5, 0.03], "RADIAL": [60.0, 32.0, 24.5, 0.03, -0.01],

@@ -66,15 +66,16 @@ def posed_cameras(rec: pycolmap.Reconstruction, what: str = "COLMAP model") -> t
     camera model or an image size below 1 or from MAX_SIDE up."""
     posed = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
     poses = np.array([im.cam_from_world().matrix() for im in posed]).reshape(-1, 3, 4)
-    K, dist, models = np.zeros((len(posed), 3, 3)), np.zeros((len(posed), 4)), []
+    K, dist, models, sizes = np.zeros((len(posed), 3, 3)), np.zeros((len(posed), 4)), [], []
     for k, im in enumerate(posed):
-        K[k], dist[k], model = camera_intrinsics(rec.cameras[im.camera_id], what)
-        models.append(model)
-    sizes = [[rec.cameras[im.camera_id].width, rec.cameras[im.camera_id].height] for im in posed]
-    for im, (w, h) in zip(posed, sizes, strict=True):
+        camera = rec.cameras[im.camera_id]
+        K[k], dist[k], model = camera_intrinsics(camera, what)
+        w, h = camera.width, camera.height
         if not (0 < w < MAX_SIDE and 0 < h < MAX_SIDE):
             raise ValueError(f"{what}: camera {im.camera_id} (image {im.name}) has size {w} x {h} pixels; "
                              f"each side must be 1 to {MAX_SIDE - 1}")
+        models.append(model)
+        sizes.append([w, h])
     return [im.name for im in posed], Cameras(poses[:, :, :3], poses[:, :, 3], K, sizes, dist, models)
 
 
