@@ -10,6 +10,7 @@ import numpy as np
 from rayinit.conventions import camera_centers
 
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "OPENCV")
+MAX_SIDE = 2**31  # image sides (pixels) a camera may have: below it, every int64 / int32 consumer holds them
 
 
 @dataclass
@@ -30,7 +31,14 @@ class Cameras:
         n = len(self.R)
         self.t = np.asarray(self.t, dtype=np.float64).reshape(n, 3)
         self.K = np.asarray(self.K, dtype=np.float64).reshape(n, 3, 3)
-        self.sizes = np.asarray(self.sizes, dtype=np.int64).reshape(n, 2)
+        sizes = np.asarray(self.sizes).reshape(n, 2)
+        side = sizes.astype(np.float64)
+        fits = (side >= 1) & (side < MAX_SIDE)  # NaN fits nowhere
+        if not fits.all():
+            i = int(np.flatnonzero(~fits.all(axis=1))[0])
+            raise ValueError(f"camera {i} has image size {sizes[i, 0]} x {sizes[i, 1]} pixels; "
+                             f"each side must be 1 to {MAX_SIDE - 1}")
+        self.sizes = sizes.astype(np.int64)
         self.dist = np.zeros((n, 4)) if self.dist is None else np.asarray(self.dist, np.float64).reshape(n, 4)
         if self.models is None:
             self.models = [default_model(k, d) for k, d in zip(self.K, self.dist, strict=True)]

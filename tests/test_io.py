@@ -184,6 +184,7 @@ def _write_meta(path: Path, meta) -> Path:
          "last row"),
         (lambda m: {**m, "fl_x": "NaN"}, "fl_x"),
         (lambda m: {**m, "k3": 0.1}, "k3"),
+        (lambda m: {**m, "w": 2**63}, "image size must be integers 1 to 2147483647"),
     ],
 )
 def test_transforms_broken_files(tmp_path, mutate, message):
@@ -315,6 +316,15 @@ def test_colmap_camera_size_out_of_range_is_refused(tmp_path, width):
     with pytest.raises(ValueError, match=f"camera 1 \\(image a.png\\) has size {width} x 48 pixels"):
         read_colmap(tmp_path / "f")
 
+
+
+@pytest.mark.parametrize("size", [[0, 48], [64, -1], [2**31, 48], [2**63, 48], [2**64 + 5, 48], [np.nan, 48]])
+def test_cameras_refuse_image_sizes_out_of_range(size):
+    """Cameras refuse an image side below 1 or from 2**31 (no silent int64 wrap), naming the camera."""
+    eye = np.eye(3)[None]
+    with pytest.raises(ValueError, match="camera 1 has image size .* each side must be 1 to 2147483647"):
+        Cameras(np.repeat(eye, 2, 0), np.zeros((2, 3)), np.repeat(eye, 2, 0), [[64, 48], size])
+    assert Cameras(eye, np.zeros((1, 3)), eye, [[2**31 - 1, 1]]).sizes.tolist() == [[2**31 - 1, 1]]
 
 CAMERA_PARAMS = {"SIMPLE_PINHOLE": [60.0, 32.0, 24.5], "PINHOLE": [60.0, 61.25, 32.0, 24.5],
                  "SIMPLE_RADIAL": [60.0, 32.0, 24.5, 0.03], "RADIAL": [60.0, 32.0, 24.5, 0.03, -0.01],

@@ -17,12 +17,11 @@ from rayinit.conventions import intrinsics_matrix
 from rayinit.io.atomic import DiskFull, atomic_output, check_writable, free_bytes
 from rayinit.io.colmapbin import check_binary_model
 from rayinit.io.nerfstudio import check_skew
-from rayinit.scene import CAMERA_MODELS, Cameras, Scene
+from rayinit.scene import CAMERA_MODELS, MAX_SIDE, Cameras, Scene
 
 READABLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")  # smallest first
 _FREE_DIST = {"SIMPLE_PINHOLE": 0, "PINHOLE": 0, "SIMPLE_RADIAL": 1, "RADIAL": 2, "OPENCV": 4}
 _ONE_FOCAL = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
-MAX_SIDE = 2**31  # image sides a model may state: pycolmap holds any 64-bit size, rayinit's arrays int64
 
 
 def _holds(model: str, K: np.ndarray, dist: np.ndarray) -> bool:
@@ -63,7 +62,8 @@ def camera_intrinsics(camera: pycolmap.Camera, what: str = "COLMAP model"
 def posed_cameras(rec: pycolmap.Reconstruction, what: str = "COLMAP model") -> tuple[list[str], Cameras]:
     """The posed images of a pycolmap model, sorted by name: their names and cameras (world-to-camera OpenCV,
     K in the model's pixels, distortion, rayinit model, size); ValueError naming ``what`` for an unreadable
-    camera model or an image size below 1 or from MAX_SIDE up."""
+    camera model or an image size below 1 or from ``scene.MAX_SIDE`` up (named by camera id and image here,
+    where Cameras could only give its index)."""
     posed = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
     poses = np.array([im.cam_from_world().matrix() for im in posed]).reshape(-1, 3, 4)
     K, dist, models, sizes = np.zeros((len(posed), 3, 3)), np.zeros((len(posed), 4)), [], []

@@ -19,7 +19,7 @@ from PIL import Image
 from rayinit.conventions import from_opengl_c2w, intrinsics_matrix, to_opengl_c2w
 from rayinit.io.atomic import atomic_output, atomic_write_text, check_writable
 from rayinit.jsonfile import has_bool, read_json
-from rayinit.scene import Cameras, Scene
+from rayinit.scene import MAX_SIDE, Cameras, Scene
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 SUPPORTED_MODELS = (None, "OPENCV", "PINHOLE", "SIMPLE_PINHOLE")
@@ -99,8 +99,8 @@ def _frame_intrinsics(
         with Image.open(image) as img:
             w, h = img.size
     w, h = _number(w, f"{what}: w"), _number(h, f"{what}: h")
-    if w <= 0 or h <= 0 or w != int(w) or h != int(h):
-        raise ValueError(f"{what}: image size must be positive integers, got w={w}, h={h}")
+    if not (0 < w < MAX_SIDE and 0 < h < MAX_SIDE) or w != int(w) or h != int(h):
+        raise ValueError(f"{what}: image size must be integers 1 to {MAX_SIDE - 1}, got w={w}, h={h}")
     if get("fl_x") is not None:
         fx = _number(get("fl_x"), f"{what}: fl_x")
     elif get("camera_angle_x") is not None:
