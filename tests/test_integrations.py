@@ -333,6 +333,7 @@ def test_masks_in_the_pixels_of_the_upright_images(tmp_path):
 @pytest.mark.slow
 def test_real_run_then_cache_on_fox(tmp_path, shared_data, monkeypatch):
     """rayinit run on 4 fox photos through resolve, then the cache without running; load keeps all (SfM)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))  # not the user cache: it may hold this run
     photos = tmp_path / "photos"
     photos.mkdir()
     for name in FOX4:
