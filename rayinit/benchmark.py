@@ -36,7 +36,8 @@ takes; FEATURES a ``rayinit.stages.features`` conf for the kinds that match imag
               and rays
   constant    the no-information answer: one rotation and one centre for every image (its rotation
               scores are those of "all relative rotations are identity"; its centres all land on the
-              true centroid). A model below it has learned nothing usable
+              true centroid; its focal is COLMAP's default prior, 1.2 x the longer side). A model below
+              it has learned nothing usable
 The learned methods see the object boxes from the scene's masks (``masks/``) where it has them, else
 centre crops, exactly as ``rayinit run --masks`` does.
 
@@ -305,7 +306,7 @@ def _learned(method: Method, image_set, work: Path, run_conf: dict, seed: int) -
 
     kind = "regression" if method.kind in ("regression", "rt") else "diffusion"
     pred = fallback.predict(image_set, model=_model(method.model), method=kind, seed=seed)[0]
-    return pred["R"], pred["t"], np.ones(len(image_set), bool), {}
+    return pred["R"], pred["t"], np.ones(len(image_set), bool), {"K": original_K(image_set, pred["K"])}
 
 
 _VIEWS: dict[tuple[str, int], object] = {}
@@ -388,22 +389,64 @@ def _sfm(method: Method, image_set, work: Path, conf: dict, shared: dict) -> tup
     result = sfm.map_database(conf, image_set, database, database.parent)
     sol = result.solution
     extra = {"registered": int(sol.posed.sum()), "models": result.n_models, "strategy": result.strategy,
-             "seconds": round(db_seconds + time.perf_counter() - t0, 3)}
+             "K": original_K(image_set, sol.K), "seconds": round(db_seconds + time.perf_counter() - t0, 3)}
     return sol.R, sol.t, sol.posed, extra
 
 
-def read_posed(out_dir: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World-to-camera OpenCV (R, t) of the images ``names`` from ``out_dir/transforms.json`` (as a
-    ``rayinit run`` wrote it), and ``valid``: False (identity pose) where the file has no frame."""
+def read_posed(out_dir: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """World-to-camera OpenCV (R, t) and K (pixels of the input images) of the images ``names`` from
+    ``out_dir/transforms.json`` (as a ``rayinit run`` wrote it), and ``valid``: False (identity pose and
+    K) where the file has no frame."""
     from rayinit.io import read_transforms
 
     result = read_transforms(out_dir / "transforms.json")
     n = len(names)
     R, t, valid = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.zeros(n, bool)
+    K = np.tile(np.eye(3), (n, 1, 1))
     for k, name in enumerate(result.names):
         j = names.index(Path(name).name)
-        R[j], t[j], valid[j] = result.cameras.R[k], result.cameras.t[k], True
-    return R, t, valid
+        R[j], t[j], K[j], valid[j] = result.cameras.R[k], result.cameras.t[k], result.cameras.K[k], True
+    return R, t, K, valid
+
+
+def original_K(image_set, K: np.ndarray) -> np.ndarray:
+    """K (N, 3, 3) in processing pixels of ``image_set`` -> pixels of its original images."""
+    scale = np.array([np.diag([*im.scale, 1.0]) for im in image_set])
+    return scale @ K
+
+
+def no_information_K(image_set) -> np.ndarray:
+    """The no-information intrinsics (pixels of the original images): COLMAP's default focal prior, 1.2 x
+    the longer side, principal point at the image centre."""
+    K = np.tile(np.eye(3), (len(image_set), 1, 1))
+    for k, im in enumerate(image_set):
+        W, H = im.size
+        K[k, 0, 0] = K[k, 1, 1] = 1.2 * max(W, H)
+        K[k, :2, 2] = W / 2, H / 2
+    return K
+
+
+def focal_errors(K: np.ndarray | None, gt_K: np.ndarray, valid: np.ndarray) -> list[float | None]:
+    """|f / f_true - 1| per image, f the mean of fx and fy (both in pixels of the same image); None where
+    the image has no pose or the method gives no K."""
+    if K is None:
+        return [None] * len(gt_K)
+    f = (K[:, 0, 0] + K[:, 1, 1]) / 2
+    f_true = (gt_K[:, 0, 0] + gt_K[:, 1, 1]) / 2
+    return [round(float(abs(a / b - 1)), 5) if ok else None
+            for a, b, ok in zip(f, f_true, valid, strict=True)]
+
+
+def focal_scores(errors: list[float | None]) -> dict:
+    """A draw's focal metrics: share of the posed images within 5 % / 10 % of the true focal, median error
+    (None where no image has a K), and the counts the report pools."""
+    e = np.array([x for x in errors if x is not None])
+    if not len(e):
+        return {"focal@5": None, "focal@10": None, "focal_med": None, "n_focal": 0, "n_focal5": 0,
+                "n_focal10": 0}
+    return {"focal@5": float(np.mean(e < 0.05)), "focal@10": float(np.mean(e < 0.10)),
+            "focal_med": float(np.median(e)), "n_focal": len(e), "n_focal5": int(np.sum(e < 0.05)),
+            "n_focal10": int(np.sum(e < 0.10))}
 
 
 def _pipeline(method: Method, images_dir: Path, masks_dir: Path | None, work: Path, run_conf: dict,
@@ -423,11 +466,11 @@ def _pipeline(method: Method, images_dir: Path, masks_dir: Path | None, work: Pa
                       unsupported="keep", guidance=method.guidance or "final", features=method.features,
                       conf=conf)
     names = sorted(p.name for p in images_dir.iterdir())
-    R, t, valid = read_posed(out, names)
+    R, t, K, valid = read_posed(out, names)
     source = {r["name"]: r["source"] for r in report["images"]}
     level = {r["name"]: (r.get("confidence") or {}).get("level") for r in report["images"]}
     sources = list(source.values())
-    return R, t, valid, {"sources": {s: sources.count(s) for s in sorted(set(sources))},
+    return R, t, valid, {"K": K, "sources": {s: sources.count(s) for s in sorted(set(sources))},
                          "strategy": report.get("sfm", {}).get("strategy"),
                          "features": report["options"]["features"],
                          "levels": [level.get(name) for name in names],
@@ -491,7 +534,7 @@ def run_draw(job: dict) -> list[dict]:
     run_conf = run.merged_conf(conf["run_conf"])
     gt = bench.scene.cameras.subset(ids)
     order = np.argsort([bench.scene.images[i].name for i in ids], kind="stable")
-    gt_R, gt_t = gt.R[order], gt.t[order]
+    gt_R, gt_t, gt_K = gt.R[order], gt.t[order], gt.K[order]
     key = [conf["seed"], job["scene_index"], job["n"], job["draw"], 23]
     seed = int(np.random.default_rng(key).integers(2**31))
     records, shared = [], {}
@@ -515,6 +558,7 @@ def run_draw(job: dict) -> list[dict]:
                 elif method.kind == "constant":
                     n = len(ids)
                     R, t, valid = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.ones(n, bool)
+                    extra = {"K": no_information_K(image_set)}
                 elif method.kind in ("colmap", "sfm"):
                     method_conf = sfm_conf(method, run_conf, seed, conf.get("sfm_threads"))
                     R, t, valid, extra = _sfm(method, image_set, work, method_conf, shared)
@@ -527,6 +571,7 @@ def run_draw(job: dict) -> list[dict]:
             valid = np.asarray(valid, bool)
             m = evaluate_cameras(R, t, gt_R, gt_t, valid=valid)
             supported = np.asarray(extra.pop("supported", valid), bool)
+            focal = focal_errors(extra.pop("K", None), gt_K, valid)
             reg = registered_scores(R, t, gt_R, gt_t, valid, supported)
             levels = extra.get("levels")
             if levels is not None:
@@ -542,6 +587,7 @@ def run_draw(job: dict) -> list[dict]:
                                      "cc_auc")},
                 "rot_errors": [round(float(e), 3) for e in m["rot_errors"]],
                 "cc_errors": [None if not np.isfinite(e) else round(float(e), 5) for e in m["cc_errors"]],
+                "focal_errors": focal, **focal_scores(focal),
                 "extra": extra, "error": error})
     return records
 

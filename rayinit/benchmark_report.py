@@ -63,6 +63,17 @@ def _wrong_share(rows: list[dict], among: str = "posed") -> float:
     return sum(r[wrong] for r in rows) / total if total else float("nan")
 
 
+def _focal(rows: list[dict]) -> dict:
+    """Pooled over the posed images of ``rows`` that have a K: the share within 5 % and 10 % of the true
+    focal and the median |f / f_true - 1| (NaN for records of a version that did not measure it)."""
+    errors = [e for r in rows for e in r.get("focal_errors") or [] if e is not None]
+    if not errors:
+        return {"focal@5": float("nan"), "focal@10": float("nan"), "focal_med": float("nan")}
+    e = np.array(errors)
+    return {"focal@5": float(np.mean(e < 0.05)), "focal@10": float(np.mean(e < 0.10)),
+            "focal_med": float(np.median(e))}
+
+
 def _value(r: dict, metric: str) -> float | None:
     """A per-draw metric of a record; ``all_supported``: every image posed with support (SfM, refined or
     guided; the SfM methods support every image they pose)."""
@@ -90,11 +101,11 @@ def by_kind(records: list[dict], labels: list[str]) -> dict:
                 "all_supported": float(np.mean([_value(r, "all_supported") for r in rows])),
                 "posed": sum(r["n_posed"] for r in rows) / sum(r["n"] for r in rows),
                 "wrong": _wrong_share(rows), "wrong_supported": _wrong_share(rows, "supported"),
-                "draws": len(rows)}
+                **_focal(rows), "draws": len(rows)}
     return out
 
 
-PAIRED = ("rot@15", "cc@0.1", "cc@0.1 reg", "all_posed", "all_supported", "wrong")
+PAIRED = ("rot@15", "cc@0.1", "cc@0.1 reg", "all_posed", "all_supported", "wrong", "focal@10")
 
 
 def paired(records: list[dict], labels: list[str], baseline: str, resamples: int = 10_000,
@@ -158,25 +169,28 @@ def kind_markdown(records: list[dict], labels: list[str], baseline: str | None) 
              "them alone, draws with >= 3 such images; all supported: draws where every image was posed "
              "with support (SfM, refined or guided: what --unsupported drop writes); posed: share of images "
              "with a pose; wrong: share of posed images more than 15 deg off (median relative-rotation error "
-             "to the other posed images); wrong supp.: the same among the supported images.",
+             "to the other posed images); wrong supp.: the same among the supported images; f@5, f@10: share "
+             "of the posed images whose focal is within 5 % / 10 % of the true one (f the mean of fx and "
+             "fy), f med: median |f / f_true - 1| (pooled over images).",
              "",
              "| kind | method | rot@15 | cc@0.1 | cc@0.1 reg | all posed | all supported | posed | wrong | "
-             "wrong supp. | s/draw | draws |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "wrong supp. | f@5 | f@10 | f med | s/draw | draws |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for kind, methods in table.items():
         for label in (x for x in labels if x in methods):
             v = methods[label]
             lines.append(f"| {kind} | {label} | {_pct(v['rot@15'])} | {_pct(v['cc@0.1'])} | "
                          f"{_pct(v['cc@0.1 reg'])} | {_pct(v['all_posed'])} | {_pct(v['all_supported'])} | "
                          f"{_pct(v['posed'])} | {_pct(v['wrong'])} | {_pct(v['wrong_supported'])} | "
+                         f"{_pct(v['focal@5'])} | {_pct(v['focal@10'])} | {_pct(v['focal_med'])} | "
                          f"{v['seconds']:.2f} | {v['draws']} |")
     if baseline and any(r["method"] == baseline for r in records):
         diffs = paired(records, labels, baseline)
         lines += ["", f"Paired differences against {baseline} (same draws; percentage points, mean "
                   "[95 % bootstrap interval over draws]):", "",
                   "| kind | method | rot@15 | cc@0.1 | cc@0.1 reg | all posed | all supported | wrong | "
-                  "draws |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+                  "f@10 | draws |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for kind, methods in diffs.items():
             for label in (x for x in labels if x in methods):
                 v = methods[label]
