@@ -9,7 +9,9 @@ One JSON line per (scene, N, draw, strategy, image): the image's ``image_stats``
 median over the other images the strategy posed of the relative-rotation error against the known
 cameras. ``--summary`` replays the rule of ``rayinit.stages.sfm_checks.decide`` on that evidence for the
 default thresholds and variants of each, and prints rot@15 over all pairs, the share of draws with
-every image posed, and how many posed images are wrong (> 15 deg).
+every image posed, how many posed images are wrong (> 15 deg) and the share of posed images whose focal
+is within 10 % of the truth (f@10; evidence collected since the intrinsics check records
+``focal_error``).
 """
 
 from __future__ import annotations
@@ -40,6 +42,19 @@ def image_errors(rot: dict[int, np.ndarray], gt_R: np.ndarray) -> dict[int, floa
     return dict(zip(ids, errors.tolist(), strict=True))
 
 
+def focal_errors(rec, image_set, gt_f: np.ndarray) -> dict[int, float]:
+    """|f / f_true - 1| of each registered image's camera (f the mean of fx, fy; the views are processed
+    at their own size, so work pixels are the pixels of the known cameras)."""
+    names = {name: i for i, name in enumerate(image_set.work_names)}
+    out = {}
+    for im in rec.images.values():
+        if im.has_pose and im.name in names:
+            K = rec.cameras[im.camera_id].calibration_matrix()
+            i = names[im.name]
+            out[i] = round(float(abs((K[0, 0] + K[1, 1]) / 2 * image_set[i].scale.mean() / gt_f[i] - 1)), 5)
+    return out
+
+
 def collect(out: Path, n_views: list[int], draws: int, seed: int, features_name: str) -> None:
     done = set()
     if out.is_file():
@@ -60,7 +75,8 @@ def collect(out: Path, n_views: list[int], draws: int, seed: int, features_name:
                         images_dir, _ = benchmark.stage_views(scene, ids, work / "input")
                         image_set = images.main(images.confs["default"], images_dir, work / "work")
                         order = np.argsort([scene.images[i].name for i in ids], kind="stable")
-                        gt_R = scene.cameras.subset(ids).R[order]
+                        gt = scene.cameras.subset(ids)
+                        gt_R, gt_f = gt.R[order], ((gt.K[:, 0, 0] + gt.K[:, 1, 1]) / 2)[order]
                         conf = {**sfm.confs["default"], "num_threads": 1, "features": features_name}
                         result = sfm.main(conf, image_set, work / "sfm", mapping=False)
                         pairs = [p for p in guidance_matches(result.database, image_set) if p.verified]
@@ -73,8 +89,10 @@ def collect(out: Path, n_views: list[int], draws: int, seed: int, features_name:
                             stats = sfm_checks.image_stats(rec, image_set, pairs)
                             rot = sfm_checks.rotations(rec, image_set)
                             errors = image_errors(rot, gt_R)
+                            focal = focal_errors(rec, image_set, gt_f)
                             rows += [{"strategy": name, "image": i, "error_deg": errors[i], **s,
-                                      "R": rot[i].round(6).tolist(), "R_true": gt_R[i].round(6).tolist()}
+                                      "focal_error": focal[i], "R": rot[i].round(6).tolist(),
+                                      "R_true": gt_R[i].round(6).tolist()}
                                      for i, s in stats.items()]
                     for row in rows:
                         log.write(json.dumps({"scene": folder.name, "n": n, "draw": d, **row}) + "\n")
@@ -96,6 +114,13 @@ def _simulate(conf: dict, draw: list[dict], n: int, order: tuple) -> tuple[str |
         if len(kept) == n:
             break
     return chosen, kept
+
+
+def _focal_score(draw: list[dict], strategy: str | None, kept: list[int]) -> tuple[int, int]:
+    """(kept images whose focal is within 10 % of the truth, kept images with a recorded focal error)."""
+    e = [r["focal_error"] for r in draw if r["strategy"] == strategy and r["image"] in kept
+         and r.get("focal_error") is not None]
+    return sum(x < 0.10 for x in e), len(e)
 
 
 def _score(draw: list[dict], strategy: str | None, kept: list[int]) -> tuple[int, int, int]:
@@ -188,6 +213,11 @@ def summary(out: Path, features_name: str) -> None:
                  for m in (30, 60, 100, 150, 300)}
     variants |= {"veto 20, 1 pair, no small rule": {"two_view_veto_deg": 20.0, "two_view_pairs": 1,
                                                     "small_model": 0}}
+    variants |= {"no intrinsics check": {"focal_ratio_default": (0.0, 1e9), "focal_ratio_exif": (0.0, 1e9),
+                                         "max_principal_offset": 1e9, "max_distortion": 1e9}}
+    variants |= {f"focal ratio {lo}-{hi}": {"focal_ratio_default": (lo, hi)}
+                 for lo, hi in ((0.2, 4.0), (0.3, 2.6), (0.4, 2.0), (0.5, 1.5))}
+    variants |= {f"max_distortion={v}": {"max_distortion": v} for v in (0.1, 0.2, 1.0, 1e9)}
     variants |= {"incremental only": {"order": ("incremental",)},
                  "incremental + fewview": {"order": ("incremental", "incremental_fewview")},
                  "global first": {"order": ("global", "global_fewview", "incremental",
@@ -195,10 +225,10 @@ def summary(out: Path, features_name: str) -> None:
     kinds = scene_kinds(load_split("train_real").root / "INDEX.md")
     names = sorted(set(kinds.values()))
     print(f"{'variant':<34} {'rot@15':>7} {'all posed':>9} {'posed':>6} {'wrong':>6} {'wrong %':>7} "
-          f"{'score':>6}  "
+          f"{'score':>6} {'f@10':>6}  "
           + "  ".join(f"{k[:12]:>12}" for k in names) + "   (rot@15 by kind)")
     for label, change in variants.items():
-        good = pairs = all_posed = posed = wrong = 0
+        good = pairs = all_posed = posed = wrong = focal_ok = focal_n = 0
         by_kind = {k: [0, 0] for k in names}
         change = {"unchecked": True} if change is None else dict(change)
         order = change.pop("order", sfm.AUTO_ORDER)
@@ -209,13 +239,16 @@ def summary(out: Path, features_name: str) -> None:
             else:
                 chosen, kept = _simulate({**base, **change}, draw, n, order)
             g, p, w = _score(draw, chosen, kept)
+            fo, fn = _focal_score(draw, chosen, kept)
+            focal_ok, focal_n = focal_ok + fo, focal_n + fn
             good, pairs, posed, wrong = good + g, pairs + n * (n - 1) // 2, posed + p, wrong + w
             by_kind[kinds[scene]][0] += g
             by_kind[kinds[scene]][1] += n * (n - 1) // 2
             all_posed += p == n
         rot, wrong_share = good / pairs, wrong / max(posed, 1)
         print(f"{label:<34} {100 * rot:7.1f} {100 * all_posed / len(draws):9.1f} {posed:6d} "
-              f"{wrong:6d} {100 * wrong_share:7.1f} {100 * (rot - wrong_share):6.1f}  "
+              f"{wrong:6d} {100 * wrong_share:7.1f} {100 * (rot - wrong_share):6.1f} "
+              f"{100 * focal_ok / max(focal_n, 1):6.1f}  "
               + "  ".join(f"{100 * g / max(t, 1):12.1f}" for g, t in by_kind.values()))
 
 

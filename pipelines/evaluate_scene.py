@@ -6,10 +6,11 @@
 SCENE: anything ``rayinit convert`` reads (transforms.json, a COLMAP model or workspace, an LLFF folder,
 a cameras.json scene such as shared/data/train_real/*). The views are ``start, start + stride, ...``
 (stride 0: spread evenly over the sequence); the scene's masks, if any, give the object boxes.
-Printed: per image its source and the median relative-rotation error of its pairs with the other
-views, then rotation accuracy @5/15/30 deg and camera-centre accuracy @0.05/0.1 (CO3D protocol,
-``rayinit.metrics.evaluate_cameras``); images without a pose count as failures. Exit codes and clean-up as
-``rayinit run`` (``rayinit.cli.guarded``, ``rayinit.workspace.session``).
+Printed: per image its source, the median relative-rotation error of its pairs with the other views and
+its focal error (|f / f_true - 1|), then rotation accuracy @5/15/30 deg and camera-centre accuracy
+@0.05/0.1 (CO3D protocol, ``rayinit.metrics.evaluate_cameras``); images without a pose count as
+failures. Exit codes and clean-up as ``rayinit run`` (``rayinit.cli.guarded``,
+``rayinit.workspace.session``).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from rayinit import cli, run, workspace
-from rayinit.benchmark import read_posed, stage_views
+from rayinit.benchmark import focal_errors, read_posed, stage_views
 from rayinit.data.scene_dataset import masks_beside
 from rayinit.io import read_scene
 from rayinit.metrics import evaluate_cameras, pair_indices
@@ -45,18 +46,20 @@ def main(scene_path: Path, views: int = 8, stride: int = 0, start: int = 0, outp
         images, masks = stage_views(scene, idx, tmp)
         out = Path(output) if output is not None else tmp / "out"
         report = run.main(images, out, masks=masks, **options)
-        R, t, valid = read_posed(out, names)
+        R, t, K, valid = read_posed(out, names)
     gt = scene.cameras.subset(idx)
     metrics = evaluate_cameras(R, t, gt.R, gt.t, valid=valid)
+    focal = focal_errors(K, gt.K, valid)
     sources = {r["name"]: r["source"] for r in report["images"]}
     pi, pj = pair_indices(len(idx))
-    print(f"{'image':<28} {'source':<8} {'median rel. rotation error':>27}")
+    print(f"{'image':<28} {'source':<8} {'median rel. rotation error':>27} {'focal error':>12}")
     for k, name in enumerate(names):
         err = metrics["rot_errors"][(pi == k) | (pj == k)]
-        print(f"{name:<28} {sources.get(name, 'none'):<8} {np.median(err):>23.2f} deg")
+        f = "-" if focal[k] is None else f"{100 * focal[k]:.1f} %"
+        print(f"{name:<28} {sources.get(name, 'none'):<8} {np.median(err):>23.2f} deg {f:>12}")
     print(" ".join(f"{key} {metrics[key]:.2f}" for key in ("rot@5", "rot@15", "rot@30", "cc@0.05", "cc@0.1"))
           + f" ({metrics['n_valid']}/{metrics['n_cameras']} posed, {report['timings']['total']:.1f} s)")
-    return {"metrics": metrics, "report": report, "names": names}
+    return {"metrics": metrics, "report": report, "names": names, "focal_errors": focal}
 
 
 if __name__ == "__main__":

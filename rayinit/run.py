@@ -154,12 +154,13 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
          bboxes: str | Path | None = None, masks: str | Path | None = None, model: str = "default",
          method: str = "diffusion", samples: int = 1, device: str = "cpu", seed: int = 0, text: bool = False,
          overwrite: bool = False, unsupported: str = "drop", guidance: str = "final",
-         steps: int | None = None, features: str | None = None, conf: str | dict = "default") -> dict:
+         steps: int | None = None, features: str | None = None, camera: str | None = None,
+         conf: str | dict = "default") -> dict:
     """The whole pipeline (module docstring) from IMAGES_DIR to OUT_DIR. Returns the report (as written to
     report.json). Raises ValueError / FileNotFoundError / FileExistsError with a one-line message."""
     conf = configure(conf, mode=mode, sfm_strategy=sfm_strategy, refine_poses=refine_poses, model=model,
                      method=method, samples=samples, device=device, seed=seed, guidance=guidance,
-                     steps=steps, features=features, unsupported=unsupported)
+                     steps=steps, features=features, unsupported=unsupported, camera=camera)
     check_inputs(images_dir, out_dir, overwrite, text, mode, model, device)
     timings: dict[str, float] = {}
     t_run = time.perf_counter()
@@ -169,7 +170,8 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                                 "masks": str(masks) if masks else None, "model": str(model),
                                 "method": method, "samples": samples, "device": device, "seed": seed,
                                 "unsupported": unsupported, "guidance": guidance,
-                                "steps": conf["fallback"]["predict"]["steps"], "features": features}}
+                                "steps": conf["fallback"]["predict"]["steps"], "features": features,
+                                "camera": conf["images"]["camera"]}}
     with workspace.session() as work:
         t0 = time.perf_counter()  # 1. images
         image_set = images.main(conf["images"], images_dir, work / "images", bboxes=bboxes, masks=masks)
@@ -207,7 +209,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
 
 def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_poses: bool, model: str,
               method: str, samples: int, device: str, seed: int, guidance: str, steps: int | None,
-              features: str | None, unsupported: str) -> dict:
+              features: str | None, unsupported: str, camera: str | None = None) -> dict:
     """The run's conf per stage: ``conf`` (a name of ``confs`` or overrides) with the command line's
     options; ValueError naming a bad option."""
     if mode not in MODES:
@@ -227,7 +229,11 @@ def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_p
         raise ValueError(f"--steps must be a non-negative integer, got {steps!r}")
     if sfm_strategy is not None and sfm_strategy not in sfm.STRATEGY_NAMES:
         raise ValueError(f"--sfm must be one of {', '.join(sfm.STRATEGY_NAMES)}, got {sfm_strategy!r}")
+    if camera is not None and camera not in images.CAMERA_MODES:
+        raise ValueError(f"--camera must be one of {', '.join(images.CAMERA_MODES)}, got {camera!r}")
     conf = merged_conf(conf)
+    if camera is not None:
+        conf["images"]["camera"] = camera
     conf["sfm"]["seed"] = seed
     if sfm_strategy is not None:
         conf["sfm"]["strategy"] = sfm_strategy
@@ -347,6 +353,12 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         help="SfM mapping strategy (default auto: the checked choice; see above)")
     parser.add_argument("--features", choices=features_stage.NAMES, default=None,
                         help=features_stage.HELP)
+    parser.add_argument("--camera", choices=images.CAMERA_MODES, default="auto",
+                        help="which images share one camera (intrinsics) in SfM, refinement and the outputs: "
+                        "auto (default): images of the same size with the same EXIF make, model and focal, "
+                        "or the same size and no EXIF; shared: every image (one size needed); per-image: a "
+                        "camera each (photos from many cameras). With few views a free focal per image is "
+                        "barely fixed by the geometry (README, 'Intrinsics')")
     parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                         help="bundle-adjust predicted poses on the matches (default: on)")
     boxes = parser.add_mutually_exclusive_group()
@@ -405,7 +417,7 @@ def run(args: argparse.Namespace) -> int:
                       masks=args.masks, model=args.model, method=args.method, samples=args.samples,
                       device=args.device, seed=args.seed, text=args.text, overwrite=args.overwrite,
                       unsupported=args.unsupported, guidance=args.guidance, steps=args.steps,
-                      features=args.features, conf="fast" if args.fast else "default")
+                      features=args.features, camera=args.camera, conf="fast" if args.fast else "default")
     except (RuntimeError, OSError) as err:
         if isinstance(err, (FileNotFoundError, FileExistsError)):
             raise

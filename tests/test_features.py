@@ -92,7 +92,8 @@ def test_keypoints_and_matches_round_trip_through_pycolmap(tmp_path, rendered):
                             {(names[0], names[1]): m01, (names[2], names[1]): m21})
     db = pycolmap.Database.open(str(tmp_path / "db.db"))
     try:
-        assert db.num_images() == 3 and db.num_cameras() == 3
+        # three views of one size without EXIF: one camera (images.group_cameras, --camera auto)
+        assert db.num_images() == 3 and db.num_cameras() == 1
         for n in names:
             np.testing.assert_allclose(db.read_keypoints(ids[n])[:, :2], kp[n], atol=1e-4)
             camera = db.read_camera(db.read_image(ids[n]).camera_id)

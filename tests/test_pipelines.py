@@ -105,7 +105,7 @@ def _cameras(out: Path) -> tuple[list[bool], np.ndarray, np.ndarray]:
     report = json.loads((out / "report.json").read_text())
     meta = json.loads((out / "transforms.json").read_text())
     c2w = np.array([f["transform_matrix"] for f in meta["frames"]])
-    K = np.array([[f["fl_x"], f["fl_y"], f["cx"], f["cy"]] for f in meta["frames"]])
+    K = np.array([[f.get(k, meta.get(k)) for k in ("fl_x", "fl_y", "cx", "cy")] for f in meta["frames"]])
     return [r["written"] for r in report["images"]], c2w, K
 
 

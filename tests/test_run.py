@@ -86,8 +86,13 @@ def validate_outputs(out: Path, names: list[str]) -> dict:
         with Image.open(p) as img:
             assert ImageOps.exif_transpose(img).size == img.size == (w, h)  # upright, no EXIF rotation left
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
-    assert rec.num_reg_images() == len(names) == rec.num_cameras()
+    assert rec.num_reg_images() == len(names)
     by_name = {im.name: im for im in rec.images.values()}
+    cameras: dict[int, set[int]] = {}  # report.json's camera group -> COLMAP camera ids of its images
+    for r in posed:
+        cameras.setdefault(r["camera"], set()).add(by_name[r["name"]].camera_id)
+    assert all(len(ids) == 1 for ids in cameras.values()), cameras  # one camera per group
+    assert rec.num_cameras() == len(set().union(*cameras.values()))
     for i, name in enumerate(names):
         pose = by_name[name].cam_from_world().matrix()
         assert np.allclose(pose[:, :3], scene.cameras.R[i], atol=1e-6)
@@ -486,17 +491,18 @@ def test_choose_start_needs_a_clear_gain_and_a_supported_image():
 
 
 def test_a_wrong_exif_focal_is_tried_once_without(tmp_path, caplog):
-    """Copies of 4 fox photos whose EXIF says FocalLengthIn35mmFilm = 2000 mm (the truth is about 24 mm):
-    with that prior SfM poses none of them; rayinit tries once more with COLMAP's default (1.2 x the
-    longer side), keeps the run that poses more, and says in report.json and the log which prior it
-    used. The focal written is then near the true one, not 2000 / 36 x the longer side."""
+    """Copies of 4 fox photos whose EXIF says FocalLengthIn35mmFilm = 77 mm (plausible, but the truth is
+    about 26 mm): with that prior SfM poses none of them; rayinit tries once more with COLMAP's default
+    (1.2 x the longer side), keeps the run that poses more, and says in report.json and the log which
+    prior it used. The focal written is then near the true one, not 77 / 36 x the longer side. (A 2000 mm
+    tag is refused by the EXIF reader itself: tests/test_intrinsics.py.)"""
     base = need_shared("fox")
     d = tmp_path / "in"
     d.mkdir()
     for name in FOX6[:4]:
         with Image.open(base / "images" / name) as img:
             exif = img.getexif()
-            exif.get_ifd(0x8769)[0xA405] = 2000
+            exif.get_ifd(0x8769)[0xA405] = 77
             img.save(d / name, quality=95, exif=exif.tobytes())
     caplog.set_level("INFO", logger="rayinit")
     report = run.main(d, tmp_path / "out", mode="sfm", conf="fast")

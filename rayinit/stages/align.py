@@ -16,10 +16,12 @@ world, so a similarity X_sfm = s Q X_pred + T is fitted on the images both have:
 - fewer than 2: no similarity (SfM gives no scale); the prediction is used alone.
 
 Intrinsics of the placed images, first that applies (conf ``intrinsics="default"``): SfM registered
-images of the same size -> the median of their pinhole intrinsics (usually the same camera); the file
-has an EXIF 35 mm focal -> that focal, centred principal point; the predicted focal is plausible
-(within ``focal_range`` times the longer side) -> the prediction's K; else COLMAP's prior, 1.2 x the
-longer side, centred. (An untrained or early model's focal is the weakest of these, and the
+images of the same camera group (``InputImage.camera``; with one camera per image: of the same size)
+-> the median of their pinhole intrinsics (a shared camera: its intrinsics, "sfm"); the file has an
+EXIF 35 mm focal -> that focal, centred principal point; the median of the predicted focals of the
+group's placed images is plausible (within ``focal_range`` times the longer side) -> that focal with
+the group's median principal point; else COLMAP's prior, 1.2 x the longer side, centred. Images of one
+group so share one K. (An untrained or early model's focal is the weakest of these, and the
 refinement holds intrinsics fixed.) Where K was replaced, the rotation is re-fitted to the predicted
 rays under that K (``geometry.rays_to_cameras_fixed_K``). ``intrinsics="predicted"`` keeps the
 prediction's K.
@@ -126,28 +128,40 @@ def _plausible_focal(K: np.ndarray, size: tuple[int, int], focal_range: tuple[fl
 
 
 def choose_intrinsics(conf: dict, prediction: dict, image_set, sfm: Solution | None,
-                      place: np.ndarray) -> tuple[np.ndarray, list[str]]:
-    """K (N, 3, 3) work pixels for the images in ``place`` (bool mask) per the module rules, and the rule
-    used per image ("sfm", "exif", "predicted", "prior")."""
-    K = np.array(prediction["K"], dtype=np.float64, copy=True)
+                      place: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """K (N, 3, 3) work pixels and distortion (N, 4) for the images in ``place`` (bool mask) per the
+    module rules (distortion: that of the group's SfM camera, else none), and the rule used per image
+    ("sfm", "exif", "predicted", "prior")."""
+    predicted = np.array(prediction["K"], dtype=np.float64)
+    K = predicted.copy()
+    dist = np.zeros((len(image_set), 4))
     how = ["predicted"] * len(image_set)
+    if conf["intrinsics"] == "predicted":
+        return K, dist, how
     sizes = [tuple(im.work_size) for im in image_set]
+    groups = [getattr(im, "camera", i) for i, im in enumerate(image_set)]
+    singles = len(set(groups)) == len(groups)
+    posed = np.flatnonzero(sfm.posed) if sfm is not None else np.zeros(0, int)
     for i in np.flatnonzero(place):
-        if conf["intrinsics"] == "predicted":
-            continue
-        same = [j for j in np.flatnonzero(sfm.posed) if sizes[j] == sizes[i]] if sfm is not None else []
+        same = [j for j in posed if (sizes[j] == sizes[i] if singles else groups[j] == groups[i])]
         W, H = sizes[i]
         exif = getattr(image_set[i], "exif_focal", None)
+        members = [j for j in np.flatnonzero(place) if groups[j] == groups[i]]
+        f_pred = float(np.median([(predicted[j, 0, 0] + predicted[j, 1, 1]) / 2 for j in members]))
         if same:
             fx, fy = np.median(sfm.K[same, 0, 0]), np.median(sfm.K[same, 1, 1])
             cx, cy = np.median(sfm.K[same, 0, 2]), np.median(sfm.K[same, 1, 2])
             K[i], how[i] = intrinsics_matrix(fx, fy, cx, cy)[0], "sfm"
+            dist[i] = np.median(sfm.dist[same], axis=0)
         elif exif is not None:
             K[i], how[i] = intrinsics_matrix(exif, exif, W / 2, H / 2)[0], "exif"
-        elif not _plausible_focal(K[i], sizes[i], conf["focal_range"]):
+        elif _plausible_focal(np.diag([f_pred, f_pred, 1.0]), sizes[i], conf["focal_range"]):
+            cx, cy = np.median(predicted[members, 0, 2]), np.median(predicted[members, 1, 2])
+            K[i] = intrinsics_matrix(f_pred, f_pred, cx, cy)[0]
+        else:
             f = 1.2 * max(W, H)
             K[i], how[i] = intrinsics_matrix(f, f, W / 2, H / 2)[0], "prior"
-    return K, how
+    return K, dist, how
 
 
 def _refit_rotations(prediction: dict, K: np.ndarray, which: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -180,7 +194,7 @@ def merge(conf: dict, prediction: dict, image_set, sfm: Solution | None = None) 
     registered = sfm.posed if sfm is not None else np.zeros(n, dtype=bool)
     use_sfm = int(registered.sum()) >= 2
     place = ~registered if use_sfm else np.ones(n, dtype=bool)
-    K, how = choose_intrinsics(conf, prediction, image_set, sfm if use_sfm else None, place)
+    K, dist, how = choose_intrinsics(conf, prediction, image_set, sfm if use_sfm else None, place)
     refit = place & np.array([h != "predicted" for h in how]) if conf["refit_rotation"] else np.zeros(n, bool)
     R_pred, t_pred = _refit_rotations(prediction, K, refit)
     info: dict = {"intrinsics": {image_set[i].name: how[i] for i in np.flatnonzero(place)}}
@@ -198,7 +212,7 @@ def merge(conf: dict, prediction: dict, image_set, sfm: Solution | None = None) 
         R_al, t_al = R_pred, t_pred
         info["alignment"] = None
     for i in np.flatnonzero(place):
-        sol.R[i], sol.t[i], sol.K[i], sol.dist[i] = R_al[i], t_al[i], K[i], 0.0
+        sol.R[i], sol.t[i], sol.K[i], sol.dist[i] = R_al[i], t_al[i], K[i], dist[i]
         sol.sources[i] = "rays"
         sol.observations[i], sol.errors[i] = 0, np.nan
     sol.info = {**sol.info, "merge": info}

@@ -10,16 +10,19 @@ OUT_DIR holds
   COLMAP workspace that can be moved or shared, tools that ignore EXIF see the pixels the poses
   describe, and nothing done to OUT_DIR can touch the photos (copies, not links: sparse sets are small).
 - ``transforms.json``: nerfstudio (camera-to-world, OpenGL axes), ``file_path`` "images/<name>",
-  intrinsics per frame where they differ, ``ply_file_path`` "points3D.ply" where there are points, an
+  intrinsics at the top level where every written image shares one camera, per frame where they differ,
+  ``ply_file_path`` "points3D.ply" where there are points, an
   identity ``applied_transform`` (3 x 4: the poses are in rayinit's world, not re-oriented as
   ``ns-process-data`` does) and instant-ngp's region keys (``ngp_region``): ``aabb`` (the box to model)
   and ``aabb_scale`` (a power of two, the region around it that holds the cameras).
-- ``sparse/0/``: COLMAP binary model (``--text``: also the .txt files), one camera per image, all
+- ``sparse/0/``: COLMAP binary model (``--text``: also the .txt files), one camera per camera group, all
   keypoints of the processing copies scaled to the original pixels, tracks of the final points.
 - ``points3D.ply``: the sparse points with colours (only written when there are points).
 - ``report.json``: per image (every one, written or not) name, source, ``confidence`` (level and its
-  numbers, ``rayinit.stages.confidence``), ``written``, pose, intrinsics, reprojection error (original
-  pixels), observations; stage timings; versions; what was skipped and why.
+  numbers, ``rayinit.stages.confidence``), ``written``, pose, intrinsics, ``camera`` (its camera group)
+  and ``focal_prior`` (where its camera's focal started from), reprojection error (original pixels),
+  observations; ``cameras``: which images share a camera; stage timings; versions; what was skipped and
+  why.
 - ``cameras.png`` (Pillow) and ``cameras.html`` (plotly.js embedded, works offline):
   camera frustums of every posed image coloured by confidence (legend: count per level, how many
   were left out), the points, and the input thumbnails.
@@ -111,9 +114,10 @@ def copy_images(image_set: ImageSet, index: np.ndarray, dest: Path, quality: int
 
 
 def colmap_model(solution: Solution, image_set: ImageSet, index: np.ndarray) -> pycolmap.Reconstruction:
-    """A pycolmap model in original pixels (world-to-camera OpenCV): one camera and image per posed image
-    (ids 1..), the keypoints of the solution's model scaled to the original pixels, its points and tracks
-    (those still seen by >= 2 exported images)."""
+    """A pycolmap model in original pixels (world-to-camera OpenCV): one image per posed image (ids 1..),
+    one camera per distinct intrinsics (a camera group shares one K: one camera), the keypoints of the
+    solution's model scaled to the original pixels, its points and tracks (those still seen by >= 2
+    exported images)."""
     src = solution.reconstruction
     src_images = {im.name: im for im in src.images.values()} if src is not None else {}
     keypoints, new_ids = [], {}
@@ -126,7 +130,8 @@ def colmap_model(solution: Solution, image_set: ImageSet, index: np.ndarray) -> 
             new_ids[old.image_id] = k + 1
         keypoints.append(xy)
     rec = cameras_to_reconstruction([image_set[i].name for i in index],
-                                    original_cameras(solution, image_set, index), keypoints, model="PINHOLE")
+                                    original_cameras(solution, image_set, index), keypoints, model="PINHOLE",
+                                    shared=True)
     if src is not None:
         for pid in sorted(src.point3D_ids()):
             point = src.points3D[pid]
@@ -169,6 +174,28 @@ IDENTITY_3X4 = np.eye(4)[:3].tolist()
 # report
 
 
+def focal_prior(image) -> dict:
+    """The focal prior an image's camera started from: "source" ("exif" / "default"), the focal in pixels
+    of the original, the EXIF 35 mm value used, and why a focal tag of the file was not used."""
+    out = {"source": image.focal_prior, "focal_px": float(image.prior_focal * np.mean(image.scale))}
+    if image.focal_35mm:
+        out["exif_35mm"] = image.focal_35mm
+    if image.exif_note:
+        out["exif_ignored"] = image.exif_note
+    return out
+
+
+def camera_groups(solution: Solution, image_set: ImageSet, write: np.ndarray) -> list[dict]:
+    """One record per camera group (``InputImage.camera``): its number (1, 2, ...; report.json's per-image
+    "camera"), its images, and which of them are written."""
+    groups: dict[int, list[int]] = {}
+    for i, image in enumerate(image_set):
+        groups.setdefault(image.camera, []).append(i)
+    return [{"camera": g + 1, "images": [image_set[i].name for i in members],
+             "written": [image_set[i].name for i in members if write[i]]}
+            for g, members in sorted(groups.items())]
+
+
 def image_records(solution: Solution, image_set: ImageSet, write: np.ndarray,
                   levels: list[confidence.Confidence | None]) -> list[dict]:
     """One report entry per image (posed or not): source, confidence (``levels``, None unposed), whether
@@ -181,7 +208,8 @@ def image_records(solution: Solution, image_set: ImageSet, write: np.ndarray,
     for i, image in enumerate(image_set):
         rec: dict[str, Any] = {"name": image.name, "source": solution.sources[i],
                                "confidence": levels[i].record() if levels[i] else None,
-                               "written": bool(write[i]), "width": image.size[0], "height": image.size[1]}
+                               "written": bool(write[i]), "width": image.size[0], "height": image.size[1],
+                               "camera": image.camera + 1, "focal_prior": focal_prior(image)}
         if solution.posed[i]:
             cam = original_cameras(solution, image_set, np.array([i]))
             scale = float(np.mean(image.scale))
@@ -308,8 +336,10 @@ def captions(solution: Solution, image_set: ImageSet, write: np.ndarray,
     for i, image in enumerate(image_set):
         err = solution.errors[i] * float(np.mean(image.scale))
         detail = f"{err:.2f} px" if np.isfinite(err) else "no points"
+        shared = sum(im.camera == image.camera for im in image_set) > 1
+        camera = f"cam {image.camera + 1}" + (" (shared)" if shared else "")
         out.append((f"{i}: {image.name}" + ("" if write[i] else " (left out)"),
-                    f"{confidence.describe(conf_all[i])}, {detail}"))
+                    f"{confidence.describe(conf_all[i])}, {detail}, {camera}"))
     return out
 
 
@@ -465,6 +495,7 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
             plot_png(tmp / "cameras.png", solution, image_set, conf, write, levels)
             plot_html(tmp / "cameras.html", solution, image_set, conf, write, levels)
         report.update({"images": image_records(solution, image_set, write, levels),
+                       "cameras": camera_groups(solution, image_set, write),
                        "skipped": image_set.skipped,
                        "warnings": image_set.warnings, "points": len(ids),
                        "convention": "R, t world-to-camera (x_cam = R x_world + t), OpenCV camera axes (x "

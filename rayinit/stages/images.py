@@ -19,8 +19,16 @@ Rules (each one tested):
 - EXIF orientation is applied: every stage sees the image upright, as a viewer shows it, and the
   reported poses and intrinsics are in the pixels of that upright original. Outputs hold upright
   copies (``export``), so downstream tools need not know about EXIF.
-- The EXIF 35 mm equivalent focal length, where a file has one, is kept (``InputImage.exif_focal``):
-  it is the focal prior of SfM and of images placed by the learned prediction.
+- The focal prior (``InputImage.prior_focal``, ``focal_prior``): the EXIF 35 mm equivalent focal length
+  (``FocalLengthIn35mmFilm``, read by ``read_exif`` from the Exif IFD or, where some writers put it,
+  IFD0) where it lies within ``EXIF_FOCAL_RANGE_MM``, else COLMAP's 1.2 x the longer side. A tag outside
+  the range, or EXIF that cannot be parsed, is not used and named in a warning (``InputImage.exif_note``).
+  Later stages give this prior to pycolmap explicitly (they never let pycolmap read EXIF of its own).
+- Cameras (``--camera``, ``group_cameras``): images that come from one camera share one camera model.
+  ``auto``: images of the same size with the same EXIF make, model and 35 mm focal (or the same size and
+  no such EXIF) form one group; ``shared``: every image of one size in one group (images of several
+  sizes are an error); ``per-image``: a camera per image. ``InputImage.camera`` is the group (0, 1, ...
+  in order of first image).
 - Grayscale, palette, 16-bit and RGBA/LA images are supported: processing copies are 8-bit RGB,
   transparency composited on white.
 - Images whose longer side exceeds ``max_size`` are downscaled for processing (SfM, prediction,
@@ -57,6 +65,12 @@ log = logging.getLogger("rayinit")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 SYMLINK_FORMATS = ("JPEG", "PNG")  # formats the SfM reader takes as they are (no copy needed)
 EXIF_ORIENTATION = 0x0112
+EXIF_IFD, FOCAL_35MM, MAKE, MODEL = 0x8769, 0xA405, 0x010F, 0x0110
+# 35 mm equivalent focal lengths (mm) rayinit takes as a prior: 10 mm is a fisheye's, 1000 mm a long
+# telephoto's; a tag outside (0, 65535, a 2000 mm "equivalent" of a mis-set writer) is ignored, named
+EXIF_FOCAL_RANGE_MM = (10.0, 1000.0)
+DEFAULT_FOCAL = 1.2  # COLMAP's focal prior without EXIF, times the longer side
+CAMERA_MODES = ("auto", "shared", "per-image")
 MIN_SIDE = 16  # px, shorter side of a processing copy
 MIN_BOX_SIDE = 4  # px of the stored image, shorter side of an object box (--bboxes)
 # a file larger than its pixels at this many bytes each (RGBA, 16 bits) plus this much metadata is junk
@@ -65,11 +79,14 @@ SLACK_BYTES = 64 << 20
 
 confs = {
     # max_size: longer side of the processing copies; max_pixels: refuse larger images (memory)
-    "default": {"max_size": 1600, "max_pixels": 250_000_000, "duplicates": "skip", "boxes_frame": "stored"},
-    "fast": {"max_size": 800, "max_pixels": 250_000_000, "duplicates": "skip", "boxes_frame": "stored"},
+    # camera: the grouping of images into cameras (CAMERA_MODES, group_cameras)
+    "default": {"max_size": 1600, "max_pixels": 250_000_000, "duplicates": "skip", "boxes_frame": "stored",
+                "camera": "auto"},
+    "fast": {"max_size": 800, "max_pixels": 250_000_000, "duplicates": "skip", "boxes_frame": "stored",
+             "camera": "auto"},
     # an existing COLMAP workspace: keypoints are in the stored pixels, so no rotation, no downscaling
     "colmap": {"max_size": None, "max_pixels": 250_000_000, "duplicates": "keep", "boxes_frame": "stored",
-               "exif": False, "link_always": True},
+               "exif": False, "link_always": True, "camera": "auto"},
 }
 
 
@@ -90,12 +107,26 @@ class InputImage:
     work_size: tuple[int, int]
     mode: str
     box: np.ndarray | None = None
-    focal_35mm: float | None = None  # EXIF FocalLengthIn35mmFilm (mm), if the file has it
+    focal_35mm: float | None = None  # EXIF FocalLengthIn35mmFilm (mm) within EXIF_FOCAL_RANGE_MM, else None
+    make: str | None = None  # EXIF make and model (grouping into cameras)
+    model: str | None = None
+    exif_note: str | None = None  # why a focal tag the file has is not used
+    camera: int = 0  # the camera group (group_cameras)
 
     @property
     def exif_focal(self) -> float | None:
         """Focal length in work pixels from the EXIF 35 mm equivalent (36 mm along the longer side)."""
         return None if not self.focal_35mm else self.focal_35mm / 36.0 * max(self.work_size)
+
+    @property
+    def prior_focal(self) -> float:
+        """The focal prior in work pixels: the EXIF focal, else DEFAULT_FOCAL x the longer side."""
+        return self.exif_focal or DEFAULT_FOCAL * max(self.work_size)
+
+    @property
+    def focal_prior(self) -> str:
+        """Where ``prior_focal`` comes from: "exif" or "default"."""
+        return "exif" if self.focal_35mm else "default"
 
     @property
     def work_name(self) -> str:
@@ -142,6 +173,11 @@ class ImageSet:
     def index(self, work_name: str) -> int:
         """Index of the image whose processing copy is ``work_name`` (a COLMAP database name)."""
         return self.work_names.index(work_name)
+
+    @property
+    def cameras(self) -> list[int]:
+        """The camera group of every image (``group_cameras``)."""
+        return [im.camera for im in self.images]
 
     @property
     def boxes(self) -> list[np.ndarray | None] | None:
@@ -204,12 +240,37 @@ def orient_box(box: np.ndarray, orientation: int, stored_size: tuple[int, int]) 
     return np.concatenate([corners.min(axis=0), corners.max(axis=0)])
 
 
-def _focal_35mm(img: Image.Image) -> float | None:
+def _text(value) -> str | None:
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    value = str(value).strip("\x00 ").strip() if value is not None else ""
+    return value or None
+
+
+def read_exif(img: Image.Image) -> tuple[float | None, str | None, str | None, str | None]:
+    """The one reader of EXIF camera facts: (35 mm equivalent focal in mm within EXIF_FOCAL_RANGE_MM,
+    make, model, note). The focal tag is read from the Exif IFD, else from IFD0; ``note`` says why a tag
+    the file has is not used (out of range, not a number, EXIF that cannot be parsed), else None."""
     try:
-        value = float(img.getexif().get_ifd(0x8769).get(0xA405) or 0)
-    except Exception:  # malformed EXIF
-        return None
-    return value if 8 <= value <= 2000 else None
+        exif = img.getexif()
+        make, model = _text(exif.get(MAKE)), _text(exif.get(MODEL))
+        raw = exif.get_ifd(EXIF_IFD).get(FOCAL_35MM)
+        if raw is None:
+            raw = exif.get(FOCAL_35MM)
+    except Exception as err:  # malformed EXIF: Pillow raises many kinds
+        return None, None, None, f"its EXIF cannot be parsed ({_first_line(err)})"
+    if raw is None:  # EXIF bytes of which Pillow parsed no tag (it only warns): damaged
+        damaged = len(img.info.get("exif") or b"") > 8 and not len(exif)
+        return None, make, model, ("its EXIF cannot be parsed (no tag could be read)" if damaged else None)
+    try:
+        value = float(raw[0] if isinstance(raw, tuple) else raw)
+    except (TypeError, ValueError, IndexError, ZeroDivisionError):
+        return None, make, model, f"its EXIF FocalLengthIn35mmFilm {raw!r} is not a number"
+    lo, hi = EXIF_FOCAL_RANGE_MM
+    if not lo <= value <= hi:
+        return None, make, model, (f"its EXIF FocalLengthIn35mmFilm {value:g} mm lies outside "
+                                   f"{lo:g}-{hi:g} mm")
+    return value, make, model, None
 
 
 def _orientation(img: Image.Image) -> int:
@@ -293,8 +354,8 @@ def _load_one(path: Path, work_dir: Path, conf: dict, index: int) -> InputImage:
         fmt, mode = img.format, img.mode
         if stored[0] * stored[1] > conf["max_pixels"]:
             raise ValueError(f"{stored[0]} x {stored[1]} pixels is more than the limit {conf['max_pixels']}")
+        focal, make, model, note = read_exif(img)  # first: the one place that reads damaged EXIF
         orientation = _orientation(img) if use_exif else 1
-        focal = _focal_35mm(img)
         upright = (stored[1], stored[0]) if orientation in (5, 6, 7, 8) else stored
         work_size = _work_size(upright, conf["max_size"])
         stored_work = (work_size[1], work_size[0]) if orientation in (5, 6, 7, 8) else work_size
@@ -320,7 +381,7 @@ def _load_one(path: Path, work_dir: Path, conf: dict, index: int) -> InputImage:
                 out = out.resize(work_size, Image.Resampling.LANCZOS)
             out.save(work, format="PNG", compress_level=1)
     return InputImage(path.name, path.absolute(), upright, orientation, work, work_size, mode,
-                      focal_35mm=focal)
+                      focal_35mm=focal, make=make, model=model, exif_note=note)
 
 
 def _mask_box(mask_path: Path, image: InputImage, stored: tuple[int, int]) -> np.ndarray | None:
@@ -363,6 +424,25 @@ def _checked_box(given: np.ndarray, image: InputImage, stored: tuple[int, int], 
     return box / np.tile(image.scale, 2)
 
 
+def group_cameras(images: list[InputImage], mode: str) -> None:
+    """Set ``camera`` of every image (groups numbered in order of first image) by ``mode`` (module
+    docstring; measured in BENCHMARKS.md section 10). ValueError for an unknown mode, or ``shared`` with
+    images of several sizes."""
+    if mode not in CAMERA_MODES:
+        raise ValueError(f"unknown camera mode {mode!r}: choose from {', '.join(CAMERA_MODES)}")
+    if mode == "shared" and len({im.size for im in images}) > 1:
+        sizes = {}
+        for im in images:
+            sizes.setdefault(im.size, im.name)
+        listed = ", ".join(f"{name} is {w} x {h}" for (w, h), name in list(sizes.items())[:3])
+        raise ValueError(f"--camera shared needs images of one size, but {listed}: use --camera auto or "
+                         "per-image")
+    keys: dict[object, int] = {}
+    for k, im in enumerate(images):
+        key = {"auto": (im.size, im.make, im.model, im.focal_35mm), "shared": im.size, "per-image": k}[mode]
+        im.camera = keys.setdefault(key, len(keys))
+
+
 def main(
     conf: dict, images_dir: str | os.PathLike, work_dir: str | os.PathLike,
     bboxes: str | os.PathLike | None = None, masks: str | os.PathLike | None = None,
@@ -400,6 +480,8 @@ def main(
         try:
             with warnings.catch_warnings():  # PIL's DecompressionBombWarning: refused below, one line
                 warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                # damaged EXIF: Pillow warns ("Corrupt EXIF data"); read_exif names it in one line
+                warnings.filterwarnings("ignore", category=UserWarning, module=r"PIL\.")
                 _identify(path, conf)
                 digest = file_digest(path)
                 twin = digests.get(digest) if conf["duplicates"] != "keep" else None
@@ -423,18 +505,7 @@ def main(
             skip(path, f"identical to {twin}")
             continue
         digests.setdefault(digest, path.name)
-        stored = (image.size[1], image.size[0]) if image.orientation in (5, 6, 7, 8) else image.size
-        if boxes is not None:
-            image.box = _checked_box(boxes[k], image, stored, conf["boxes_frame"], path.name)
-        elif masks_dir is not None:
-            mask_path = _find_mask(masks_dir, path)
-            if mask_path is None:
-                result.warnings.append(f"no mask for {path.name} in {masks_dir}: centre crop used")
-                log.warning("no mask for %s in %s: centre crop used", path.name, masks_dir)
-            else:
-                image.box = _mask_box(mask_path, image, stored)
-                if image.box is None:
-                    result.warnings.append(f"mask of {path.name} is empty: centre crop used")
+        _attach_box(image, path, boxes[k] if boxes is not None else None, masks_dir, conf, result)
         result.images.append(image)
     if len(result.images) < 2:
         if len(files) == 1:
@@ -442,4 +513,32 @@ def main(
         reasons = "; ".join(f"{s['name']}: {s['reason']}" for s in result.skipped[:4])
         raise ValueError(f"{images_dir}: only {len(result.images)} usable image(s) of {len(files)}, need at "
                          f"least 2 ({reasons})")
+    _cameras(result, conf["camera"])
     return result
+
+
+def _attach_box(image: InputImage, path: Path, given: np.ndarray | None, masks_dir: Path | None, conf: dict,
+                result: ImageSet) -> None:
+    """The object box of ``image`` from its --bboxes entry (``given``) or its mask in ``masks_dir``."""
+    stored = (image.size[1], image.size[0]) if image.orientation in (5, 6, 7, 8) else image.size
+    if given is not None:
+        image.box = _checked_box(given, image, stored, conf["boxes_frame"], path.name)
+    elif masks_dir is not None:
+        mask_path = _find_mask(masks_dir, path)
+        if mask_path is None:
+            result.warnings.append(f"no mask for {path.name} in {masks_dir}: centre crop used")
+            log.warning("no mask for %s in %s: centre crop used", path.name, masks_dir)
+        else:
+            image.box = _mask_box(mask_path, image, stored)
+            if image.box is None:
+                result.warnings.append(f"mask of {path.name} is empty: centre crop used")
+
+
+def _cameras(result: ImageSet, mode: str) -> None:
+    """Group the images into cameras (``group_cameras``) and warn, one line each, of focal tags not used."""
+    group_cameras(result.images, mode)
+    for im in result.images:
+        if im.exif_note:
+            message = f"{im.name}: {im.exif_note}; its focal prior is {DEFAULT_FOCAL:g} x the longer side"
+            result.warnings.append(message)
+            log.warning("%s", message)

@@ -3,10 +3,11 @@
 
 CPU only, ``num_threads`` threads (2 on the target machine), pycolmap logging quiet (errors only).
 ``features`` names the features conf (``rayinit.stages.features.confs``; default ``sift``). One camera per
-image (COLMAP's default camera mode: photos may differ in size and zoom), model
-``SIMPLE_RADIAL``, focal prior from the EXIF 35 mm equivalent of the input file where it has one
-(also for rotated / downscaled processing copies), else COLMAP's 1.2 x the longer side. The largest
-model is kept; ``SfMResult.complete`` tells whether it holds every image.
+camera group of the image set (``rayinit.stages.images.group_cameras``: images from one camera share
+it in every mapper), model ``SIMPLE_RADIAL``, focal prior from the EXIF 35 mm equivalent of the input
+file where rayinit's reader accepts it (also for rotated / downscaled processing copies), else COLMAP's
+1.2 x the longer side, given to pycolmap explicitly. The largest model is kept; ``SfMResult.complete``
+tells whether it holds every image (registered and passing the checks, intrinsics included).
 
 Trust rule: every registered image is checked on its own evidence (``rayinit.stages.sfm_checks``, with the
 thresholds of the features conf): an image that fails is treated as unregistered (COLMAP can register
@@ -54,7 +55,7 @@ strategies = {
 AUTO_ORDER = ("incremental", "incremental_fewview", "global", "global_fewview")
 STRATEGY_NAMES = ("auto", *strategies)
 
-_BASE = {"camera_model": "SIMPLE_RADIAL", "single_camera": False, "num_threads": 2, "seed": 0,
+_BASE = {"camera_model": "SIMPLE_RADIAL", "num_threads": 2, "seed": 0,
          # two-view verification: 10 inliers keep the pairs few-view strategies need; the default
          # strategies still ignore pairs under their own min_num_matches (15)
          "two_view": {"min_num_inliers": 10},
@@ -200,26 +201,33 @@ def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path
 
 
 def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path) -> tuple[ImageSet, SfMResult, dict]:
-    """``main`` in ``work / "sfm"``, logged. Where images carry an EXIF focal and SfM with that prior built
-    no model or its checks rejected images, SfM once more without it (COLMAP's 1.2 x the longer side): a
-    wrong EXIF focal (a 2000 mm "35 mm equivalent") otherwise poses nothing. The run with more images
-    passing the checks is kept (ties: the EXIF one), and with it its image set (the later stages use the
-    same prior). Returns the image set, the result and the report's ``focal_prior`` record: the prior
-    "used", and each try's count."""
+    """``main`` in ``work / "sfm"``, logged. Where images carry an EXIF focal and SfM with that prior leaves
+    any image out (no model, images unregistered or failing the checks, a focal far from its prior among
+    them), SfM once more without it (COLMAP's 1.2 x the longer side) on the same features and matches,
+    verified again under the new priors: a wrong EXIF focal (a 77 mm "35 mm equivalent" of a 26 mm lens)
+    otherwise poses few images, and wrongly. The run with more images passing the checks is kept (ties:
+    the EXIF one), and with it its image set (the later stages use the same prior). Returns the image
+    set, the result and the report's ``focal_prior`` record: the prior "used", and each try's count."""
     log.info("[sfm] %s features, matching every pair, mapping (strategy %s) ...", conf["features"],
              conf["strategy"])
     result = main(conf, image_set, work / "sfm")
     if not any(im.focal_35mm for im in image_set):
         return image_set, result, {"used": "default"}
-    rejected = result.solution.info.get("sfm_untrusted", [])
-    if result.reconstruction is not None and not rejected:
+    if result.complete:
         return image_set, result, {"used": "exif"}
     plain = dataclasses.replace(image_set, images=[dataclasses.replace(im, focal_35mm=None)
                                                    for im in image_set])
-    log.info("[sfm] %s with the EXIF focal prior: once more without it (1.2 x the longer side) ...",
-             "no model" if result.reconstruction is None else
-             f"{len(rejected)} image(s) rejected by the checks")
-    retry = main(conf, plain, work / "sfm_no_exif")
+    log.info("[sfm] with the EXIF focal prior %d of %d image(s) posed: once more without it (1.2 x the "
+             "longer side) ...", result.n_registered, len(image_set))
+    folder = work / "sfm_no_exif"
+    folder.mkdir(parents=True, exist_ok=True)
+    database = folder / "database.db"
+    shutil.copyfile(result.database, database)
+    t0 = time.perf_counter()
+    features.set_priors(database, plain)
+    features.verify({**confs["default"], **conf}, database)
+    timings = {**result.timings, "verification_no_exif": time.perf_counter() - t0}
+    retry = map_database(conf, plain, database, folder, timings)
     better = retry.n_registered > result.n_registered
     record = {"used": "default" if better else "exif", "retried": True,
               "posed_with_exif": result.n_registered, "posed_without_exif": retry.n_registered}

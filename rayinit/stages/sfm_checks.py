@@ -23,6 +23,11 @@ a candidate is checked on its own evidence (``image_stats``, ``decide``):
 - ``two_view``: with ``two_view_veto_deg``, no more of its verified pairs contradict the model (their
   two-view rotation more than ``two_view_veto_deg`` off) than confirm it (a model that a mapper built
   from a few wrong geometries contradicts the image's other pairs);
+- ``intrinsics``: its camera's focal lies within ``focal_ratio_exif`` (an EXIF prior) or
+  ``focal_ratio_default`` (COLMAP's 1.2 x the longer side) times its prior, its principal point within
+  ``max_principal_offset`` of the image size from the centre, and every distortion parameter within
+  ``max_distortion`` (with few views a free focal trades against depth: a pose can pass every geometric
+  check on a focal five times the truth and a radial k1 of 15).
 
 A model of at most ``small_model`` passing images rests on one or a few two-view geometries: where a
 permissive mapper built it (``small_model_strategies``: the few-view and global ones, which start and
@@ -90,6 +95,11 @@ _SIFT = {
     # (60: an image seeing more is fixed by its points; wrong two-view geometries of a near-planar scene,
     # fox, vetoed two right images of 363 and 152 points; on the training evidence the same as no limit)
     "two_view_veto_deg": 20.0, "two_view_veto_max_observations": 60,
+    # intrinsics (BENCHMARKS.md section 10): the true focals of the training scenes lie at 0.31-2.54 x the
+    # default prior (0.37-3.05 x the longer side), their principal points within 0.16 of the size from
+    # the centre; images are undistorted
+    "focal_ratio_default": (0.25, 3.0), "focal_ratio_exif": (0.5, 2.0), "max_principal_offset": 0.2,
+    "max_distortion": 0.5,
 }
 # per features conf (rayinit.stages.features); "default" for the others (for_features). XFeat + LighterGlue
 # matches 3-10 times as many points as SIFT: two images count as linked where they share 50 3-D points
@@ -162,12 +172,36 @@ def image_stats(rec: pycolmap.Reconstruction, image_set: ImageSet, pairs: list[P
             "median_nearest_angle_deg": float(np.median([nearest[i, im.image_id] for i in ids]))
             if ids else 0.0,
             **{f"group_rank_{k}": groups[k][im.image_id] for k in LINKS},
+            **intrinsics_stats(rec.cameras[im.camera_id], image_set[names[im.name]]),
         }
     if pairs is not None:
         needed = {i for i, rec_i in out.items() if below is None or rec_i["observations"] < below}
         for i, found in two_view_agreement(rec, image_set, pairs, needed).items():
             out[i]["two_view"] = found
     return out
+
+
+def intrinsics_stats(camera: pycolmap.Camera, image) -> dict:
+    """A registered camera's intrinsics against the prior of its image (``InputImage``): where the prior
+    comes from ("exif" / "default"), focal (mean of fx, fy) / prior focal, the principal point's offset
+    from the centre (largest of |cx - W/2| / W, |cy - H/2| / H) and the largest absolute distortion
+    parameter."""
+    K = camera.calibration_matrix()
+    extra = np.asarray(camera.params)[list(camera.extra_params_idxs())]
+    return {"focal_prior": image.focal_prior,
+            "focal_ratio": float((K[0, 0] + K[1, 1]) / 2 / image.prior_focal),
+            "principal_offset": float(max(abs(K[0, 2] - camera.width / 2) / camera.width,
+                                          abs(K[1, 2] - camera.height / 2) / camera.height)),
+            "distortion": float(np.max(np.abs(extra))) if len(extra) else 0.0}
+
+
+def intrinsics_pass(conf: dict, s: dict) -> bool:
+    """The ``intrinsics`` check on an ``image_stats`` record (True for records without the statistics)."""
+    if "focal_ratio" not in s:
+        return True
+    lo, hi = conf["focal_ratio_exif" if s["focal_prior"] == "exif" else "focal_ratio_default"]
+    return bool(lo <= s["focal_ratio"] <= hi and s["principal_offset"] <= conf["max_principal_offset"]
+                and s["distortion"] <= conf["max_distortion"])
 
 
 def evidence_limit(conf: dict) -> int:
@@ -259,7 +293,7 @@ def _passes(conf: dict, s: dict) -> dict[str, bool]:
             "triangulation": bool(s[key] >= conf["min_wide_points"]
                                   and s["median_nearest_angle_deg"] <= conf["max_nearest_angle_deg"]),
             "linked": s[f"group_rank_{conf['min_shared_points']}"] == 0,
-            "two_view": not vetoed}
+            "two_view": not vetoed, "intrinsics": intrinsics_pass(conf, s)}
 
 
 def _two_view_votes(conf: dict, s: dict, max_deg: float) -> tuple[int, int]:
