@@ -63,15 +63,34 @@ def _wrong_share(rows: list[dict], among: str = "posed") -> float:
     return sum(r[wrong] for r in rows) / total if total else float("nan")
 
 
+# the confidence levels ``--unsupported drop`` leaves out (rayinit.stages.confidence)
+LEFT_OUT = ("unanchored", "unsupported")
+
+
+def written_focal_errors(r: dict) -> list[float]:
+    """The focal errors of the images a record's method writes by default: for the pipeline what
+    ``--unsupported drop`` writes (every posed image where it would write none), else every posed one."""
+    errors = r.get("focal_errors") or []
+    levels = (r.get("extra") or {}).get("levels")
+    if levels is None:
+        return [e for e in errors if e is not None]
+    keep = [v is not None and v not in LEFT_OUT for v in levels]
+    keep = keep if any(keep) else [v is not None for v in levels]
+    return [e for e, k in zip(errors, keep, strict=True) if k and e is not None]
+
+
 def _focal(rows: list[dict]) -> dict:
     """Pooled over the posed images of ``rows`` that have a K: the share within 5 % and 10 % of the true
-    focal and the median |f / f_true - 1| (NaN for records of a version that did not measure it)."""
+    focal and the median |f / f_true - 1|; ``focal@10 written``: the share within 10 % among the images
+    written by default (``written_focal_errors``). NaN for records of a version that did not measure it."""
     errors = [e for r in rows for e in r.get("focal_errors") or [] if e is not None]
     if not errors:
-        return {"focal@5": float("nan"), "focal@10": float("nan"), "focal_med": float("nan")}
-    e = np.array(errors)
+        return {"focal@5": float("nan"), "focal@10": float("nan"), "focal_med": float("nan"),
+                "focal@10 written": float("nan")}
+    e, w = np.array(errors), np.array([x for r in rows for x in written_focal_errors(r)])
     return {"focal@5": float(np.mean(e < 0.05)), "focal@10": float(np.mean(e < 0.10)),
-            "focal_med": float(np.median(e))}
+            "focal_med": float(np.median(e)), "focal@10 written": float(np.mean(w < 0.10)) if len(w) else
+            float("nan")}
 
 
 def _value(r: dict, metric: str) -> float | None:
@@ -79,6 +98,9 @@ def _value(r: dict, metric: str) -> float | None:
     guided; the SfM methods support every image they pose)."""
     if metric == "all_supported":
         return float(r.get("n_supported", r["n_posed"]) == r["n"])
+    if metric == "focal@10 written":
+        e = written_focal_errors(r)
+        return float(np.mean(np.array(e) < 0.10)) if e else None
     return None if r.get(metric) is None else float(r[metric])
 
 
@@ -105,7 +127,8 @@ def by_kind(records: list[dict], labels: list[str]) -> dict:
     return out
 
 
-PAIRED = ("rot@15", "cc@0.1", "cc@0.1 reg", "all_posed", "all_supported", "wrong", "focal@10")
+PAIRED = ("rot@15", "cc@0.1", "cc@0.1 reg", "all_posed", "all_supported", "wrong", "focal@10",
+          "focal@10 written")
 
 
 def paired(records: list[dict], labels: list[str], baseline: str, resamples: int = 10_000,
@@ -171,11 +194,12 @@ def kind_markdown(records: list[dict], labels: list[str], baseline: str | None) 
              "with a pose; wrong: share of posed images more than 15 deg off (median relative-rotation error "
              "to the other posed images); wrong supp.: the same among the supported images; f@5, f@10: share "
              "of the posed images whose focal is within 5 % / 10 % of the true one (f the mean of fx and "
-             "fy), f med: median |f / f_true - 1| (pooled over images).",
+             "fy), f med: median |f / f_true - 1| (pooled over images); f@10 wr.: f@10 among the images "
+             "written by default (--unsupported drop).",
              "",
              "| kind | method | rot@15 | cc@0.1 | cc@0.1 reg | all posed | all supported | posed | wrong | "
-             "wrong supp. | f@5 | f@10 | f med | s/draw | draws |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "wrong supp. | f@5 | f@10 | f med | f@10 wr. | s/draw | draws |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for kind, methods in table.items():
         for label in (x for x in labels if x in methods):
             v = methods[label]
@@ -183,14 +207,15 @@ def kind_markdown(records: list[dict], labels: list[str], baseline: str | None) 
                          f"{_pct(v['cc@0.1 reg'])} | {_pct(v['all_posed'])} | {_pct(v['all_supported'])} | "
                          f"{_pct(v['posed'])} | {_pct(v['wrong'])} | {_pct(v['wrong_supported'])} | "
                          f"{_pct(v['focal@5'])} | {_pct(v['focal@10'])} | {_pct(v['focal_med'])} | "
+                         f"{_pct(v['focal@10 written'])} | "
                          f"{v['seconds']:.2f} | {v['draws']} |")
     if baseline and any(r["method"] == baseline for r in records):
         diffs = paired(records, labels, baseline)
         lines += ["", f"Paired differences against {baseline} (same draws; percentage points, mean "
                   "[95 % bootstrap interval over draws]):", "",
                   "| kind | method | rot@15 | cc@0.1 | cc@0.1 reg | all posed | all supported | wrong | "
-                  "f@10 | draws |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+                  "f@10 | f@10 wr. | draws |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for kind, methods in diffs.items():
             for label in (x for x in labels if x in methods):
                 v = methods[label]

@@ -52,6 +52,17 @@ poses on the verified matches, with the intrinsics fixed, the SfM poses (or one 
 fixed and a position prior; an image is refined ("rays+ba") only if the matches link it to the fixed
 images (or to a group that is fitted back onto the prediction), else it keeps the prediction ("rays").
 
+Intrinsics (--camera, README "Intrinsics"): images from one camera share one camera (one focal,
+principal point and distortion) in SfM, refinement, the fallback's placement and the outputs. auto
+(default): the same size and the same EXIF make, model and 35 mm focal, or the same size without EXIF;
+shared: all (one size); per-image: a camera each (photos from many cameras). Each camera starts from
+one focal prior that rayinit gives pycolmap: the EXIF 35 mm focal (Exif IFD or IFD0, 10-1000 mm), else
+1.2 x the longer side; where SfM leaves any image out with the EXIF prior, it runs once more without it
+on the same matches and keeps the run posing more images. A camera whose focal leaves its plausible
+range around the prior, whose principal point leaves the centre region or whose distortion is
+implausible fails the SfM checks like a bad pose. report.json says which images share a camera and the
+prior each started from; cameras.png captions give each image's camera and focal.
+
 Object boxes for the learned model: --bboxes FILE (a JSON list of [x0, y0, x1, y1], one per image in
 sorted file-name order, pixels of the stored files) or --masks DIR (one mask per image, same stem).
 Without them the model sees the centre square of each photo. Boxes and masks are for the learned model

@@ -330,14 +330,17 @@ def _level_counts(levels: list[str | None], write: np.ndarray) -> dict[str, str]
 
 def captions(solution: Solution, image_set: ImageSet, write: np.ndarray,
              conf_all: list[confidence.Confidence | None]) -> list[tuple[str, str]]:
-    """Per image the caption of its thumbnail: (index and name, "(left out)" where it was; its evidence
-    and reprojection error)."""
+    """Per image the caption of its thumbnail: (index and name, "(left out)" where it was; its evidence,
+    reprojection error, camera group and focal)."""
     out = []
     for i, image in enumerate(image_set):
         err = solution.errors[i] * float(np.mean(image.scale))
         detail = f"{err:.2f} px" if np.isfinite(err) else "no points"
         shared = sum(im.camera == image.camera for im in image_set) > 1
         camera = f"cam {image.camera + 1}" + (" (shared)" if shared else "")
+        if solution.posed[i]:  # the focal in original pixels
+            focal = (solution.K[i, 0, 0] + solution.K[i, 1, 1]) / 2 * float(np.mean(image.scale))
+            camera += f", f {focal:.0f} px"
         out.append((f"{i}: {image.name}" + ("" if write[i] else " (left out)"),
                     f"{confidence.describe(conf_all[i])}, {detail}, {camera}"))
     return out

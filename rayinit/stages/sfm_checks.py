@@ -99,7 +99,7 @@ _SIFT = {
     # default prior (0.37-3.05 x the longer side), their principal points within 0.16 of the size from
     # the centre; images are undistorted
     "focal_ratio_default": (0.25, 3.0), "focal_ratio_exif": (0.5, 2.0), "max_principal_offset": 0.2,
-    "max_distortion": 0.5,
+    "max_distortion": 1.0,
 }
 # per features conf (rayinit.stages.features); "default" for the others (for_features). XFeat + LighterGlue
 # matches 3-10 times as many points as SIFT: two images count as linked where they share 50 3-D points
