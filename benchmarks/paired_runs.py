@@ -33,7 +33,8 @@ def main(first: Path, second: Path, labels: tuple[str, str]) -> str:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("first", type=Path, help="output folder of the first run (the baseline)")
     parser.add_argument("second", type=Path, help="output folder of the second run, same draws")
     parser.add_argument("--labels", nargs=2, default=("before", "after"), metavar=("FIRST", "SECOND"))

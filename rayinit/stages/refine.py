@@ -65,10 +65,6 @@ confs = {
         "min_observations": 10,
         "max_iterations": 50,
         "max_pair_disagreement_deg": 60.0,
-        # the focal of a camera no SfM-registered image shares is refined in one more round (the last
-        # round's thresholds) where >= focal_min_images of its images see >= min_observations points; kept
-        # only within focal_ratio times its images' prior (the SfM checks' default range)
-        "refine_focal": True, "focal_min_images": 3, "focal_ratio": (0.25, 3.0),
         "num_threads": 2,
         "seed": 0,
     },
@@ -102,9 +98,7 @@ def prepare_database(conf: dict, source: str | os.PathLike, database: str | os.P
                                                  im.name)):
             first.setdefault(im.camera_id, image_set.index(im.name))
         for camera_id, i in first.items():
-            # one focal where fx = fy (refine_focal refines that one focal, never fx and fy apart)
-            camera = colmap_camera(solution.K[i], solution.dist[i], image_set[i].work_size, camera_id,
-                                   "SIMPLE_PINHOLE")
+            camera = colmap_camera(solution.K[i], solution.dist[i], image_set[i].work_size, camera_id)
             camera.has_prior_focal_length = True
             db.update_camera(camera)
         db.clear_two_view_geometries()
@@ -216,14 +210,11 @@ def triangulate(conf: dict, rec: pycolmap.Reconstruction, database: str | os.Pat
 
 
 def bundle_adjust(conf: dict, rec: pycolmap.Reconstruction, fixed_ids: set[int],
-                  prior_centers: dict[int, np.ndarray], sigma: float, loss_scale: float,
-                  free_focal: set[int] = frozenset()) -> None:
-    """BA (in place) with intrinsics fixed but the focal of the cameras ``free_focal``, the ``fixed_ids``
-    images' poses fixed and a position prior (isotropic ``sigma``) at ``prior_centers[image_id]``; Cauchy
-    loss of scale ``loss_scale`` px."""
+                  prior_centers: dict[int, np.ndarray], sigma: float, loss_scale: float) -> None:
+    """BA (in place) with intrinsics fixed, the ``fixed_ids`` images' poses fixed and a position prior
+    (isotropic ``sigma``) at ``prior_centers[image_id]``; Cauchy loss of scale ``loss_scale`` px."""
     options = pycolmap.BundleAdjustmentOptions()
-    options.refine_principal_point = options.refine_extra_params = False
-    options.refine_focal_length = bool(free_focal)
+    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
     options.print_summary = False
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = loss_scale
@@ -235,8 +226,7 @@ def bundle_adjust(conf: dict, rec: pycolmap.Reconstruction, fixed_ids: set[int],
         if image.num_points3D == 0:
             continue
         config.add_image(iid)
-        if image.camera_id not in free_focal:
-            config.set_constant_cam_intrinsics(image.camera_id)
+        config.set_constant_cam_intrinsics(image.camera_id)
         if iid in fixed_ids:
             config.set_constant_rig_from_world_pose(image.frame_id)
         priors.append(pycolmap.PosePrior(
@@ -322,8 +312,6 @@ def refine_poses(conf: dict, solution: Solution, image_set: ImageSet, database: 
             _reanchor(rec, fixed_ids, R0, t0)
         rounds.append({"max_angle_error": angle, "max_reproj_error": reproj, "points": n_points})
     info["rounds"] = rounds
-    if conf["refine_focal"]:
-        info["focal"] = refine_focal(conf, rec, ids, sol, image_set, fixed_ids, R0, t0, centers, sigma)
     # structural acceptance
     R_ba, t_ba = _poses(rec, ids, len(image_set))
     obs = {iid: rec.images[iid].num_points3D for iid in ids}
@@ -361,49 +349,6 @@ def refine_poses(conf: dict, solution: Solution, image_set: ImageSet, database: 
     log.info("refinement: %d of %d predicted images refined by BA, %d points", info["refined"],
              len(refine_ids), info["points"])
     return sol
-
-
-def refine_focal(conf: dict, rec: pycolmap.Reconstruction, ids: dict[int, int], sol: Solution,
-                 image_set: ImageSet, fixed_ids: list[int], R0: dict, t0: dict, centers: dict,
-                 sigma: float) -> dict:
-    """One more BA round (the last round's loss) with the focal of every one-focal camera that no
-    SfM-registered image shares free, where at least ``focal_min_images`` of its images see
-    ``min_observations`` points. A camera whose new focal leaves ``focal_ratio`` times its images' prior
-    gets its focal (and the model its poses) back; a kept focal becomes the K of all its images in
-    ``sol`` (in place).
-    Returns per camera id the focal before and after and whether it was kept."""
-    by_camera: dict[int, list[int]] = {}
-    for iid in ids:
-        by_camera.setdefault(rec.images[iid].camera_id, []).append(iid)
-    free = {cid for cid, members in by_camera.items()
-            if len(rec.cameras[cid].focal_length_idxs()) == 1
-            and all(sol.sources[ids[iid]] != "sfm" for iid in members)
-            and sum(rec.images[iid].num_points3D >= conf["min_observations"] for iid in members)
-            >= conf["focal_min_images"]}
-    if not free or rec.num_points3D() == 0:
-        return {}
-    before = {cid: np.array(rec.cameras[cid].params) for cid in free}
-    poses = {iid: (rec.images[iid].cam_from_world().rotation.matrix(),
-                   rec.images[iid].cam_from_world().translation.copy()) for iid in ids}
-    bundle_adjust(conf, rec, set(fixed_ids), centers, sigma, conf["rounds"][-1][2], free_focal=free)
-    _reanchor(rec, fixed_ids, R0, t0)
-    out, lo, hi = {}, *conf["focal_ratio"]
-    for cid in sorted(free):
-        camera = rec.cameras[cid]
-        ratio = camera.mean_focal_length() / image_set[ids[by_camera[cid][0]]].prior_focal
-        kept = bool(np.isfinite(ratio) and lo <= ratio <= hi)
-        out[int(cid)] = {"before": float(before[cid][list(camera.focal_length_idxs())][0]),
-                         "after": float(camera.mean_focal_length()), "kept": kept}
-        if not kept:
-            camera.params = before[cid]
-            for iid in by_camera[cid]:
-                _set_pose(rec, iid, *poses[iid])
-            continue
-        for iid in by_camera[cid]:
-            sol.K[ids[iid]] = camera.calibration_matrix()
-    if any(v["kept"] for v in out.values()):
-        log.info("refinement: focal of %d camera(s) refined", sum(v["kept"] for v in out.values()))
-    return out
 
 
 def main(conf: dict, starts: Starts, image_set: ImageSet, work: Path, report: dict, timings: dict,
