@@ -187,10 +187,12 @@ def _focals(meta: dict) -> list[float]:
 
 
 def _fox(tmp_path: Path, frames: list[int], exif=None) -> Path:
+    """The fox photos at positions ``frames`` of its sorted list of 50 (EXIF replaced where given)."""
     folder = tmp_path / "photos"
     folder.mkdir()
+    photos = sorted((FOX / "images").iterdir())
     for k in frames:
-        src = FOX / "images" / f"{k:04d}.jpg"
+        src = photos[k]
         if exif is None:
             os.symlink(src, folder / src.name)
         else:
@@ -201,14 +203,15 @@ def _fox(tmp_path: Path, frames: list[int], exif=None) -> Path:
 
 @needs_fox
 @pytest.mark.parametrize("frames", [
-    [1, 2, 3, 4],
-    pytest.param([1, 25, 50], marks=pytest.mark.slow),
-    pytest.param([1, 13, 25, 37, 49], marks=pytest.mark.slow)])
+    [0, 1, 2, 3],  # 0001-0004
+    pytest.param([0, 24, 49], marks=pytest.mark.slow),  # spread over the capture
+    pytest.param([0, 12, 24, 37, 49], marks=pytest.mark.slow)])
 def test_fox_focals_within_10_percent(tmp_path, frames):
-    meta, report = _run(_fox(tmp_path, frames), tmp_path / "out")
+    folder = _fox(tmp_path, frames)
+    meta, report = _run(folder, tmp_path / "out")
     assert len(meta["frames"]) == len(frames) and "fl_x" in meta  # one camera: top-level intrinsics
     assert all(abs(f / FOX_FOCAL - 1) < 0.10 for f in _focals(meta)), _focals(meta)
-    assert [c["images"] for c in report["cameras"]] == [[f"{k:04d}.jpg" for k in frames]]
+    assert [c["images"] for c in report["cameras"]] == [sorted(p.name for p in folder.iterdir())]
 
 
 @needs_fox
@@ -216,7 +219,7 @@ def test_fox_focals_within_10_percent(tmp_path, frames):
     (2000, "exif"), pytest.param(2000, "ifd0", marks=pytest.mark.slow), (77, "exif"),
     pytest.param(65535, "exif", marks=pytest.mark.slow)])
 def test_fox_wrong_exif_focals_do_not_spoil_the_focal(tmp_path, focal, where):
-    meta, report = _run(_fox(tmp_path, [1, 2, 3, 4], exif=_exif(focal, where)), tmp_path / "out")
+    meta, report = _run(_fox(tmp_path, [0, 1, 2, 3], exif=_exif(focal, where)), tmp_path / "out")
     assert len(meta["frames"]) == 4
     assert all(abs(f / FOX_FOCAL - 1) < 0.10 for f in _focals(meta)), _focals(meta)
     assert all(r["focal_prior"]["source"] == "default" for r in report["images"])
@@ -225,3 +228,15 @@ def test_fox_wrong_exif_focals_do_not_spoil_the_focal(tmp_path, focal, where):
         assert report["sfm"]["focal_prior"] == {"used": "default"}
     else:  # a plausible but wrong tag: SfM leaves images out with it, the retry without it poses them
         assert report["sfm"]["focal_prior"]["retried"] and report["sfm"]["focal_prior"]["used"] == "default"
+
+
+@needs_fox
+def test_fox_per_image_cameras_on_request(tmp_path):
+    """--camera per-image: a camera per image in report.json and sparse/0, per-frame intrinsics."""
+    meta, report = _run(_fox(tmp_path, [0, 1, 2, 3]), tmp_path / "out", "--camera", "per-image",
+                        "--features", "sift")
+    assert [c["camera"] for c in report["cameras"]] == [1, 2, 3, 4]
+    assert report["options"]["camera"] == "per-image"
+    rec = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0"))
+    assert rec.num_cameras() == rec.num_reg_images() == len(meta["frames"])
+    assert "fl_x" not in meta or len({c.params[0] for c in rec.cameras.values()}) == 1
