@@ -28,10 +28,11 @@ log = logging.getLogger("rayinit")
 
 def main(photos: Path, out: Path, model: str = "default", bboxes: Path | None = None,
          overwrite: bool = False, features_name: str | None = None, unsupported: str = "drop",
-         seed: int = 0) -> Solution:
+         seed: int = 0, camera: str = "auto") -> Solution:
     workspace.tidy(out)
     with workspace.session() as work:
-        image_set = images.main(images.confs["default"], photos, work / "images", bboxes=bboxes)  # 1
+        image_set = images.main({**images.confs["default"], "camera": camera}, photos, work / "images",
+                                bboxes=bboxes)  # 1
         name = features_name or features.default_for(len(image_set))
         sfm_conf = {**sfm.confs["default"], "features": name, "seed": seed}
         image_set, result, _ = sfm.main_with_focal_retry(sfm_conf, image_set, work)  # 2: features, SfM
@@ -58,13 +59,15 @@ if __name__ == "__main__":
     parser.add_argument("--unsupported", choices=confidence.POLICIES, default="drop",
                         help="poses without support: drop (default) leaves them out, keep writes them")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--camera", choices=images.CAMERA_MODES, default="auto",
+                        help="which images share a camera (see rayinit run --help; default auto)")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     cli.setup_logging()
 
     def command() -> None:
         sol = main(args.photos, args.out, args.model, args.bboxes, args.overwrite, args.features,
-                   args.unsupported, args.seed)
+                   args.unsupported, args.seed, args.camera)
         counts = {s: sol.sources.count(s) for s in ("sfm", "rays+ba", "rays")}
         sources = ", ".join(f"{c} {s}" for s, c in counts.items() if c)
         print(f"{len(sol)} images ({sources}), {len(sol.points)} points -> {args.out}")

@@ -7,7 +7,8 @@ rotation accuracy @5/15/30 deg over all ordered pairs (relative rotations R_j R_
 accuracy @0.05/0.1/0.2 of the scene scale after the optimal similarity, and both AUCs
 (``rayinit.metrics.evaluate_cameras``). An image a method leaves without a pose counts as a failure in
 every pair it is in and as a centre failure (as the paper counts COLMAP). Per draw also: whether every
-image got a pose, and seconds.
+image got a pose, seconds, and the focal it wrote per posed image against the true one (|f / f_true - 1|,
+f the mean of fx and fy: ``focal_errors``; ``focal@5``, ``focal@10`` the shares within 5 % and 10 %).
 
 Methods (``[LABEL=]KIND[+GUIDANCE][:FEATURES][@MODEL]``; MODEL is anything ``rayinit.load_model``
 takes; FEATURES a ``rayinit.stages.features`` conf for the kinds that match images: colmap, sfm, auto, rays):
@@ -16,7 +17,8 @@ takes; FEATURES a ``rayinit.stages.features`` conf for the kinds that match imag
   rt          the R+T regression baseline (default model "default_rt")
   colmap      COLMAP alone: pycolmap SIFT, exhaustive matching, incremental mapping with COLMAP's
               default thresholds (two-view verification included), largest model, no checks; images
-              it does not register are failures
+              it does not register are failures. It runs on rayinit's database, so images share
+              cameras as ``rayinit run --camera auto`` groups them
   sfm         the SfM stage of ``rayinit run`` with the strategy given as MODEL (``sfm@global``;
               default ``auto``): a named strategy as it is (no checks), ``auto`` the checked choice
               (``rayinit.stages.sfm_checks``); images left without a pose are failures. All SfM methods of a

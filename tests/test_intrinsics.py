@@ -186,6 +186,22 @@ def _focals(meta: dict) -> list[float]:
     return [float(f.get("fl_x", meta.get("fl_x"))) for f in meta["frames"]]
 
 
+def with_exif(jpeg: bytes, exif: Image.Exif) -> bytes:
+    """The JPEG file ``jpeg`` with its EXIF segments replaced by ``exif``, pixels untouched (no re-encoding:
+    the same photos, only the tags differ)."""
+    assert jpeg[:2] == b"\xff\xd8"
+    data = exif.tobytes()
+    data = data if data.startswith(b"Exif\x00\x00") else b"Exif\x00\x00" + data
+    out, k = [jpeg[:2], b"\xff\xe1" + (len(data) + 2).to_bytes(2, "big") + data], 2
+    while jpeg[k] == 0xFF and jpeg[k + 1] not in (0xDA, 0xD9):  # header segments up to start of scan
+        length = int.from_bytes(jpeg[k + 2:k + 4], "big")
+        segment = jpeg[k:k + 2 + length]
+        if not (segment[1] == 0xE1 and segment[4:10] == b"Exif\x00\x00"):
+            out.append(segment)
+        k += 2 + length
+    return b"".join(out) + jpeg[k:]
+
+
 def _fox(tmp_path: Path, frames: list[int], exif=None) -> Path:
     """The fox photos at positions ``frames`` of its sorted list of 50 (EXIF replaced where given)."""
     folder = tmp_path / "photos"
@@ -196,9 +212,16 @@ def _fox(tmp_path: Path, frames: list[int], exif=None) -> Path:
         if exif is None:
             os.symlink(src, folder / src.name)
         else:
-            with Image.open(src) as img:
-                img.save(folder / src.name, quality=95, exif=exif)
+            (folder / src.name).write_bytes(with_exif(src.read_bytes(), exif))
     return folder
+
+
+@needs_fox
+def test_with_exif_keeps_the_pixels(tmp_path):
+    folder = _fox(tmp_path, [0], exif=_exif(77))
+    with Image.open(folder / "0001.jpg") as a, Image.open(FOX / "images" / "0001.jpg") as b:
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+        assert images.read_exif(a)[0] == 77.0
 
 
 @needs_fox
