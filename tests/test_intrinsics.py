@@ -263,3 +263,27 @@ def test_fox_per_image_cameras_on_request(tmp_path):
     rec = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0"))
     assert rec.num_cameras() == rec.num_reg_images() == len(meta["frames"])
     assert "fl_x" not in meta or len({c.params[0] for c in rec.cameras.values()}) == 1
+
+
+@needs_fox
+def test_tiny_fox_photos_with_absurd_intrinsics_are_not_checked_sfm(tmp_path):
+    """Four fox photos at 64 x 114 px: SfM poses two of them on a focal 3.3 x the prior with k1 of 27 and
+    every geometric check passes; the intrinsics check fails them, so no image is written as SfM-checked
+    with such a camera."""
+    folder = tmp_path / "small"
+    folder.mkdir()
+    for src in sorted((FOX / "images").iterdir())[:4]:
+        with Image.open(src) as img:
+            img.resize((64, 114), Image.Resampling.LANCZOS).save(folder / f"{src.stem}.png")
+    meta, report = _run(folder, tmp_path / "out", "--unsupported", "keep")
+    failed = 0
+    for r in report["images"]:
+        for strategy, record in (r.get("sfm") or {}).items():
+            if isinstance(record, dict) and "checks" in record:
+                stats = record["stats"]
+                bad = stats["distortion"] > 1.0 or not 0.25 <= stats["focal_ratio"] <= 3.0
+                assert record["checks"]["intrinsics"] == (not bad), (strategy, stats)
+                failed += bad
+        if r["source"] == "sfm":
+            assert abs(r["distortion"][0]) <= 1.0 and 0.25 * 1.2 * 114 <= r["K"][0][0] <= 3.0 * 1.2 * 114
+    assert failed  # the case happened: a mapper posed images on such a camera
