@@ -217,7 +217,7 @@ def summary(out: Path, features_name: str) -> None:
                                          "max_principal_offset": 1e9, "max_distortion": 1e9}}
     variants |= {f"focal ratio {lo}-{hi}": {"focal_ratio_default": (lo, hi)}
                  for lo, hi in ((0.2, 4.0), (0.3, 2.6), (0.4, 2.0), (0.5, 1.5))}
-    variants |= {f"max_distortion={v}": {"max_distortion": v} for v in (0.1, 0.2, 1.0, 1e9)}
+    variants |= {f"max_distortion={v}": {"max_distortion": v} for v in (0.1, 0.2, 0.5, 1.0, 1e9)}
     variants |= {"incremental only": {"order": ("incremental",)},
                  "incremental + fewview": {"order": ("incremental", "incremental_fewview")},
                  "global first": {"order": ("global", "global_fewview", "incremental",
