@@ -340,7 +340,7 @@ def captions(solution: Solution, image_set: ImageSet, write: np.ndarray,
         camera = f"cam {image.camera + 1}" + (" (shared)" if shared else "")
         if solution.posed[i]:  # the focal in original pixels
             focal = (solution.K[i, 0, 0] + solution.K[i, 1, 1]) / 2 * float(np.mean(image.scale))
-            camera += f", f {focal:.0f} px"
+            camera += f", f={focal:.0f}px"
         out.append((f"{i}: {image.name}" + ("" if write[i] else " (left out)"),
                     f"{confidence.describe(conf_all[i])}, {detail}, {camera}"))
     return out
