@@ -415,9 +415,12 @@ def test_default_model_rays_mode_on_synthetic_scenes(tmp_path):
         out = tmp_path / str(seed) / "out"
         run.main(d, out, mode="rays", bboxes=None)
         validate_outputs(out, [f"view_{i:02d}.png" for i in range(6)])
-        scene = read_transforms(out / "transforms.json")
-        m = evaluate_cameras(scene.cameras.R, scene.cameras.t, views.cameras.R, views.cameras.t)
-        print(f"synthetic seed {seed}: rot@15 {m['rot@15']:.2f}, cc@0.1 {m['cc@0.1']:.2f}")
+        scene = read_transforms(out / "transforms.json")  # the written images (--unsupported drop)
+        ids = [int(Path(name).stem.removeprefix("view_")) for name in scene.names]
+        gt = views.cameras.subset(ids)
+        m = evaluate_cameras(scene.cameras.R, scene.cameras.t, gt.R, gt.t)
+        print(f"synthetic seed {seed}: {len(ids)} written, rot@15 {m['rot@15']:.2f}, "
+              f"cc@0.1 {m['cc@0.1']:.2f}")
 
 
 @pytest.mark.slow
