@@ -95,9 +95,10 @@ _SIFT = {
     # (60: an image seeing more is fixed by its points; wrong two-view geometries of a near-planar scene,
     # fox, vetoed two right images of 363 and 152 points; on the training evidence the same as no limit)
     "two_view_veto_deg": 20.0, "two_view_veto_max_observations": 60,
-    # intrinsics (BENCHMARKS.md section 10): the true focals of the training scenes lie at 0.31-2.54 x the
-    # default prior (0.37-3.05 x the longer side), their principal points within 0.16 of the size from
-    # the centre; max_distortion 1.0 (not 0.1, 0.2, 0.5 or none) chosen on the training evidence
+    # intrinsics (BENCHMARKS.md section 10): the true focals of the training scenes lie at 0.31-1.76 x the
+    # default prior (0.37-2.11 x the longer side), their principal points within 0.12 of the size from
+    # the centre (the ranges leave room: tighter ones rejected right images); max_distortion 1.0 (not 0.1,
+    # 0.2, 0.5 or none) chosen on the training evidence
     "focal_ratio_default": (0.25, 3.0), "focal_ratio_exif": (0.5, 2.0), "max_principal_offset": 0.2,
     "max_distortion": 1.0,
 }
