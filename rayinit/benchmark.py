@@ -420,10 +420,12 @@ def original_K(image_set, K: np.ndarray) -> np.ndarray:
 def no_information_K(image_set) -> np.ndarray:
     """The no-information intrinsics (pixels of the original images): COLMAP's default focal prior, 1.2 x
     the longer side, principal point at the image centre."""
+    from rayinit.stages.images import DEFAULT_FOCAL
+
     K = np.tile(np.eye(3), (len(image_set), 1, 1))
     for k, im in enumerate(image_set):
         W, H = im.size
-        K[k, 0, 0] = K[k, 1, 1] = 1.2 * max(W, H)
+        K[k, 0, 0] = K[k, 1, 1] = DEFAULT_FOCAL * max(W, H)
         K[k, :2, 2] = W / 2, H / 2
     return K
 

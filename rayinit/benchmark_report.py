@@ -63,19 +63,18 @@ def _wrong_share(rows: list[dict], among: str = "posed") -> float:
     return sum(r[wrong] for r in rows) / total if total else float("nan")
 
 
-# the confidence levels ``--unsupported drop`` leaves out (rayinit.stages.confidence)
-LEFT_OUT = ("unanchored", "unsupported")
-
-
 def written_focal_errors(r: dict) -> list[float]:
     """The focal errors of the images a record's method writes by default: for the pipeline what
-    ``--unsupported drop`` writes (every posed image where it would write none), else every posed one."""
+    ``--unsupported drop`` writes (``confidence.supported``; every posed image where it would write
+    none), else every posed one."""
+    from rayinit.stages.confidence import supported
+
     errors = r.get("focal_errors") or []
     levels = (r.get("extra") or {}).get("levels")
     if levels is None:
         return [e for e in errors if e is not None]
-    keep = [v is not None and v not in LEFT_OUT for v in levels]
-    keep = keep if any(keep) else [v is not None for v in levels]
+    keep = supported(levels)
+    keep = keep if keep.any() else np.array([v is not None for v in levels])
     return [e for e, k in zip(errors, keep, strict=True) if k and e is not None]
 
 
