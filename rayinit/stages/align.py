@@ -37,6 +37,7 @@ import numpy as np
 from rayinit.conventions import apply_similarity, camera_centers, intrinsics_matrix, nearest_rotation
 from rayinit.metrics import rotation_angle_deg, umeyama
 from rayinit.solution import Solution
+from rayinit.stages.images import DEFAULT_FOCAL
 
 log = logging.getLogger("rayinit")
 
@@ -146,20 +147,22 @@ def choose_intrinsics(conf: dict, prediction: dict, image_set, sfm: Solution | N
         same = [j for j in posed if (sizes[j] == sizes[i] if singles else groups[j] == groups[i])]
         W, H = sizes[i]
         exif = getattr(image_set[i], "exif_focal", None)
-        members = [j for j in np.flatnonzero(place) if groups[j] == groups[i]]
-        f_pred = float(np.median([(predicted[j, 0, 0] + predicted[j, 1, 1]) / 2 for j in members]))
         if same:
             fx, fy = np.median(sfm.K[same, 0, 0]), np.median(sfm.K[same, 1, 1])
             cx, cy = np.median(sfm.K[same, 0, 2]), np.median(sfm.K[same, 1, 2])
             K[i], how[i] = intrinsics_matrix(fx, fy, cx, cy)[0], "sfm"
             dist[i] = np.median(sfm.dist[same], axis=0)
-        elif exif is not None:
+            continue
+        if exif is not None:
             K[i], how[i] = intrinsics_matrix(exif, exif, W / 2, H / 2)[0], "exif"
-        elif _plausible_focal(np.diag([f_pred, f_pred, 1.0]), sizes[i], conf["focal_range"]):
+            continue
+        members = [j for j in np.flatnonzero(place) if groups[j] == groups[i]]
+        f_pred = float(np.median([(predicted[j, 0, 0] + predicted[j, 1, 1]) / 2 for j in members]))
+        if _plausible_focal(np.diag([f_pred, f_pred, 1.0]), sizes[i], conf["focal_range"]):
             cx, cy = np.median(predicted[members, 0, 2]), np.median(predicted[members, 1, 2])
             K[i] = intrinsics_matrix(f_pred, f_pred, cx, cy)[0]
         else:
-            f = 1.2 * max(W, H)
+            f = DEFAULT_FOCAL * max(W, H)
             K[i], how[i] = intrinsics_matrix(f, f, W / 2, H / 2)[0], "prior"
     return K, dist, how
 

@@ -185,7 +185,7 @@ def focal_prior(image) -> dict:
     return out
 
 
-def camera_groups(solution: Solution, image_set: ImageSet, write: np.ndarray) -> list[dict]:
+def camera_groups(image_set: ImageSet, write: np.ndarray) -> list[dict]:
     """One record per camera group (``InputImage.camera``): its number (1, 2, ...; report.json's per-image
     "camera"), its images, and which of them are written."""
     groups: dict[int, list[int]] = {}
@@ -336,7 +336,7 @@ def captions(solution: Solution, image_set: ImageSet, write: np.ndarray,
     for i, image in enumerate(image_set):
         err = solution.errors[i] * float(np.mean(image.scale))
         detail = f"{err:.2f} px" if np.isfinite(err) else "no points"
-        shared = sum(im.camera == image.camera for im in image_set) > 1
+        shared = image_set.cameras.count(image.camera) > 1
         camera = f"cam {image.camera + 1}" + (" (shared)" if shared else "")
         if solution.posed[i]:  # the focal in original pixels
             focal = (solution.K[i, 0, 0] + solution.K[i, 1, 1]) / 2 * float(np.mean(image.scale))
@@ -498,7 +498,7 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
             plot_png(tmp / "cameras.png", solution, image_set, conf, write, levels)
             plot_html(tmp / "cameras.html", solution, image_set, conf, write, levels)
         report.update({"images": image_records(solution, image_set, write, levels),
-                       "cameras": camera_groups(solution, image_set, write),
+                       "cameras": camera_groups(image_set, write),
                        "skipped": image_set.skipped,
                        "warnings": image_set.warnings, "points": len(ids),
                        "convention": "R, t world-to-camera (x_cam = R x_world + t), OpenCV camera axes (x "
