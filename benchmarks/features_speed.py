@@ -94,9 +94,8 @@ def _raw_matches(database: Path) -> int:
 
 def main(scene: Path, n: int, threads: int) -> list[dict]:
     from rayinit.io import read_scene
-    from rayinit.stages import images, sfm
+    from rayinit.stages import images
 
-    sfm.quiet_logs()
     frames = read_scene(scene).images
     pick = sorted({int(round(x)) for x in np.linspace(0, len(frames) - 1, n)})
     rows = []

@@ -59,7 +59,6 @@ def collect(out: Path, n_views: list[int], draws: int, seed: int, features_name:
     done = set()
     if out.is_file():
         done = {(r["scene"], r["n"], r["draw"]) for r in map(json.loads, out.read_text().splitlines())}
-    sfm.quiet_logs()
     scenes = load_split("train_real").train
     with open(out, "a") as log:  # scenes in a fixed shuffled order: a partial run covers every kind
         for k in np.random.default_rng(0).permutation(len(scenes)).tolist():

@@ -10,19 +10,20 @@ in the database must be plain file names in WORKSPACE/images (COLMAP's default l
 used as COLMAP stored them, so the images are read as they are (no EXIF rotation, no downscaling).
 The workspace's own features and matches are used, whatever made them (COLMAP's SIFT, or learned ones
 written by hloc or ``rayinit.stages.features``): this recipe extracts none, so it has no --features option.
-Exit codes and clean-up as ``rayinit run`` (``rayinit.cli.guarded``, ``rayinit.workspace.session``).
+Exit codes and clean-up as ``rayinit run`` (``rayinit.cli.guarded``, ``rayinit.workspace.session``,
+``rayinit.stages.confidence.verdict``: 3 where no pose is supported).
 """
 
 from __future__ import annotations
 
 import argparse
 import shutil
-import sys
+import time
 from pathlib import Path
 
 import pycolmap
 
-from rayinit import cli
+from rayinit import cli, run
 from rayinit.solution import Solution, solution_from_reconstruction
 from rayinit.stages import confidence, export, fallback, images, refine, sfm
 from rayinit.workspace import session, tidy
@@ -39,11 +40,13 @@ def largest_model(workspace: Path) -> pycolmap.Reconstruction | None:
 
 
 def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = False,
-         unsupported: str = "drop", seed: int = 0) -> Solution:
+         unsupported: str = "drop", seed: int = 0) -> dict:
+    """The workspace completed into OUT (the layout of ``rayinit run``); returns the report (report.json)."""
     workspace = Path(workspace)
     if not (workspace / "database.db").is_file() or not (workspace / "images").is_dir():
         raise FileNotFoundError(f"{workspace}: expected database.db and images/ (a COLMAP workspace)")
     tidy(out)
+    t_start = time.perf_counter()
     with session() as work:
         database = work / "database.db"
         shutil.copyfile(workspace / "database.db", database)  # never touch the user's database
@@ -54,15 +57,16 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
         n = len(image_set)
         posed = Solution.empty(n) if rec is None else solution_from_reconstruction(rec, image_set)
         result = sfm.SfMResult(database, rec, posed)
-        solution, report = posed, {}
+        solution, report = posed, {"options": {"unsupported": unsupported}}
         if not result.complete:  # 3: the learned fallback for the rest, 4: refined, the start chosen
             conf = {**fallback.confs["default"], "model": model, "seed": seed}
             starts = fallback.main(conf, image_set, result, work, report, {})
             solution = refine.main(refine.confs["default"], starts, image_set, work, report, {})
         levels, write = confidence.main(unsupported, solution, image_set.names)  # 5: confidence, outputs
+        report["timings"] = {"total": time.perf_counter() - t_start}
         export.main(export.confs["default"], solution, image_set, out, report=report, overwrite=overwrite,
                     write=write, levels=levels)
-    return solution
+    return report
 
 
 if __name__ == "__main__":
@@ -78,9 +82,9 @@ if __name__ == "__main__":
     args = parser.parse_args()
     cli.setup_logging()
 
-    def command() -> None:
-        sol = main(args.workspace, args.out, args.model, args.overwrite, args.unsupported, args.seed)
-        print(", ".join(f"{sol.sources.count(s)} {s}" for s in ("sfm", "rays+ba", "rays")
-                        if sol.sources.count(s)) + f" -> {args.out}/sparse/0")
+    def command() -> int:
+        report = main(args.workspace, args.out, args.model, args.overwrite, args.unsupported, args.seed)
+        print(run.summary_line(report, str(args.out)))
+        return confidence.verdict(parser.prog, report, args.out)
 
-    sys.exit(cli.guarded(parser.prog, command))
+    cli.exit_command(parser.prog, cli.guarded(parser.prog, command))

@@ -16,7 +16,6 @@ failures. Exit codes and clean-up as ``rayinit run`` (``rayinit.cli.guarded``,
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -82,4 +81,4 @@ if __name__ == "__main__":
         main(args.scene, args.views, args.stride, args.start, args.output, mode=args.mode, model=args.model,
              refine_poses=args.refine, samples=args.samples, features=args.features)
 
-    sys.exit(cli.guarded(parser.prog, command))
+    cli.exit_command(parser.prog, cli.guarded(parser.prog, command))

@@ -343,14 +343,13 @@ def _exact(method: Method, bench: BenchScene, ids: list[int], image_set, run_con
 
 def _database(image_set, work: Path, conf: dict, shared: dict) -> tuple[Path, float]:
     """A copy of the draw's SfM database for ``conf`` (features extracted and, for learned features,
-    matched once per features setting, then verified once per verification setting; ``shared`` holds
-    them) and the seconds it took to make."""
+    matched once per features setting, then verified (and, for rayinit's checked strategies, screened)
+    once per verification setting; ``shared`` holds them) and the seconds it took to make."""
     from rayinit.stages import features as stage
-    from rayinit.stages import sfm
 
-    sfm.quiet_logs()
     extracted = stage.extraction_key(conf)
-    matched = extracted + json.dumps(conf["two_view"], sort_keys=True)
+    # rayinit's checked strategies read screened pairs (features.screen_pairs); COLMAP alone all it verified
+    matched = extracted + json.dumps([conf["two_view"], conf["verify"]], sort_keys=True)
     if matched not in shared:
         if extracted not in shared:
             path = work / f"features{len(shared)}.db"
@@ -361,6 +360,8 @@ def _database(image_set, work: Path, conf: dict, shared: dict) -> tuple[Path, fl
         shutil.copyfile(shared[extracted][0], path)
         t0 = time.perf_counter()
         stage.verified(conf, path)
+        if conf["verify"]:
+            stage.screen_pairs(path, image_set, stage.screening_rule(conf["features"]), quiet=True)
         shared[matched] = (path, shared[extracted][1] + time.perf_counter() - t0)
     path, seconds = shared[matched]
     copy_path = work / f"db{len(list(work.glob('db*')))}"

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import signal
 import sys
 import threading
@@ -68,6 +69,27 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def exit_command(prog: str, code: int) -> None:
+    """``sys.exit(code)`` for a command's own process (the ``rayinit`` script, the pipelines/ scripts): a
+    SIGTERM that arrives while the interpreter shuts down, after ``guarded`` has returned, still ends
+    with its one line ``PROG: terminated`` (143)."""
+    if threading.current_thread() is threading.main_thread():
+        def late(signum, frame) -> None:
+            print(f"{prog}: terminated", file=sys.stderr, flush=True)
+            os._exit(143)
+
+        signal.signal(signal.SIGTERM, late)
+    sys.exit(code)
+
+
+def entry() -> None:
+    """The ``rayinit`` console command: ``main`` in ``exit_command``."""
+    argv = sys.argv[1:]
+    code = main(argv)
+    first = next((a for a in argv if not a.startswith("-")), None)
+    exit_command(f"rayinit {first}" if first in COMMANDS else "rayinit", code)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     first = next((a for a in argv if not a.startswith("-")), None)
@@ -80,8 +102,9 @@ def guarded(prog: str, work: Callable[[], int | None]) -> int:
     """Run ``work`` as a command named ``prog`` and return its exit code (module docstring): SIGTERM and
     Ctrl-C raise where the program is, so every ``with`` block (work folders, atomic outputs) cleans up,
     and end with one line ``PROG: interrupted`` (130) / ``PROG: terminated`` (143); bad input
-    (ValueError, FileNotFoundError, FileExistsError) is one line ``PROG: error: ...`` (2). The pipelines/
-    scripts run their ``main`` through it too."""
+    (ValueError, FileNotFoundError, FileExistsError) is one line ``PROG: error: ...`` (2), a failure of the
+    work (RuntimeError, another OSError: a disk error, a library's failure) its first line (1). The
+    pipelines/ scripts run their ``main`` through it too."""
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if in_main else None
     # Ctrl-C recorded too: a library call interrupted while converting its arguments (pybind11) turns
@@ -98,16 +121,16 @@ def guarded(prog: str, work: Callable[[], int | None]) -> int:
         if isinstance(err, (ValueError, FileNotFoundError, FileExistsError)):
             print(f"{prog}: error: {err}", file=sys.stderr)
             return 2
+        if isinstance(err, (RuntimeError, OSError)):  # the work failed: its first line
+            print(f"{prog}: error: {str(err).splitlines()[0] if str(err) else type(err).__name__}",
+                  file=sys.stderr)
+            return 1
         raise
     finally:
         if in_main:
             signal.signal(signal.SIGTERM, previous)
             if previous_int is not None:
                 signal.signal(signal.SIGINT, previous_int)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
 
 
 class _StderrHandler(logging.StreamHandler):
@@ -130,3 +153,7 @@ def setup_logging(quiet: bool = False) -> None:
         log.addHandler(handler)
     log.setLevel(logging.WARNING if quiet else logging.INFO)
     log.propagate = False
+
+
+if __name__ == "__main__":
+    entry()

@@ -57,14 +57,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        main(args.src, args.dst, overwrite=args.overwrite, text=args.text, image_root=args.image_root)
-    except (RuntimeError, OSError) as err:
-        if isinstance(err, (FileNotFoundError, FileExistsError)):
-            raise
-        print(f"rayinit convert: error: {str(err).splitlines()[0] if str(err) else type(err).__name__}",
-              file=sys.stderr)
-        return 1
+    main(args.src, args.dst, overwrite=args.overwrite, text=args.text, image_root=args.image_root)
     return 0
 
 

@@ -105,7 +105,6 @@ from __future__ import annotations
 import argparse
 import copy
 import logging
-import sys
 import time
 from importlib import metadata
 from pathlib import Path
@@ -172,7 +171,8 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
     conf = configure(conf, mode=mode, sfm_strategy=sfm_strategy, refine_poses=refine_poses, model=model,
                      method=method, samples=samples, device=device, seed=seed, guidance=guidance,
                      steps=steps, features=features, unsupported=unsupported, camera=camera)
-    check_inputs(images_dir, out_dir, overwrite, text, mode, model, device)
+    check_inputs(images_dir, out_dir, overwrite, text, mode, model, device,
+                 features or conf["features"]["name"])
     timings: dict[str, float] = {}
     t_run = time.perf_counter()
     report: dict = {"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),
@@ -198,6 +198,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
             image_set, result, prior = sfm.main_with_focal_retry(conf["sfm"], image_set, work)
             timings["sfm"] = time.perf_counter() - t0
             report["sfm"] = sfm.report_record(result, prior, timings["sfm"], len(image_set))
+            report["warnings"] = features_stage.screening_warnings(result.screened)
         if mode == "sfm":
             solution = _sfm_only(result, image_set, images_dir)
         elif mode == "auto" and result.complete:
@@ -257,10 +258,13 @@ def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_p
 
 
 def check_inputs(images_dir: str | Path, out_dir: str | Path, overwrite: bool, text: bool, mode: str,
-                 model: str, device: str) -> None:
+                 model: str, device: str, features: str | None = None) -> None:
     """Before any work: OUT_DIR apart from the photos and writable, names a text model can hold, the
-    learned model's file (where it may run) present and whole; ValueError / FileNotFoundError /
-    FileExistsError with one line."""
+    features conf (``features``, else the default for the number of photos) installed and its weights
+    whole, the learned model's file (where it may run) present and whole; ValueError / FileNotFoundError
+    / FileExistsError with one line."""
+    if not str(out_dir).strip():
+        raise ValueError("OUT_DIR is empty: name the output folder (-o OUT_DIR)")
     src, dst, cwd = Path(images_dir).resolve(), Path(out_dir).resolve(), Path.cwd().resolve()
     if src == dst or dst in src.parents or src in dst.parents:
         raise ValueError(f"OUT_DIR {out_dir} is the image folder, holds it or lies inside it: choose another "
@@ -269,8 +273,10 @@ def check_inputs(images_dir: str | Path, out_dir: str | Path, overwrite: bool, t
         raise ValueError(f"OUT_DIR {out_dir} is the current folder or holds it: choose another output folder")
     workspace.tidy(dst)
     check_writable(out_dir, overwrite)
+    listed = images.list_images(images_dir)
     if text:
-        check_text_names(p.name for p in images.list_images(images_dir))
+        check_text_names(p.name for p in listed)
+    features_stage.check_installed(features or features_stage.default_for(len(listed)))
     if mode == "sfm":
         return
     from rayinit.models import check_model
@@ -422,24 +428,12 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     setup_logging(args.quiet)
-    try:
-        report = main(args.images, args.output, mode=args.mode, sfm_strategy=args.sfm,
-                      refine_poses=args.refine, bboxes=args.bboxes,
-                      masks=args.masks, model=args.model, method=args.method, samples=args.samples,
-                      device=args.device, seed=args.seed, text=args.text, overwrite=args.overwrite,
-                      unsupported=args.unsupported, guidance=args.guidance, steps=args.steps,
-                      features=args.features, camera=args.camera, conf="fast" if args.fast else "default")
-    except (RuntimeError, OSError) as err:
-        if isinstance(err, (FileNotFoundError, FileExistsError)):
-            raise
-        print(f"rayinit run: error: {str(err).splitlines()[0] if str(err) else type(err).__name__}",
-              file=sys.stderr)
-        return 1
+    report = main(args.images, args.output, mode=args.mode, sfm_strategy=args.sfm, refine_poses=args.refine,
+                  bboxes=args.bboxes, masks=args.masks, model=args.model, method=args.method,
+                  samples=args.samples, device=args.device, seed=args.seed, text=args.text,
+                  overwrite=args.overwrite, unsupported=args.unsupported, guidance=args.guidance,
+                  steps=args.steps, features=args.features, camera=args.camera,
+                  conf="fast" if args.fast else "default")
     print(summary_table(report))
     print(summary_line(report, args.output))
-    levels = [(r.get("confidence") or {}).get("level") for r in report["images"]]
-    if not confidence.supported(levels).any():
-        print(f"rayinit run: no pose is supported by the images (exit code {confidence.NO_SUPPORT}): "
-              f"{args.output} holds learned guesses to look at, not to train on", file=sys.stderr)
-        return confidence.NO_SUPPORT
-    return 0
+    return confidence.verdict("rayinit run", report, args.output)

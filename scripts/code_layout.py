@@ -11,9 +11,8 @@ A -> B means A imports B (anywhere in A, also inside a function). The rules:
 - no import cycles between modules;
 - a stage imports only stages of the same or an earlier number, and infrastructure;
 - infrastructure imports no stage, no tool and not the recipe;
-- the recipe imports no tool; nothing but tools imports the recipe;
-- ``pipelines/*.py`` import stages, infrastructure and ``rayinit.cli``, not the recipe (except
-  ``evaluate_scene.py``, which measures ``rayinit run`` itself).
+- the recipe imports no tool; no stage and no infrastructure imports the recipe (``pipelines/*.py`` run
+  it: a script names its own inputs and options, not the stages, where the recipe takes its input).
 
 The picture draws the recipe on top, the stages below it in their order, infrastructure at the bottom and
 the tools beside; each stage's box says what it reads and writes, and an arrow A -> B that stage B
@@ -32,7 +31,6 @@ RECIPE = "rayinit.run"
 TOOLS = {"rayinit.benchmark", "rayinit.benchmark_report", "rayinit.cli", "rayinit.convert", "rayinit.demo",
          "rayinit.device_train", "rayinit.synth", "rayinit.train", "rayinit.validation",
          "rayinit.integrations", "rayinit.integrations.cached_run", "rayinit.integrations.nerfstudio"}
-MEASURE_RUN = {"evaluate_scene.py"}  # the recipes that measure ``rayinit run`` itself
 # what each stage reads and writes, for the picture
 ROLES = {
     "images": "photo folder -> ImageSet (processing copies)",
@@ -140,9 +138,6 @@ def violations(root: Path = ROOT) -> list[str]:
                 out.append(f"{m} (infrastructure) imports the stage {d}")
             elif km == "recipe" and kd == "tool" and d != "rayinit.cli":
                 out.append(f"{m} (the recipe) imports the tool {d}")
-    for path in sorted(p for p in (root / "pipelines").glob("*.py") if p.name not in MEASURE_RUN):
-        found = imports_of(path.read_text(), "pipelines." + path.stem)
-        out += [f"pipelines/{path.name} imports the recipe {RECIPE}" for m in found if m == RECIPE]
     return out
 
 

@@ -40,13 +40,15 @@ def tiny_model(tmp_path_factory) -> Path:
 
 @pytest.fixture
 def small_disk():
-    """A factory of small file systems (tmpfs folders of a given size in bytes), unmounted after the test;
+    """A factory of small file systems (tmpfs folders of a given size in bytes, optionally read-only),
+    unmounted after the test;
     skips where mounting is not permitted (not root, or no tmpfs)."""
     mounted = []
 
-    def make(size: int) -> Path:
+    def make(size: int, read_only: bool = False) -> Path:
         d = Path(tempfile.mkdtemp(prefix="disk-"))
-        out = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)],
+        options = f"size={size}" + (",ro" if read_only else "")
+        out = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(d)],
                              capture_output=True, text=True)
         if out.returncode != 0:
             d.rmdir()

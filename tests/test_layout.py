@@ -64,7 +64,7 @@ def _layout():
 
 def test_no_import_cycle_and_no_import_runs_back_up():
     """scripts/code_layout.py's rules on the real tree: no cycles, a stage imports only earlier stages
-    and infrastructure, infrastructure no stage, nothing but tools the recipe, pipelines not the recipe."""
+    and infrastructure, infrastructure no stage, no stage or infrastructure the recipe."""
     assert _layout().violations() == []
 
 
@@ -79,7 +79,6 @@ def test_layout_rules_catch_each_break(tmp_path):
         "rayinit/stages/export.py": '"""Stage 5b: outputs."""\nfrom rayinit.stages.images import ImageSet\n',
         "rayinit/stages/nameless.py": '"""No number."""\n',
         "rayinit/stages/confidence.py": '"""Stage 5a: levels."""\n\ndef f():\n    from rayinit import run\n',
-        "pipelines/recipe.py": "from rayinit import run\n",
     }
     for name, text in files.items():
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
@@ -92,4 +91,3 @@ def test_layout_rules_catch_each_break(tmp_path):
     assert "rayinit.run (the recipe) imports the tool rayinit.benchmark" in found
     assert "rayinit.stages.confidence (stage) imports the recipe rayinit.run" in found
     assert "rayinit.stages.nameless: a stage without 'Stage N:' at the start of its docstring" in found
-    assert "pipelines/recipe.py imports the recipe rayinit.run" in found

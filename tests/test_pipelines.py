@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -73,8 +74,8 @@ def test_colmap_workspace_completed_with_ray_fallback(tmp_path, tiny_model):
     recs = pycolmap.incremental_mapping(db, images_dir, ws / "sparse")
     assert max(r.num_reg_images() for r in recs.values()) == 5
     before = db.read_bytes()
-    sol = load("colmap_with_ray_fallback").main(ws, tmp_path / "out", model=str(tiny_model))
-    assert sol.sources == ["sfm"] * 5 + ["rays"]
+    report = load("colmap_with_ray_fallback").main(ws, tmp_path / "out", model=str(tiny_model))
+    assert [r["source"] for r in report["images"]] == ["sfm"] * 5 + ["rays"]
     assert db.read_bytes() == before
     rec = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0"))
     assert rec.num_reg_images() == 5 and rec.num_points3D() > 500
@@ -86,12 +87,15 @@ def test_colmap_workspace_completed_with_ray_fallback(tmp_path, tiny_model):
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert [r["source"] for r in report["images"]] == ["sfm"] * 5 + ["rays"]
     assert [r["written"] for r in report["images"]] == [True] * 5 + [False]
+    assert report["outcome"] == {"posed": 6, "supported": 5, "written": 5, "no_pose_supported": False,
+                                 "exit_code": 0}
 
 
 def test_nerfstudio_from_photos(tmp_path, tiny_model):
     images_dir = fox_folder(tmp_path, FOX5, extra_noise=True)
-    sol = load("nerfstudio_from_photos").main(images_dir, tmp_path / "out", model=str(tiny_model))
-    assert sol.sources[:5] == ["sfm"] * 5 and sol.sources[5] in ("rays", "rays+ba")
+    report = load("nerfstudio_from_photos").main(images_dir, tmp_path / "out", model=str(tiny_model))
+    sources = [r["source"] for r in report["images"]]
+    assert sources[:5] == ["sfm"] * 5 and sources[5] in ("rays", "rays+ba")
     scene = read_transforms(tmp_path / "out" / "transforms.json")
     assert scene.names == FOX5 and all(p.is_file() for p in scene.images)  # the noise image: dropped
     assert scene.points is not None and len(scene.points) > 500
@@ -177,3 +181,44 @@ def test_a_signal_stops_a_pipeline_as_it_stops_rayinit_run(tmp_path, tiny_model,
     assert [p.name for p in out.iterdir()] == ["old.txt"]
     assert list(tmp.iterdir()) == []
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out", "tmp"]
+
+
+def test_every_recipe_exits_as_rayinit_run_where_no_pose_is_supported(tmp_path, tiny_model):
+    """Photos that share nothing (noise): ``rayinit run``, nerfstudio_from_photos.py and
+    colmap_with_ray_fallback.py (on a COLMAP workspace of the same photos) all write their outputs and exit
+    3 with the same one line, print no training command, say it in report.json (outcome, warnings), and
+    leave nothing in $TMPDIR (no glog files)."""
+    from test_hostile import photo_folder
+
+    from rayinit.stages import confidence
+
+    photos = photo_folder(tmp_path / "photos", size=(160, 120))
+    ws = tmp_path / "ws"
+    shutil.copytree(photos, ws / "images")
+    pycolmap.extract_features(ws / "database.db", ws / "images", device=pycolmap.Device.cpu)
+    pycolmap.match_exhaustive(ws / "database.db", device=pycolmap.Device.cpu)
+    model = ["--model", str(tiny_model)]
+    scripts = ROOT / "pipelines"
+    commands = {
+        "rayinit run": [sys.executable, "-m", "rayinit.cli", "run", str(photos), "-o", str(tmp_path / "run"),
+                        "--features", "sift", *model],
+        "nerfstudio_from_photos.py": [sys.executable, str(scripts / "nerfstudio_from_photos.py"), str(photos),
+                                      str(tmp_path / "ns"), "--features", "sift", *model],
+        "colmap_with_ray_fallback.py": [sys.executable, str(scripts / "colmap_with_ray_fallback.py"), str(ws),
+                                        str(tmp_path / "colmap"), *model],
+    }
+    for (prog, argv), out in zip(commands.items(), ("run", "ns", "colmap"), strict=True):
+        tmp = tmp_path / f"tmp_{out}"
+        tmp.mkdir()
+        done = subprocess.run(argv, env={**os.environ, "TMPDIR": str(tmp), "OMP_NUM_THREADS": "1"},
+                              capture_output=True, text=True, timeout=600)
+        assert done.returncode == confidence.NO_SUPPORT, (prog, done.stderr[-3000:])
+        assert done.stderr.strip().splitlines()[-1] == (
+            f"{prog}: no pose is supported by the images (exit code 3): {tmp_path / out} holds learned "
+            "guesses to look at, not to train on"), prog
+        assert "ns-train" not in done.stdout, prog
+        report = json.loads((tmp_path / out / "report.json").read_text())
+        assert report["outcome"] == {"posed": 3, "supported": 0, "written": 3, "no_pose_supported": True,
+                                     "exit_code": 3}, prog
+        assert confidence.NO_SUPPORT_WARNING in report["warnings"], prog
+        assert list(tmp.iterdir()) == [], (prog, list(tmp.iterdir()))

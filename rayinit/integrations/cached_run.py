@@ -188,7 +188,8 @@ def load(out_dir: str | os.PathLike, keep_unsupported: bool = False) -> Loaded:
     if missing:
         raise ValueError(f"{out_dir}: report.json has no entry for {', '.join(missing[:3])}")
     supported = [i for i, n in enumerate(names) if is_supported(records[n])]
-    if not supported:
+    outcome = report.get("outcome")  # the run's own verdict (stages.confidence.outcome); older reports: none
+    if (outcome["no_pose_supported"] if outcome else not supported):
         raise NoSupportedPose(
             f"{out_dir}: no pose is supported by the images: all {len(names)} are learned guesses (rayinit "
             f"run exits {NO_SUPPORT} for this); not training on them, also with keep_unsupported. Add photos "

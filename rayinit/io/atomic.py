@@ -131,6 +131,7 @@ def remove_leftovers(path: str | os.PathLike) -> list[str]:
     had moved the old ``path`` aside and died before the new one was in, move the old one back. Returns
     one line per action."""
     path = through_links(path).absolute()
+    into, path = _is_mount(path), _anchor(path)
     name, suffix = (re.escape(part) for part in _temp_parts(path))
     pattern = re.compile(rf"\.{name}\.{_TAG}-[0-9a-f]{{6}}\.(tmp|old|probe){suffix}")
     if not path.parent.is_dir():
@@ -140,7 +141,13 @@ def remove_leftovers(path: str | os.PathLike) -> list[str]:
         m = pattern.fullmatch(p.name)
         if not m or not _gone(m[1], m[2]):
             continue
-        if m[3] == "old" and not (path.exists() or path.is_symlink()):
+        if m[3] == "old" and into and not any(q for q in path.parent.iterdir() if not q.name.startswith(".")):
+            for q in p.iterdir():
+                os.replace(q, path.parent / q.name)
+            p.rmdir()
+            done.append(f"restored {path.parent} from {p.name}, moved aside by a run that was killed (pid "
+                        f"{m[2]})")
+        elif m[3] == "old" and not into and not (path.exists() or path.is_symlink()):
             os.replace(p, path)
             done.append(f"restored {path} from {p.name}, moved aside by a run that was killed (pid {m[2]})")
         else:
@@ -208,18 +215,32 @@ def _remove(path: Path) -> None:
         path.unlink(missing_ok=True)
 
 
-def _is_empty_dir(path: Path) -> bool:
-    return path.is_dir() and not any(path.iterdir())
+def _is_empty_dir(path: Path, ignore: Path | None = None) -> bool:
+    return path.is_dir() and not any(p != ignore for p in path.iterdir())
 
 
-def check_writable(path: str | os.PathLike, overwrite: bool = False) -> Path:
-    """Raise FileExistsError if ``path`` exists (an empty folder does not count) and not ``overwrite``;
-    ValueError if nothing can be created beside it (its nearest existing folder is read-only, or a file),
-    checked by creating and removing a hidden folder there."""
+def _is_mount(path: Path) -> bool:
+    """True where ``path`` is a folder another file system is mounted on: it cannot be renamed or replaced,
+    so an output there is written into it (``atomic_output``)."""
+    return path.is_dir() and not path.is_symlink() and os.path.ismount(path)
+
+
+def _anchor(path: Path) -> Path:
+    """The name temporary outputs of ``path`` are made beside: ``path`` itself, or inside it where it is a
+    mount point (the same file system as the output, and one that may be writable where its parent is
+    not)."""
+    return path / (path.name or "out") if _is_mount(path) else path
+
+
+def check_writable(path: str | os.PathLike, overwrite: bool = False, ignore: Path | None = None) -> Path:
+    """Raise FileExistsError if ``path`` exists (an empty folder does not count, nor the entry ``ignore``
+    in it) and not ``overwrite``; ValueError if nothing can be created beside it (its nearest existing
+    folder is read-only, or a file; inside it where it is a mount point), checked by creating and removing
+    a hidden folder there."""
     given, path = path, through_links(path)
-    if (path.exists() or path.is_symlink()) and not overwrite and not _is_empty_dir(path):
+    if (path.exists() or path.is_symlink()) and not overwrite and not _is_empty_dir(path, ignore):
         raise FileExistsError(f"{given} already exists; pass --overwrite (overwrite=True) to replace it")
-    parent = path.absolute().parent
+    parent = _anchor(path.absolute()).parent
     while not (parent.exists() or parent.is_symlink()):
         parent = parent.parent
     probe = _temp_sibling(parent / (path.absolute().name or "out"), "probe")
@@ -248,14 +269,15 @@ def atomic_output(path: str | os.PathLike, overwrite: bool = False) -> Iterator[
         log.warning("%s", line)
     path = check_writable(path, overwrite)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temp_sibling(path, "tmp")
+    into = _is_mount(path)
+    tmp = _temp_sibling(_anchor(path), "tmp")
     try:
         yield tmp
         if not (tmp.exists() or tmp.is_symlink()):
             raise RuntimeError(f"nothing was written for {path}")
         _fsync_path(tmp)
-        check_writable(path, overwrite)
-        _commit(tmp, path)
+        check_writable(path, overwrite, ignore=tmp)
+        (_commit_into if into else _commit)(tmp, path)
     except OSError as err:
         full = DiskFull(path, err.errno, getattr(err, "detail", "")) if err.errno in FULL_ERRNOS else None
         _remove(tmp)
@@ -280,6 +302,34 @@ def _commit(tmp: Path, path: Path) -> None:
     except BaseException:
         os.replace(old, path)
         raise
+    _remove(old)
+
+
+def _commit_into(tmp: Path, path: Path) -> None:
+    """``_commit`` for a mount point ``path`` (which cannot be replaced) and a folder ``tmp`` inside it: what
+    ``path`` held is moved aside into a hidden folder in it, ``tmp``'s entries are moved in (one rename
+    each), then the old entries are deleted; on a failure the old entries are moved back."""
+    if not tmp.is_dir() or tmp.is_symlink():
+        raise IsADirectoryError(f"{path} is a mount point: only a folder can be written there")
+    old = _temp_sibling(_anchor(path), "old")
+    before = [p for p in path.iterdir() if p != tmp]
+    if before:
+        old.mkdir()
+        for p in before:
+            os.replace(p, old / p.name)
+    try:
+        for p in sorted(tmp.iterdir()):
+            os.replace(p, path / p.name)
+    except BaseException:
+        for p in path.iterdir():
+            if p not in (tmp, old):
+                _remove(p)
+        if before:
+            for p in old.iterdir():
+                os.replace(p, path / p.name)
+        _remove(old)
+        raise
+    tmp.rmdir()
     _remove(old)
 
 

@@ -17,3 +17,31 @@ infrastructure (``rayinit.solution``, ``geometry``, ``conventions``, ``epipolar`
 5a. ``confidence``: each pose's evidence as a level, and which images ``--unsupported`` writes.
 5b. ``export``: transforms.json, sparse/0, images/, the PLY, cameras.png / .html, report.json.
 """
+
+import signal
+import threading
+
+import pycolmap
+
+
+def quiet_logs(level: int = 3) -> None:
+    """pycolmap's log (glog) goes to stderr only, never to log files in the temp folder, from ``level``
+    on: 3 (set when this package is imported) fatal errors only (failures reach rayinit as exceptions or
+    empty results; COLMAP's ERROR lines such as "Failed to create any sparse model" are expected outcomes
+    here), 0 everything."""
+    pycolmap.logging.logtostderr = True
+    pycolmap.logging.minloglevel = level
+    pycolmap.logging.stderrthreshold = max(level, 2)
+
+
+def default_sigterm() -> None:
+    """SIGTERM back to the operating system's default where Python has no handler for it: importing
+    pycolmap installs glog's failure handler, which prints a C++ stack trace on SIGTERM; a library user's
+    process then ends quietly (``rayinit.cli.guarded`` installs its own one-line handler)."""
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+quiet_logs()  # before any stage (or a script composed of them) calls pycolmap
+default_sigterm()

@@ -24,6 +24,8 @@ leaves out the levels in ``DROPPED`` (``unanchored``, ``unsupported``).
 from __future__ import annotations
 
 import logging
+import os
+import sys
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -129,6 +131,32 @@ def written(confidences: list[Confidence | None], policy: str) -> np.ndarray:
     posed = np.array([c is not None for c in confidences], dtype=bool)
     keep = supported([c.level if c is not None else None for c in confidences])
     return keep if policy == "drop" and keep.any() else posed
+
+
+def outcome(levels: list[Confidence | None], write: np.ndarray) -> dict:
+    """report.json's "outcome": poses posed, supported (``supported``) and written, whether no pose is
+    supported, and the exit code that says so (0, or ``NO_SUPPORT``): the one rule ``rayinit run``, the
+    pipelines/ scripts and the nerfstudio plugin share."""
+    kinds = [c.level if c is not None else None for c in levels]
+    n_supported = int(supported(kinds).sum())
+    none = n_supported == 0
+    return {"posed": sum(k is not None for k in kinds), "supported": n_supported,
+            "written": int(np.asarray(write, dtype=bool).sum()), "no_pose_supported": none,
+            "exit_code": NO_SUPPORT if none else 0}
+
+
+NO_SUPPORT_WARNING = ("no pose is supported by the images: every written pose is an unsupported learned "
+                      "guess or unanchored; the outputs are there to look at, not to train on")
+
+
+def verdict(prog: str, report: dict, out_dir: str | os.PathLike) -> int:
+    """A command's exit code from its report's "outcome" (``outcome``), with the one line on stderr that
+    says why where it is not 0."""
+    code = int(report["outcome"]["exit_code"])
+    if code == NO_SUPPORT:
+        print(f"{prog}: no pose is supported by the images (exit code {NO_SUPPORT}): {out_dir} holds "
+              "learned guesses to look at, not to train on", file=sys.stderr)
+    return code
 
 
 def main(policy: str, solution: Solution, names: list[str]) -> tuple[list[Confidence | None], np.ndarray]:

@@ -21,8 +21,9 @@ OUT_DIR holds
 - ``report.json``: per image (every one, written or not) name, source, ``confidence`` (level and its
   numbers, ``rayinit.stages.confidence``), ``written``, pose, intrinsics, ``camera`` (its camera group)
   and ``focal_prior`` (where its camera's focal started from), reprojection error (original pixels),
-  observations; ``cameras``: which images share a camera; stage timings; versions; what was skipped and
-  why.
+  observations; ``cameras``: which images share a camera; ``outcome`` (``confidence.outcome``: poses
+  posed, supported and written, ``no_pose_supported`` and the ``exit_code`` that says it, with a line in
+  ``warnings``); stage timings; versions; what was skipped and why.
 - ``cameras.png`` (Pillow) and ``cameras.html`` (plotly.js embedded, works offline):
   camera frustums of every posed image coloured by confidence (legend: count per level, how many
   were left out), the points, and the input thumbnails.
@@ -466,8 +467,8 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
     """Write every output of the module docstring into ``out_dir`` (atomically; never over an existing
     folder without ``overwrite``). ``write`` (bool per image; default every posed one): the images that go
     into images/, transforms.json and sparse/0; ``levels`` each image's ``confidence.assess`` (None:
-    assessed here). ``report`` (run-level facts: mode, timings, ...) goes into
-    report.json, and gets its per-image records and point count added, as written."""
+    assessed here). ``report`` (run-level facts: mode, timings, the stages' ``warnings``, ...) goes into
+    report.json, and gets its per-image records, outcome and point count added, as written."""
     conf = {**confs["default"], **conf}
     t_start = time.perf_counter()
     out_dir = check_writable(out_dir, overwrite)
@@ -497,10 +498,13 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
         if conf["pictures"]:
             plot_png(tmp / "cameras.png", solution, image_set, conf, write, levels)
             plot_html(tmp / "cameras.html", solution, image_set, conf, write, levels)
+        result = confidence.outcome(levels, write)
+        notes = [confidence.NO_SUPPORT_WARNING] if result["no_pose_supported"] else []
         report.update({"images": image_records(solution, image_set, write, levels),
                        "cameras": camera_groups(image_set, write),
-                       "skipped": image_set.skipped,
-                       "warnings": image_set.warnings, "points": len(ids),
+                       "outcome": result, "skipped": image_set.skipped,
+                       "warnings": [*image_set.warnings, *report.get("warnings", []), *notes],
+                       "points": len(ids),
                        "convention": "R, t world-to-camera (x_cam = R x_world + t), OpenCV camera axes (x "
                                      "right, y down, z forward); K in pixels of the upright original image, "
                                      "top-left pixel centre (0.5, 0.5); reprojection errors in original "

@@ -29,14 +29,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from rayinit.epipolar import fundamental_matrix, sampson_distances
 from rayinit.solution import Solution
-from rayinit.stages import align, sfm, two_view
+from rayinit.stages import align, features, sfm, two_view
 from rayinit.stages.images import ImageSet
 from rayinit.stages.matches import PairMatches, by_pair, guidance_matches, verified_matches
 
@@ -83,6 +83,7 @@ class Starts:
     pairs: list[PairMatches]
     database: Path | None
     verified_pairs: int
+    screening: dict = field(default_factory=lambda: dict(features.SCREENING))  # the database's pair rule
 
 
 def predict(image_set: ImageSet, model: str = "default", method: str = "diffusion", samples: int = 1,
@@ -118,7 +119,10 @@ def main(conf: dict, image_set: ImageSet, result: sfm.SfMResult | None, work: Pa
     """The stage (module docstring): ``result`` the SfM stage's (None in ``--mode rays``); ``work`` the
     run's work folder; ``report`` and ``timings`` get this stage's records."""
     conf = {**confs["default"], **conf}
-    database = _database(conf, image_set, result, work, timings)
+    matched = _matched(conf, image_set, result, work, timings)
+    database = matched.database if matched is not None else None
+    screening = matched.screening if matched is not None else dict(features.SCREENING)
+    conf = {**conf, "guide": {**conf["guide"], "screening": screening}}  # guided support: the pairs' rule
     g = conf["guide"]
     guided = is_guided(conf["guidance"])
     pairs = guidance_matches(database, image_set, g["min_verified"], g["min_putative"], g["max_per_pair"],
@@ -153,24 +157,24 @@ def main(conf: dict, image_set: ImageSet, result: sfm.SfMResult | None, work: Pa
     report["alignment"] = solution.info["merge"]["alignment"]
     starts = _starts(conf, predictions[chosen], solution, support, pairs, image_set, sfm_solution, report,
                      timings)
-    return dataclasses.replace(starts, database=database, verified_pairs=len(matches))
+    return dataclasses.replace(starts, database=database, verified_pairs=len(matches), screening=screening)
 
 
-def _database(conf: dict, image_set: ImageSet, result: sfm.SfMResult | None, work: Path, timings: dict
-              ) -> Path | None:
-    """The SfM stage's matching database; without one (``--mode rays``) the features stage's, where the
-    guidance, several samples or the refinement need matches (else None)."""
+def _matched(conf: dict, image_set: ImageSet, result: sfm.SfMResult | None, work: Path, timings: dict
+             ) -> sfm.SfMResult | None:
+    """The SfM stage's result (its matching database); without one (``--mode rays``) the features stage's,
+    where the guidance, several samples or the refinement need matches (else None)."""
     if result is not None:
-        return result.database
+        return result
     guided = is_guided(conf["guidance"])
     if not (conf["refine"] or conf["samples"] > 1 or guided):
         return None
     log.info("[features] %s features, matching every pair (for guidance / refinement) ...",
              conf["matches"]["features"])
     t0 = time.perf_counter()
-    database = sfm.main(conf["matches"], image_set, work / "sfm", mapping=False).database
+    matched = sfm.main(conf["matches"], image_set, work / "sfm", mapping=False)
     timings["features"] = time.perf_counter() - t0
-    return database
+    return matched
 
 
 def _predict(conf: dict, image_set: ImageSet, pairs: list[PairMatches], registered: int, timings: dict
@@ -308,11 +312,18 @@ def pair_inliers(R: np.ndarray, t: np.ndarray, K: np.ndarray, pairs: list[PairMa
                  ) -> list[int]:
     """World-to-camera OpenCV cameras R, t with K in processing pixels -> per guidance pair, its matches
     within ``inlier_px`` (Sampson, processing pixels) of their epipolar lines."""
+    return [int(m.sum()) for m in pair_inlier_masks(R, t, K, pairs, inlier_px)]
+
+
+def pair_inlier_masks(R: np.ndarray, t: np.ndarray, K: np.ndarray, pairs: list[PairMatches],
+                      inlier_px: float) -> list[np.ndarray]:
+    """``pair_inliers`` as a mask over each pair's matches (world-to-camera OpenCV R, t; K in processing
+    pixels)."""
     out = []
     for p in pairs:
         F = fundamental_matrix(K[p.i], R[p.i], t[p.i], K[p.j], R[p.j], t[p.j])
-        out.append(int(np.sum(sampson_distances(F, p.points_i, p.points_j) < inlier_px))
-                   if np.isfinite(F).all() else 0)
+        out.append(sampson_distances(F, p.points_i, p.points_j) < inlier_px if np.isfinite(F).all()
+                   else np.zeros(len(p), dtype=bool))
     return out
 
 
@@ -321,12 +332,21 @@ def guided_support(prediction: dict, pairs: list[PairMatches], image_set: ImageS
     """World-to-camera OpenCV cameras (``prediction`` R, t; K in processing pixels) -> per image with
     guidance matches: its energy (``energy_per_image``), how many of its matches lie within
     ``inlier_px`` (Sampson, processing pixels) of the epipolar lines, and whether that is at least
-    ``min_inliers`` and ``min_share`` of its matches (a pose the matches support)."""
+    ``min_inliers`` and ``min_share`` of its matches (a pose the matches support). A pair's matches
+    count only where chance would not put as many on the lines (``features.pair_verdict`` by the rule
+    ``g["screening"]`` the pairs were screened with, at ``inlier_px``: matches bunched in a corner, a
+    learned matcher on images that share nothing)."""
     inliers = dict.fromkeys(range(len(image_set)), 0)
     total = dict.fromkeys(range(len(image_set)), 0)
     seen = set()
-    for p, good in zip(pairs, pair_inliers(prediction["R"], prediction["t"], prediction["K"], pairs,
-                                           g["inlier_px"]), strict=True):
+    rule = {**g.get("screening", features.SCREENING), "threshold_px": g["inlier_px"]}
+    for p, mask in zip(pairs, pair_inlier_masks(prediction["R"], prediction["t"], prediction["K"], pairs,
+                                                g["inlier_px"]), strict=True):
+        good = int(mask.sum())
+        if good and features.pair_verdict(
+                rule, len(p), good, "CALIBRATED", image_set[p.i].work_size, image_set[p.j].work_size,
+                np.ptp(p.points_i[mask], 0), np.ptp(p.points_j[mask], 0), None) is not None:
+            good = 0
         for i in (p.i, p.j):
             inliers[i] += good
             total[i] += len(p)

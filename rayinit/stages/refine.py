@@ -5,7 +5,9 @@ The recipe, in order:
 
 1. ``prepare_database``: a copy of the matching database whose cameras hold the current intrinsics
    (PINHOLE for predicted ones, the SfM camera for registered ones, focal marked as a prior), matches
-   re-verified under them, then weak two-view geometries deleted (< ``min_inliers`` inliers, or a
+   re-verified under them and screened as the features stage screens them (``features.screen_pairs``:
+   a pair no better than chance, or showing the same view, is not support), then weak two-view
+   geometries deleted (< ``min_inliers`` inliers, or a
    configuration in ``drop_configs``, e.g. UNCALIBRATED: the intrinsics do not explain the matches),
    and contradicting ones: pairs whose two-view relative rotation differs from the current poses'
    by more than ``max_pair_disagreement_deg`` (60). A strong pair's own relative rotation is accurate
@@ -47,6 +49,7 @@ import pycolmap
 from rayinit.io.colmap import colmap_camera
 from rayinit.metrics import rotation_angle_deg
 from rayinit.solution import Solution, linked_components, set_points, shared_points
+from rayinit.stages import features
 from rayinit.stages.align import fit_similarity
 from rayinit.stages.fallback import GUIDE, Starts, pair_inliers
 from rayinit.stages.images import ImageSet
@@ -83,9 +86,10 @@ def _config_name(geometry) -> str:
 
 
 def prepare_database(conf: dict, source: str | os.PathLike, database: str | os.PathLike,
-                     solution: Solution, image_set: ImageSet) -> dict:
+                     solution: Solution, image_set: ImageSet, screening: dict | None = None) -> dict:
     """Copy ``source`` to ``database`` with the solution's intrinsics in its cameras (prior focal), re-run
-    geometric verification under them and delete the weak two-view geometries. Returns counts."""
+    geometric verification under them, screen the pairs by ``screening`` (``features.screen_pairs``; the
+    rule ``source`` was screened by) and delete the weak two-view geometries. Returns counts."""
     conf = {**confs["default"], **conf}
     database = Path(database)
     database.unlink(missing_ok=True)
@@ -111,6 +115,7 @@ def prepare_database(conf: dict, source: str | os.PathLike, database: str | os.P
     geometry.compute_relative_pose = True
     pycolmap.geometric_verification(str(database), verifier_options=verifier,
                                     two_view_geometry_options=geometry)
+    features.screen_pairs(database, image_set, screening, quiet=True)  # chance, the same view: no support
     db = pycolmap.Database.open(str(database))
     kept, dropped, contradicting = 0, 0, 0
     try:
@@ -368,7 +373,7 @@ def main(conf: dict, starts: Starts, image_set: ImageSet, work: Path, report: di
         for k, (name, candidate) in enumerate(candidates.items()):
             suffix = "" if k == 0 else f"_{name}"
             all_stats[name] = prepare_database(conf, starts.database, work / f"refine{suffix}.db", candidate,
-                                               image_set)
+                                               image_set, starts.screening)
             candidates[name] = refine_poses(conf, candidate, image_set, work / f"refine{suffix}.db",
                                             work / f"refine{suffix}")
         timings["refine"] = time.perf_counter() - t0

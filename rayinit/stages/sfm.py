@@ -80,15 +80,6 @@ def colmap_alone(conf: dict) -> dict:
     return {**conf, "strategy": "incremental", "verify": False, "two_view": {"min_num_inliers": 15}}
 
 
-def quiet_logs(level: int = 3) -> None:
-    """pycolmap's log (glog) goes to stderr only, never to log files in the temp folder, from ``level``
-    on: 3 (default) fatal errors only (failures reach rayinit as exceptions or empty results; COLMAP's
-    ERROR lines such as "Failed to create any sparse model" are expected outcomes here), 0 everything."""
-    pycolmap.logging.logtostderr = True
-    pycolmap.logging.minloglevel = level
-    pycolmap.logging.stderrthreshold = max(level, 2)
-
-
 @dataclass
 class SfMResult:
     """The database (features + verified matches), the largest model (None if SfM failed), and its
@@ -101,6 +92,8 @@ class SfMResult:
     timings: dict = field(default_factory=dict)
     strategy: str | None = None
     report: dict = field(default_factory=dict)
+    screened: dict = field(default_factory=dict)  # ``features.screen_pairs``: the pairs not used as support
+    screening: dict = field(default_factory=lambda: dict(features.SCREENING))  # the rule that screened them
 
     @property
     def n_registered(self) -> int:
@@ -152,17 +145,21 @@ def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: 
     strategy = conf["strategy"]
     if strategy not in STRATEGY_NAMES:
         raise ValueError(f"unknown SfM strategy {strategy!r}: choose from {', '.join(STRATEGY_NAMES)}")
-    quiet_logs()
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     database = work_dir / "database.db"
     database.unlink(missing_ok=True)
     steps = features.main(conf, image_set, database)
+    t0 = time.perf_counter()
+    rule = features.screening_rule(conf["features"])
+    screened = features.screen_pairs(database, image_set, rule)
     # "features" extraction, "matching" (SIFT: with verification), "verification" (learned features)
-    timings = {"features": steps.pop("extraction"), **steps}
+    timings = {"features": steps.pop("extraction"), **steps, "screening": time.perf_counter() - t0}
     if not mapping:
-        return SfMResult(database, None, Solution.empty(len(image_set)), 0, timings)
-    return map_database(conf, image_set, database, work_dir, timings)
+        return SfMResult(database, None, Solution.empty(len(image_set)), 0, timings, screened=screened,
+                         screening=rule)
+    return dataclasses.replace(map_database(conf, image_set, database, work_dir, timings), screened=screened,
+                               screening=rule)
 
 
 def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path,
@@ -226,8 +223,10 @@ def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path) -> tuple[
     t0 = time.perf_counter()
     features.set_priors(database, plain)
     features.verify({**confs["default"], **conf}, database)
+    screened = features.screen_pairs(database, plain, features.screening_rule(conf["features"]), quiet=True)
     timings = {**result.timings, "verification_no_exif": time.perf_counter() - t0}
-    retry = map_database(conf, plain, database, folder, timings)
+    retry = dataclasses.replace(map_database(conf, plain, database, folder, timings), screened=screened,
+                                screening=result.screening)
     better = retry.n_registered > result.n_registered
     record = {"used": "default" if better else "exif", "retried": True,
               "posed_with_exif": result.n_registered, "posed_without_exif": retry.n_registered}
@@ -244,4 +243,5 @@ def report_record(result: SfMResult, prior: dict, seconds: float, n: int) -> dic
     tried = ", ".join(f"{c['strategy']} {c.get('passed', c['registered'])}/{n}" for c in candidates)
     log.info("[sfm] posed %d of %d images (%s) in %.1f s", result.n_registered, n, tried or "-", seconds)
     return {"registered": result.n_registered, "models": result.n_models, "strategy": result.strategy,
-            "timings": result.timings, "candidates": candidates, "focal_prior": prior}
+            "timings": result.timings, "candidates": candidates, "focal_prior": prior,
+            "pairs_not_support": result.screened}
