@@ -25,17 +25,30 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-# conf name -> changes to it: LightGlue with early stopping (depth) / point pruning (width) off or on
+# conf name -> changes to it (per part: "extractor", "matcher"; or the conf's own keys): LightGlue with
+# early stopping (depth) / point pruning (width) off or on, smaller budgets
+SMALL = {"extractor": {"max_keypoints": 1024}, "max_size": 640}
 VARIANTS = {
     "sift": {},
     "xfeat-mnn": {},
     "xfeat-lighterglue": {},
-    "xfeat-lighterglue, no early stopping": {"depth_confidence": -1},
-    "xfeat-lighterglue, no pruning": {"width_confidence": -1},
-    "xfeat-lighterglue, 1024 keypoints at 640 px": {"max_keypoints": 1024, "max_size": 640},
+    "xfeat-lighterglue, no early stopping": {"matcher": {"depth_confidence": -1}},
+    "xfeat-lighterglue, no pruning": {"matcher": {"width_confidence": -1}},
+    "xfeat-lighterglue, 1024 keypoints at 640 px": SMALL,
     "aliked-lightglue": {},
+    "aliked-lightglue, 1024 keypoints at 640 px": SMALL,
     "disk-lightglue": {},
+    "disk-lightglue, 1024 keypoints at 640 px": SMALL,
 }
+
+
+def changed(conf: dict, change: dict) -> dict:
+    """``conf`` with ``change`` applied (its "extractor" and "matcher" dicts merged into the conf's)."""
+    out = {**conf, **{k: v for k, v in change.items() if k not in ("extractor", "matcher")}}
+    for part in ("extractor", "matcher"):
+        if part in change:
+            out[part] = {**conf[part], **change[part]}
+    return out
 
 
 def verified_inliers(database: Path) -> list[int]:
@@ -54,18 +67,17 @@ def measure(label: str, image_set, work: Path, threads: int) -> dict | None:
     base = label.split(",")[0]
     if base not in features.confs:
         return None
-    kind = features.confs[base]["kind"]
     if missing := features.missing_packages(base):
         return {"label": label, "skipped": f"needs {', '.join(missing)}"}
     conf = {**sfm.confs["default"], "num_threads": threads, "features": base}
     db = work / f"{len(list(work.glob('*.db')))}.db"
     n_pairs = len(image_set) * (len(image_set) - 1) // 2
-    if kind == "sift":
+    if features.confs[base]["extractor"] is None:
         t = features.main(conf, image_set, db)
         return {"label": label, "s_per_image": t["extraction"] / len(image_set),
                 "s_per_pair": t["matching"] / n_pairs, "raw_per_pair": None,
                 "inliers_per_pair": float(np.sum(verified_inliers(db))) / n_pairs}
-    spec = {**features.confs[base], **VARIANTS[label]}
+    spec = changed(features.confs[base], VARIANTS[label])
     name = f"_speed_{label}"
     features.confs[name] = spec
     try:

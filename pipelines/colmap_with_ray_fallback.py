@@ -25,7 +25,7 @@ import pycolmap
 
 from rayinit import cli, run
 from rayinit.solution import Solution, solution_from_reconstruction
-from rayinit.stages import confidence, export, fallback, images, refine, sfm
+from rayinit.stages import confidence, export, fallback, features, images, refine, sfm
 from rayinit.workspace import session, tidy
 
 
@@ -51,13 +51,18 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
         database = work / "database.db"
         shutil.copyfile(workspace / "database.db", database)  # never touch the user's database
         image_set = images.main(images.confs["colmap"], workspace / "images", work / "images")  # 1
-        rec = largest_model(workspace)  # 2: the workspace's features, matches and model
+        # 2: the workspace's features, matches (screened as rayinit screens its own: SIFT's rule, whatever
+        # made them) and model
+        screened = features.screen_pairs(database, image_set)
+        rec = largest_model(workspace)
         if rec is None:
             rec, _ = sfm.reconstruct(sfm.confs["default"], image_set, database, work / "sfm")
         n = len(image_set)
         posed = Solution.empty(n) if rec is None else solution_from_reconstruction(rec, image_set)
-        result = sfm.SfMResult(database, rec, posed)
-        solution, report = posed, {"options": {"unsupported": unsupported}}
+        result = sfm.SfMResult(database, rec, posed, screened=screened)
+        solution = posed
+        report = {"options": {"unsupported": unsupported}, "warnings": features.screening_warnings(screened),
+                  "pairs_not_support": screened}
         if not result.complete:  # 3: the learned fallback for the rest, 4: refined, the start chosen
             conf = {**fallback.confs["default"], "model": model, "seed": seed}
             starts = fallback.main(conf, image_set, result, work, report, {})
