@@ -3,6 +3,7 @@ bundle adjustment where the photos match; the poses without support left out.
 
     .venv/bin/python pipelines/nerfstudio_from_photos.py PHOTOS_DIR OUT_DIR [--model PATH] [--bboxes FILE]
         [--features NAME] [--camera auto|shared|per-image] [--unsupported drop|keep] [--seed S]
+        [--threads N]
     ns-train splatfacto --data OUT_DIR          # or: ns-train nerfacto --data OUT_DIR
 
 The recipe of ``rayinit run PHOTOS_DIR -o OUT_DIR`` (``rayinit.run.main``, auto mode) with the options a
@@ -23,10 +24,10 @@ from rayinit.stages import confidence, features, images
 
 def main(photos: Path, out: Path, model: str = "default", bboxes: Path | None = None,
          overwrite: bool = False, features_name: str | None = None, unsupported: str = "drop",
-         seed: int = 0, camera: str = "auto") -> dict:
+         seed: int = 0, camera: str = "auto", threads: int | None = None) -> dict:
     """``rayinit run`` in auto mode on PHOTOS_DIR into OUT_DIR; returns its report (report.json)."""
     return run.main(photos, out, model=model, bboxes=bboxes, overwrite=overwrite, features=features_name,
-                    unsupported=unsupported, seed=seed, camera=camera)
+                    unsupported=unsupported, seed=seed, camera=camera, threads=threads)
 
 
 if __name__ == "__main__":
@@ -42,6 +43,8 @@ if __name__ == "__main__":
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--camera", choices=images.CAMERA_MODES, default="auto",
                         help="which images share a camera (see rayinit run --help; default auto)")
+    parser.add_argument("--threads", type=int, default=None, metavar="N",
+                        help="threads of pycolmap, Ceres and torch (default 2; 1: byte-identical outputs)")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     cli.setup_logging()
@@ -49,7 +52,7 @@ if __name__ == "__main__":
 
     def command() -> int:
         report = main(args.photos, args.out, args.model, args.bboxes, args.overwrite, args.features,
-                      args.unsupported, args.seed, args.camera)
+                      args.unsupported, args.seed, args.camera, args.threads)
         print(run.summary_line(report, str(args.out)))
         code = confidence.verdict(prog, report, args.out)
         if code == 0:

@@ -88,6 +88,11 @@ intrinsics, reprojection error, observations; timings; versions), cameras.png an
 (cameras coloured by confidence). Poses: world-to-camera OpenCV in the files of COLMAP and
 report.json, camera-to-world OpenGL in transforms.json; K in pixels of the upright originals.
 
+Video: IMAGES_DIR may be a video file (.mp4, .mov, .avi, .mkv, .webm, ...; OpenCV reads it): --frames N
+(default 24) of its frames are used, the video cut into N equal stretches and the sharpest of 4 frames
+spread over each kept (rayinit.io.video), named frame_NNNNN.jpg after their index; report.json "video"
+lists them (index, time, sharpness). Every pair is matched (time grows with N squared).
+
 Input rules: unreadable files (corrupt, no permission, broken symlinks), images under 16 px on the
 shorter side or of one colour, and duplicates are skipped with a warning while >= 2 good images
 remain; EXIF orientation is applied; any mix of sizes, grayscale and RGBA is fine; images larger
@@ -113,7 +118,7 @@ import numpy as np
 
 from rayinit import __version__, workspace
 from rayinit.cli import setup_logging
-from rayinit.io import check_writable
+from rayinit.io import check_writable, video
 from rayinit.io.colmap import check_text_names
 from rayinit.solution import Solution
 from rayinit.stages import confidence, export, fallback, images, refine, sfm
@@ -165,14 +170,14 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
          method: str = "diffusion", samples: int = 1, device: str = "cpu", seed: int = 0, text: bool = False,
          overwrite: bool = False, unsupported: str = "drop", guidance: str = "final",
          steps: int | None = None, features: str | None = None, camera: str | None = None,
-         conf: str | dict = "default") -> dict:
+         threads: int | None = None, frames: int = 24, conf: str | dict = "default") -> dict:
     """The whole pipeline (module docstring) from IMAGES_DIR to OUT_DIR. Returns the report (as written to
     report.json). Raises ValueError / FileNotFoundError / FileExistsError with a one-line message."""
     conf = configure(conf, mode=mode, sfm_strategy=sfm_strategy, refine_poses=refine_poses, model=model,
                      method=method, samples=samples, device=device, seed=seed, guidance=guidance,
-                     steps=steps, features=features, unsupported=unsupported, camera=camera)
+                     steps=steps, features=features, unsupported=unsupported, camera=camera, threads=threads)
     check_inputs(images_dir, out_dir, overwrite, text, mode, model, device,
-                 features or conf["features"]["name"])
+                 features or conf["features"]["name"], frames)
     timings: dict[str, float] = {}
     t_run = time.perf_counter()
     report: dict = {"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),
@@ -182,10 +187,15 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                                 "method": method, "samples": samples, "device": device, "seed": seed,
                                 "unsupported": unsupported, "guidance": guidance,
                                 "steps": conf["fallback"]["predict"]["steps"], "features": features,
-                                "camera": conf["images"]["camera"]}}
+                                "camera": conf["images"]["camera"], "threads": conf["sfm"]["num_threads"]}}
     with workspace.session() as work:
-        t0 = time.perf_counter()  # 1. images
-        image_set = images.main(conf["images"], images_dir, work / "images", bboxes=bboxes, masks=masks)
+        t0 = time.perf_counter()  # 1. images (of a video: its frames, chosen sharp and spread)
+        photos = images_dir
+        if video.is_video(images_dir):
+            log.info("[video] choosing %d sharp frames spread over %s ...", frames, images_dir)
+            report["video"] = {"frames": video.extract_frames(images_dir, frames, work / "frames")}
+            photos = work / "frames"
+        image_set = images.main(conf["images"], photos, work / "images", bboxes=bboxes, masks=masks)
         timings["images"] = time.perf_counter() - t0
         # pycolmap aborts on a full disk: check the room first
         workspace.check(work, len(image_set), conf["sfm"]["max_num_features"])
@@ -203,10 +213,11 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
             solution = _sfm_only(result, image_set, images_dir)
         elif mode == "auto" and result.complete:
             solution = result.solution
-        else:  # 3. the learned fallback, 4. refinement and the choice of start
-            starts = fallback.main(conf["fallback"], image_set, result, work, report, timings)
-            solution = refine.main(conf["refine"], starts, image_set, work, report, timings,
-                                   enabled=refine_poses, guide=conf["fallback"]["guide"])
+        else:  # 3. the learned fallback, 4. refinement and the choice of start (torch on the run's threads)
+            with features_stage.torch_threads(conf["sfm"]["num_threads"]):
+                starts = fallback.main(conf["fallback"], image_set, result, work, report, timings)
+                solution = refine.main(conf["refine"], starts, image_set, work, report, timings,
+                                       enabled=refine_poses, guide=conf["fallback"]["guide"])
         if result is not None and "images" in result.report:
             solution.info["sfm_checks"] = dict(zip(image_set.names, result.report["images"], strict=True))
         levels, write = confidence.main(unsupported, solution, image_set.names)  # 5. confidence, outputs
@@ -221,9 +232,12 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
 
 def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_poses: bool, model: str,
               method: str, samples: int, device: str, seed: int, guidance: str, steps: int | None,
-              features: str | None, unsupported: str, camera: str | None = None) -> dict:
+              features: str | None, unsupported: str, camera: str | None = None,
+              threads: int | None = None) -> dict:
     """The run's conf per stage: ``conf`` (a name of ``confs`` or overrides) with the command line's
-    options; ValueError naming a bad option."""
+    options; ValueError naming a bad option. ``threads``: the threads of pycolmap (features, matching,
+    mapping), Ceres (refinement) and torch (learned features, the prediction, guidance); None: the
+    confs' (2)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if method not in METHODS:
@@ -243,7 +257,13 @@ def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_p
         raise ValueError(f"--sfm must be one of {', '.join(sfm.STRATEGY_NAMES)}, got {sfm_strategy!r}")
     if camera is not None and camera not in images.CAMERA_MODES:
         raise ValueError(f"--camera must be one of {', '.join(images.CAMERA_MODES)}, got {camera!r}")
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"--threads must be a positive integer, got {threads!r}")
     conf = merged_conf(conf)
+    if threads is not None:
+        for stage in (conf["sfm"], conf["refine"]):
+            stage["num_threads"] = threads
+        conf["fallback"]["matches"] = {**conf["fallback"]["matches"], "num_threads": threads}
     if camera is not None:
         conf["images"]["camera"] = camera
     conf["sfm"]["seed"] = seed
@@ -258,7 +278,7 @@ def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_p
 
 
 def check_inputs(images_dir: str | Path, out_dir: str | Path, overwrite: bool, text: bool, mode: str,
-                 model: str, device: str, features: str | None = None) -> None:
+                 model: str, device: str, features: str | None = None, frames: int = 24) -> None:
     """Before any work: OUT_DIR apart from the photos and writable, names a text model can hold, the
     features conf (``features``, else the default for the number of photos) installed and its weights
     whole, the learned model's file (where it may run) present and whole; ValueError / FileNotFoundError
@@ -273,10 +293,16 @@ def check_inputs(images_dir: str | Path, out_dir: str | Path, overwrite: bool, t
         raise ValueError(f"OUT_DIR {out_dir} is the current folder or holds it: choose another output folder")
     workspace.tidy(dst)
     check_writable(out_dir, overwrite)
-    listed = images.list_images(images_dir)
-    if text:
-        check_text_names(p.name for p in listed)
-    features_stage.check_installed(features or features_stage.default_for(len(listed)))
+    if video.is_video(images_dir):  # readable, and how many frames it gives
+        if frames < 2:
+            raise ValueError(f"--frames must be at least 2, got {frames}")
+        count = min(frames, video.frame_count(images_dir)[0])
+    else:
+        listed = images.list_images(images_dir)
+        if text:
+            check_text_names(p.name for p in listed)
+        count = len(listed)
+    features_stage.check_installed(features or features_stage.default_for(count))
     if mode == "sfm":
         return
     from rayinit.models import check_model
@@ -362,7 +388,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "run", help="camera poses for a folder of photos (SfM, learned fallback, refinement)",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("images", metavar="IMAGES_DIR", help="folder of photos (2 or more)")
+    parser.add_argument("images", metavar="IMAGES_DIR", help="folder of photos (2 or more), or a video file "
+                        f"({', '.join(video.VIDEO_SUFFIXES)}): --frames of its frames, sharp and spread")
     parser.add_argument("-o", "--output", metavar="OUT_DIR", required=True, help="output folder (created)")
     parser.add_argument("--mode", choices=MODES, default="auto", help="auto (default): SfM, learned "
                         "fallback for what SfM misses; rays: learned prediction only; sfm: SfM only")
@@ -406,6 +433,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "deterministic DDPM to the model's stop step, 71 network calls)")
     parser.add_argument("--device", default="cpu", help="torch device for the model (default cpu)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--threads", type=int, default=None, metavar="N",
+                        help="threads of pycolmap, Ceres and torch (default 2); --threads 1 gives the same "
+                        "outputs, byte for byte, on the same input and options (README, 'Determinism')")
     parser.add_argument("--text", action="store_true", help="also write the COLMAP model as text (refused "
                         "when a file name has spaces: that format cannot hold them)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR")
@@ -419,6 +449,11 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "without matches) all are written, with a loud warning and exit code "
                         f"{confidence.NO_SUPPORT}, so that you can look. report.json lists every image "
                         "either way, with its confidence and whether it was written")
+    parser.add_argument("--frames", type=int, default=24, metavar="N",
+                        help="IMAGES_DIR a video: how many frames to use (default 24): the video cut into N "
+                        "equal stretches, the sharpest of 4 frames spread over each (rayinit.io.video). "
+                        "Every pair is matched, so time grows with N squared; above 12 the default features "
+                        "are SIFT")
     parser.add_argument("--fast", action="store_true", help="smaller processing copies (800 px) and SIFT "
                         "with fewer features (unless --features says otherwise): faster, less accurate")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines, only warnings")
@@ -432,8 +467,8 @@ def run(args: argparse.Namespace) -> int:
                   bboxes=args.bboxes, masks=args.masks, model=args.model, method=args.method,
                   samples=args.samples, device=args.device, seed=args.seed, text=args.text,
                   overwrite=args.overwrite, unsupported=args.unsupported, guidance=args.guidance,
-                  steps=args.steps, features=args.features, camera=args.camera,
-                  conf="fast" if args.fast else "default")
+                  steps=args.steps, features=args.features, camera=args.camera, threads=args.threads,
+                  frames=args.frames, conf="fast" if args.fast else "default")
     print(summary_table(report))
     print(summary_line(report, args.output))
     return confidence.verdict("rayinit run", report, args.output)

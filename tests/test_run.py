@@ -580,3 +580,26 @@ def test_camera_captions_do_not_overlap(tmp_path, n):
                     confidence.assess(sol, image_set.names))
     with Image.open(tmp_path / "cameras.png") as png:
         assert png.size == (1700, 900)
+
+
+def test_one_thread_gives_byte_identical_outputs(tmp_path):
+    """``--threads 1`` twice on 4 fox views where SfM poses some and the learned fallback, guidance and
+    refinement place the rest: transforms.json, the COLMAP model and the points are the same bytes."""
+    shared = Path(__file__).resolve().parents[2] / "shared" / "data" / "fox"
+    if not shared.is_dir():
+        pytest.skip(f"shared data not found at {shared}")
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in ("0001.jpg", "0009.jpg", "0049.jpg", "0094.jpg"):
+        (photos / name).symlink_to(shared / "images" / name)
+    outputs = []
+    for k in range(2):
+        out = tmp_path / f"out{k}"
+        code = cli.main(["run", str(photos), "-o", str(out), "--threads", "1", "-q"])
+        assert code in (0, confidence.NO_SUPPORT)
+        outputs.append({p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*"))
+                        if p.is_file() and (p.suffix in (".bin", ".ply") or p.name == "transforms.json")})
+    report = json.loads((tmp_path / "out0" / "report.json").read_text())
+    assert report["options"]["threads"] == 1
+    assert {"transforms.json", "sparse/0/images.bin", "sparse/0/cameras.bin"} <= set(outputs[0])
+    assert outputs[0] == outputs[1]
