@@ -23,11 +23,17 @@ from types import ModuleType
 NAMES = ("xfeat", "aliked", "disk")
 
 
+def plugin(package: str, names: tuple[str, ...], what: str, name: str) -> ModuleType:
+    """The module ``package.name`` of a registry of ``names`` (extractors, matchers); ValueError naming the
+    choices for an unknown one."""
+    if name not in names:
+        raise ValueError(f"unknown {what} {name!r}: choose from {', '.join(names)}")
+    return importlib.import_module(f"{package}.{name}")
+
+
 def module(name: str) -> ModuleType:
-    """The module of the extractor ``name`` (ValueError naming the choices for an unknown one)."""
-    if name not in NAMES:
-        raise ValueError(f"unknown extractor {name!r}: choose from {', '.join(NAMES)}")
-    return importlib.import_module(f"{__name__}.{name}")
+    """The module of the extractor ``name``."""
+    return plugin(__name__, NAMES, "extractor", name)
 
 
 def load(conf: dict):

@@ -9,17 +9,16 @@ keypoints (uint32).
 
 from __future__ import annotations
 
-import importlib
 from types import ModuleType
+
+from rayinit.extractors import plugin
 
 NAMES = ("lighterglue", "lightglue", "mnn")
 
 
 def module(name: str) -> ModuleType:
     """The module of the matcher ``name`` (ValueError naming the choices for an unknown one)."""
-    if name not in NAMES:
-        raise ValueError(f"unknown matcher {name!r}: choose from {', '.join(NAMES)}")
-    return importlib.import_module(f"{__name__}.{name}")
+    return plugin(__name__, NAMES, "matcher", name)
 
 
 def load(conf: dict):
