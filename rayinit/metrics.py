@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from rayinit import conventions
+
 __all__ = [
     "ROTATION_AUC_THRESHOLDS",
     "CENTER_AUC_THRESHOLDS",
@@ -203,8 +205,7 @@ def umeyama(src: Any, dst: Any, with_scale: bool = True) -> tuple[float, np.ndar
 def camera_centers(R: Any, t: Any) -> np.ndarray:
     """Camera centres ``c = -R^T t`` (N, 3) of world-to-camera, column-vector (OpenCV) poses."""
     R = _rotations(R, "R")
-    t = _vectors(t, "t", R.shape[0])
-    return -np.einsum("nji,nj->ni", R, t)
+    return conventions.camera_centers(R, _vectors(t, "t", R.shape[0]))
 
 
 def camera_center_errors(

@@ -142,12 +142,6 @@ def normalize_image(image: np.ndarray) -> np.ndarray:
     return ((np.asarray(image, dtype=np.float32) / 255.0 - MEAN) / STD).astype(np.float32)
 
 
-def crop_to_full(points: np.ndarray, box: np.ndarray, size: int = 224) -> np.ndarray:
-    """Crop pixel coordinates (..., 2) of an S x S crop of ``box`` -> full-image pixel coordinates."""
-    box = np.asarray(box, dtype=np.float64)
-    return box[:2] + np.asarray(points, dtype=np.float64) * (box[2:] - box[:2]) / size
-
-
 def full_to_crop(points: np.ndarray, box: np.ndarray, size: int = 224) -> np.ndarray:
     """Full-image pixel coordinates (..., 2) -> crop pixel coordinates of an S x S crop of ``box``."""
     box = np.asarray(box, dtype=np.float64)

@@ -36,7 +36,7 @@ from rayinit import __version__
 from rayinit.io import read_transforms
 from rayinit.scene import Scene
 from rayinit.stages.confidence import DROPPED, NO_SUPPORT
-from rayinit.stages.images import _find_mask, list_images
+from rayinit.stages.images import find_mask, list_images
 
 KEY_LENGTH = 16
 # EXIF orientation -> the PIL transposition that makes a stored image upright (as ImageOps.exif_transpose)
@@ -206,7 +206,7 @@ def mask_paths(masks_dir: str | os.PathLike, loaded: Loaded, upright_dir: str | 
     then written upright to ``upright_dir`` (once). ValueError for a missing mask or one of another size."""
     masks_dir, out = Path(masks_dir), []
     for image, record in zip(loaded.scene.images, loaded.records, strict=True):
-        mask = _find_mask(masks_dir, Path(image))
+        mask = find_mask(masks_dir, Path(image))
         if mask is None:
             raise ValueError(f"no mask for {image.name} in {masks_dir} (nerfstudio needs one per image)")
         upright = (record["width"], record["height"])

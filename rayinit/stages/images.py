@@ -211,7 +211,8 @@ def list_images(folder: str | os.PathLike) -> list[Path]:
     return files
 
 
-def _find_mask(masks_dir: Path, image: Path) -> Path | None:
+def find_mask(masks_dir: Path, image: Path) -> Path | None:
+    """The mask of ``image`` in ``masks_dir``: the file of the same stem with an image suffix (None)."""
     for suffix in (".png", ".PNG", ".jpg", ".jpeg", ".JPG", ".bmp", ".tif", ".tiff", ".webp"):
         p = masks_dir / f"{image.stem}{suffix}"
         if p.is_file():
@@ -524,7 +525,7 @@ def _attach_box(image: InputImage, path: Path, given: np.ndarray | None, masks_d
     if given is not None:
         image.box = _checked_box(given, image, stored, conf["boxes_frame"], path.name)
     elif masks_dir is not None:
-        mask_path = _find_mask(masks_dir, path)
+        mask_path = find_mask(masks_dir, path)
         if mask_path is None:
             result.warnings.append(f"no mask for {path.name} in {masks_dir}: centre crop used")
             log.warning("no mask for %s in %s: centre crop used", path.name, masks_dir)

@@ -73,10 +73,6 @@ confs = {
     },
 }
 
-_KEEP = ("CALIBRATED", "PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC", "UNCALIBRATED", "CALIBRATED_RIG",
-         "MULTIPLE")
-
-
 def _config_name(geometry) -> str:
     return pycolmap.TwoViewGeometryConfiguration(geometry.config).name
 
