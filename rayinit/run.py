@@ -253,8 +253,8 @@ def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_p
         features_stage.spec(features)  # ValueError naming the choices
     if steps is not None and (not isinstance(steps, int) or steps < 0):
         raise ValueError(f"--steps must be a non-negative integer, got {steps!r}")
-    if sfm_strategy is not None and sfm_strategy not in sfm.STRATEGY_NAMES:
-        raise ValueError(f"--sfm must be one of {', '.join(sfm.STRATEGY_NAMES)}, got {sfm_strategy!r}")
+    if sfm_strategy is not None:
+        sfm.check_strategy(sfm_strategy)
     if camera is not None and camera not in images.CAMERA_MODES:
         raise ValueError(f"--camera must be one of {', '.join(images.CAMERA_MODES)}, got {camera!r}")
     if threads is not None and (not isinstance(threads, int) or threads < 1):

@@ -104,10 +104,16 @@ class SfMResult:
         return bool(self.solution.posed.all())
 
 
+def check_strategy(strategy: str, mapped: bool = False) -> None:
+    """ValueError naming the choices unless ``strategy`` is one of ``STRATEGY_NAMES`` (with ``mapped``: one
+    that maps, not "auto"): the one check of ``--sfm`` and of the stage's conf."""
+    if strategy not in (strategies if mapped else STRATEGY_NAMES):
+        raise ValueError(f"unknown SfM strategy {strategy!r}: choose from {', '.join(STRATEGY_NAMES)}")
+
+
 def mapper_options(strategy: str, conf: dict):
     """pycolmap pipeline options of a strategy (``strategies``) with the threads and seed of ``conf``."""
-    if strategy not in strategies:
-        raise ValueError(f"unknown SfM strategy {strategy!r}: choose from {', '.join(STRATEGY_NAMES)}")
+    check_strategy(strategy, mapped=True)
     spec = strategies[strategy]
     options = (pycolmap.IncrementalPipelineOptions() if spec["mapper"] == "incremental"
                else pycolmap.GlobalPipelineOptions())
@@ -142,9 +148,7 @@ def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: 
     """Features, matches and (with ``mapping``) SfM of ``image_set`` in ``work_dir`` with
     ``conf["strategy"]`` (a name in ``strategies``, or "auto": the checked choice of ``sfm_checks``)."""
     conf = {**confs["default"], **conf}
-    strategy = conf["strategy"]
-    if strategy not in STRATEGY_NAMES:
-        raise ValueError(f"unknown SfM strategy {strategy!r}: choose from {', '.join(STRATEGY_NAMES)}")
+    check_strategy(conf["strategy"])
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     database = work_dir / "database.db"
