@@ -17,6 +17,7 @@ Exit codes and clean-up as ``rayinit run`` (``rayinit.cli.guarded``, ``rayinit.w
 from __future__ import annotations
 
 import argparse
+import contextlib
 import shutil
 import time
 from pathlib import Path
@@ -40,12 +41,13 @@ def largest_model(workspace: Path) -> pycolmap.Reconstruction | None:
 
 
 def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = False,
-         unsupported: str = "drop", seed: int = 0, threads: int = 2) -> dict:
+         unsupported: str = "drop", seed: int = 0, threads: int | None = None) -> dict:
     """The workspace completed into OUT (the layout of ``rayinit run``); returns the report (report.json)."""
     workspace = Path(workspace)
     if not (workspace / "database.db").is_file() or not (workspace / "images").is_dir():
         raise FileNotFoundError(f"{workspace}: expected database.db and images/ (a COLMAP workspace)")
     tidy(out)
+    mine = {"num_threads": threads} if threads else {}  # pycolmap's and Ceres' threads (default: the confs')
     t_start = time.perf_counter()
     with session() as work:
         database = work / "database.db"
@@ -56,8 +58,7 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
         screened = features.screen_pairs(database, image_set)
         rec = largest_model(workspace)
         if rec is None:
-            rec, _ = sfm.reconstruct({**sfm.confs["default"], "num_threads": threads}, image_set, database,
-                                     work / "sfm")
+            rec, _ = sfm.reconstruct({**sfm.confs["default"], **mine}, image_set, database, work / "sfm")
         n = len(image_set)
         posed = Solution.empty(n) if rec is None else solution_from_reconstruction(rec, image_set)
         result = sfm.SfMResult(database, rec, posed, screened=screened)
@@ -66,10 +67,10 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
                   "pairs_not_support": screened}
         if not result.complete:  # 3: the learned fallback for the rest, 4: refined, the start chosen
             conf = {**fallback.confs["default"], "model": model, "seed": seed}
-            with features.torch_threads(threads):
+            with features.torch_threads(threads) if threads else contextlib.nullcontext():
                 starts = fallback.main(conf, image_set, result, work, report, {})
-                solution = refine.main({**refine.confs["default"], "num_threads": threads}, starts, image_set,
-                                       work, report, {})
+                solution = refine.main({**refine.confs["default"], **mine}, starts, image_set, work, report,
+                                       {})
         levels, write = confidence.main(unsupported, solution, image_set.names)  # 5: confidence, outputs
         report["timings"] = {"total": time.perf_counter() - t_start}
         export.main(export.confs["default"], solution, image_set, out, report=report, overwrite=overwrite,
@@ -86,8 +87,8 @@ if __name__ == "__main__":
     parser.add_argument("--unsupported", choices=confidence.POLICIES, default="drop",
                         help="poses without support: drop (default) leaves them out, keep writes them")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--threads", type=int, default=2, metavar="N",
-                        help="threads of pycolmap, Ceres and torch (default 2; 1: byte-identical outputs)")
+    parser.add_argument("--threads", type=int, default=None, metavar="N",
+                        help="threads of pycolmap, Ceres, torch (as rayinit run; 1: byte-identical outputs)")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     cli.setup_logging()

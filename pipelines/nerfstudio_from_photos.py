@@ -44,7 +44,7 @@ if __name__ == "__main__":
     parser.add_argument("--camera", choices=images.CAMERA_MODES, default="auto",
                         help="which images share a camera (see rayinit run --help; default auto)")
     parser.add_argument("--threads", type=int, default=None, metavar="N",
-                        help="threads of pycolmap, Ceres and torch (default 2; 1: byte-identical outputs)")
+                        help="threads of pycolmap, Ceres, torch (as rayinit run; 1: byte-identical outputs)")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     cli.setup_logging()

@@ -108,6 +108,7 @@ output (see ``rayinit.io.atomic``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import logging
 import time
@@ -187,7 +188,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                                 "method": method, "samples": samples, "device": device, "seed": seed,
                                 "unsupported": unsupported, "guidance": guidance,
                                 "steps": conf["fallback"]["predict"]["steps"], "features": features,
-                                "camera": conf["images"]["camera"], "threads": conf["sfm"]["num_threads"]}}
+                                "camera": conf["images"]["camera"], "threads": threads}}
     with workspace.session() as work:
         t0 = time.perf_counter()  # 1. images (of a video: its frames, chosen sharp and spread)
         photos = images_dir
@@ -213,8 +214,8 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
             solution = _sfm_only(result, image_set, images_dir)
         elif mode == "auto" and result.complete:
             solution = result.solution
-        else:  # 3. the learned fallback, 4. refinement and the choice of start (torch on the run's threads)
-            with features_stage.torch_threads(conf["sfm"]["num_threads"]):
+        else:  # 3. the learned fallback, 4. refinement and the choice of start (torch on --threads if given)
+            with features_stage.torch_threads(threads) if threads else contextlib.nullcontext():
                 starts = fallback.main(conf["fallback"], image_set, result, work, report, timings)
                 solution = refine.main(conf["refine"], starts, image_set, work, report, timings,
                                        enabled=refine_poses, guide=conf["fallback"]["guide"])
@@ -237,7 +238,7 @@ def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_p
     """The run's conf per stage: ``conf`` (a name of ``confs`` or overrides) with the command line's
     options; ValueError naming a bad option. ``threads``: the threads of pycolmap (features, matching,
     mapping), Ceres (refinement) and torch (learned features, the prediction, guidance); None: the
-    confs' (2)."""
+    confs' (2; torch's own default for the prediction and guidance)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if method not in METHODS:
@@ -434,8 +435,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--device", default="cpu", help="torch device for the model (default cpu)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--threads", type=int, default=None, metavar="N",
-                        help="threads of pycolmap, Ceres and torch (default 2); --threads 1 gives the same "
-                        "outputs, byte for byte, on the same input and options (README, 'Determinism')")
+                        help="threads of pycolmap, Ceres and torch (default: 2 for pycolmap and Ceres, "
+                        "torch's own for the prediction); --threads 1 gives the same outputs, byte for byte, "
+                        "on the same input and options (README, 'Determinism')")
     parser.add_argument("--text", action="store_true", help="also write the COLMAP model as text (refused "
                         "when a file name has spaces: that format cannot hold them)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR")
