@@ -17,7 +17,6 @@ Exit codes and clean-up as ``rayinit run`` (``rayinit.cli.guarded``, ``rayinit.w
 from __future__ import annotations
 
 import argparse
-import contextlib
 import shutil
 import time
 from pathlib import Path
@@ -64,10 +63,10 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
         result = sfm.SfMResult(database, rec, posed, screened=screened)
         solution = posed
         report = {"options": {"unsupported": unsupported}, "warnings": features.screening_warnings(screened),
-                  "pairs_not_support": screened}
+                  "sfm": {"pairs_not_support": screened}}  # where rayinit run's report has it
         if not result.complete:  # 3: the learned fallback for the rest, 4: refined, the start chosen
             conf = {**fallback.confs["default"], "model": model, "seed": seed}
-            with features.torch_threads(threads) if threads else contextlib.nullcontext():
+            with features.torch_threads(threads):
                 starts = fallback.main(conf, image_set, result, work, report, {})
                 solution = refine.main({**refine.confs["default"], **mine}, starts, image_set, work, report,
                                        {})

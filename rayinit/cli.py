@@ -84,17 +84,21 @@ def exit_command(prog: str, code: int) -> None:
 
 def entry() -> None:
     """The ``rayinit`` console command: ``main`` in ``exit_command``."""
-    argv = sys.argv[1:]
-    code = main(argv)
+    command = _command(sys.argv[1:])
+    exit_command(f"rayinit {command}" if command else "rayinit", main(sys.argv[1:]))
+
+
+def _command(argv: list[str]) -> str | None:
+    """The sub-command named in ``argv`` (its first word that is not an option), None for none known."""
     first = next((a for a in argv if not a.startswith("-")), None)
-    exit_command(f"rayinit {first}" if first in COMMANDS else "rayinit", code)
+    return first if first in COMMANDS else None
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    first = next((a for a in argv if not a.startswith("-")), None)
+    first = _command(argv)
     # one command: import its module alone (``rayinit train`` then needs neither pycolmap nor open3d)
-    args = build_parser([first] if first in COMMANDS else COMMANDS).parse_args(argv)
+    args = build_parser([first] if first else COMMANDS).parse_args(argv)
     return guarded(f"rayinit {args.command}", lambda: args.func(args))
 
 

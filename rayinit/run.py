@@ -108,7 +108,6 @@ output (see ``rayinit.io.atomic``).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import copy
 import logging
 import time
@@ -215,7 +214,7 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
         elif mode == "auto" and result.complete:
             solution = result.solution
         else:  # 3. the learned fallback, 4. refinement and the choice of start (torch on --threads if given)
-            with features_stage.torch_threads(threads) if threads else contextlib.nullcontext():
+            with features_stage.torch_threads(threads):
                 starts = fallback.main(conf["fallback"], image_set, result, work, report, timings)
                 solution = refine.main(conf["refine"], starts, image_set, work, report, timings,
                                        enabled=refine_poses, guide=conf["fallback"]["guide"])
@@ -262,9 +261,8 @@ def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_p
         raise ValueError(f"--threads must be a positive integer, got {threads!r}")
     conf = merged_conf(conf)
     if threads is not None:
-        for stage in (conf["sfm"], conf["refine"]):
+        for stage in (conf["sfm"], conf["refine"], conf["fallback"]["matches"]):
             stage["num_threads"] = threads
-        conf["fallback"]["matches"] = {**conf["fallback"]["matches"], "num_threads": threads}
     if camera is not None:
         conf["images"]["camera"] = camera
     conf["sfm"]["seed"] = seed

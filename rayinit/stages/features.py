@@ -336,11 +336,12 @@ def screen_pairs(database: str | os.PathLike, image_set: ImageSet, rule: dict | 
         still = float(np.median(np.linalg.norm(pi / size_i - pj / size_j, axis=1)))
         n = len(contents.putative.get(pair_id, inliers))
         why = pair_verdict(rule, n, len(inliers), config, size_i, size_j, np.ptp(pi, 0), np.ptp(pj, 0), still)
+        if why == "same view":
+            out["same_view"].append([image_set[i].name, image_set[j].name])
+        elif why == "chance":
+            out["chance"].append([image_set[i].name, image_set[j].name, n, len(inliers)])
         if why is not None:
             rejected.append((a, b))
-            names = [image_set[i].name, image_set[j].name]
-            out["same_view" if why == "same view" else "chance"].append(
-                names if why == "same view" else [*names, n, len(inliers)])
     if rejected:
         db = pycolmap.Database.open(str(database))
         try:
@@ -395,8 +396,11 @@ def learned_matches(name: str, conf: dict, image_set: ImageSet, database: str | 
 
 
 @contextlib.contextmanager
-def torch_threads(n: int):
-    """torch's intra-op thread count set to ``n`` inside the block, restored after."""
+def torch_threads(n: int | None):
+    """torch's intra-op thread count set to ``n`` inside the block, restored after (None: left as it is)."""
+    if n is None:
+        yield
+        return
     import torch
 
     before = torch.get_num_threads()
@@ -508,13 +512,4 @@ def missing_packages(name: str) -> list[str]:
     needed = {}
     for part, _ in _parts(name):
         needed |= part.PACKAGES
-    return [pip for package, pip in needed.items() if not _importable(package)]
-
-
-def _importable(package: str) -> bool:
-    import importlib.util
-
-    try:
-        return importlib.util.find_spec(package) is not None
-    except (ImportError, ValueError):
-        return False
+    return [pip for package, pip in needed.items() if not extractors.installed(package)]

@@ -73,6 +73,7 @@ confs = {
     },
 }
 
+
 def _config_name(geometry) -> str:
     return pycolmap.TwoViewGeometryConfiguration(geometry.config).name
 

@@ -227,7 +227,7 @@ def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path) -> tuple[
     t0 = time.perf_counter()
     features.set_priors(database, plain)
     features.verify({**confs["default"], **conf}, database)
-    screened = features.screen_pairs(database, plain, features.screening_rule(conf["features"]), quiet=True)
+    screened = features.screen_pairs(database, plain, result.screening, quiet=True)
     timings = {**result.timings, "verification_no_exif": time.perf_counter() - t0}
     retry = dataclasses.replace(map_database(conf, plain, database, folder, timings), screened=screened,
                                 screening=result.screening)
