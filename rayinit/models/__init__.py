@@ -14,7 +14,7 @@ import importlib
 
 _WHERE = {  # public name -> its module
     "DenseSift": "dense_sift", "DinoV2": "backbones", "SmallCNN": "backbones",
-    "load_dinov2_state_dict": "backbones",
+    "load_dinov2_state_dict": "backbones", "EfficientNetBackbone": "efficientnet",
     "NoiseScheduler": "diffusion", "ddim_sample": "diffusion", "ddpm_sample": "diffusion", "RayDiT": "dit",
     "check_model": "files", "check_device": "loading", "load_model": "loading",
     "predict_cameras": "inference",

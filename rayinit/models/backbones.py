@@ -6,6 +6,8 @@
 - ``SmallCNN``: a small residual CNN trained from scratch (CPU training), pooled to g x g.
 - ``DenseSift`` (rayinit/models/dense_sift.py): hand-crafted, no parameters: dense multi-scale RootSIFT and
   cell colour statistics.
+- ``EfficientNetBackbone`` (rayinit/models/efficientnet.py): ImageNet EfficientNet-Lite0 to stride 16,
+  weights from an installed wheel, frozen except its last ``trainable_blocks``.
 
 All expose ``feature_dim``, ``grid`` and ``frozen``.
 """
@@ -19,6 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from rayinit.models.dense_sift import DenseSift
+from rayinit.models.efficientnet import EfficientNetBackbone
 from rayinit.models.feature_cache import FeatureCache
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -270,7 +273,8 @@ class SmallCNN(nn.Module):
 
 
 def build_backbone(cfg: dict) -> nn.Module:
-    """Backbone from a model config's ``backbone`` section: {"name": "dinov2" | "cnn" | "sift", ...}."""
+    """Backbone from a model config's ``backbone`` section:
+    {"name": "dinov2" | "cnn" | "sift" | "efficientnet", ...}."""
     name = cfg.get("name")
     if name == "dinov2":
         return DinoV2(cfg.get("weights"), cfg.get("image_size", 224), cfg.get("input_norm", "imagenet"),
@@ -279,4 +283,6 @@ def build_backbone(cfg: dict) -> nn.Module:
         return SmallCNN(cfg.get("feature_dim", 256), cfg["grid"], tuple(cfg.get("channels", (32, 64, 128))))
     if name == "sift":
         return DenseSift(cfg["grid"], cfg.get("scales", (1, 2, 4)), cfg.get("cache_size", 0))
-    raise ValueError(f"unknown backbone {name!r} (expected 'dinov2', 'cnn' or 'sift')")
+    if name == "efficientnet":
+        return EfficientNetBackbone(cfg["grid"], cfg.get("trainable_blocks", 0), cfg.get("cache_size", 0))
+    raise ValueError(f"unknown backbone {name!r} (expected 'dinov2', 'cnn', 'sift' or 'efficientnet')")

@@ -28,6 +28,7 @@ from rayinit.config_files import read_json_config
 from rayinit.models.backbones import DinoV2, build_backbone
 from rayinit.models.diffusion import Guide, NoiseScheduler, ddim_sample, ddpm_sample, predict_x0, project_rays
 from rayinit.models.dit import RayDiT
+from rayinit.models.efficientnet import EfficientNetBackbone
 from rayinit.models.files import strip_suffix
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "model"
@@ -49,7 +50,8 @@ _CHOICES = {"mode": ("diffusion", "regression", "rt"), "prediction": ("x0", "eps
             "ray_frame": ("internal", "pytorch3d")}
 _BACKBONE_KEYS = {"cnn": {"name", "feature_dim", "channels", "grid"},
                   "dinov2": {"name", "weights", "input_norm", "cache_size", "image_size"},
-                  "sift": {"name", "scales", "cache_size", "grid"}}
+                  "sift": {"name", "scales", "cache_size", "grid"},
+                  "efficientnet": {"name", "trainable_blocks", "cache_size", "grid"}}
 
 
 def resolve_config(config: dict | str | Path) -> dict:
@@ -88,7 +90,7 @@ def resolve_config(config: dict | str | Path) -> dict:
         raise ValueError(f"model config backbone name {bb.get('name')!r}: expected one of {names}")
     if set(bb) - known:
         raise ValueError(f"unknown entries {sorted(set(bb) - known)} in model config 'backbone'")
-    if bb.get("name") in ("cnn", "sift"):
+    if bb.get("name") in ("cnn", "sift", "efficientnet"):
         bb["grid"] = out["grid"]
     elif bb.get("name") == "dinov2":
         bb["image_size"] = out["image_size"]
@@ -357,8 +359,11 @@ def count_parameters(model: nn.Module) -> dict[str, int]:
 
 def build_model(config: dict | str | Path, dinov2_weights: str | Path | None = None) -> RayModel:
     """A fresh model to train. A DINOv2 backbone needs its weights file: ``dinov2_weights``, else the
-    config's backbone ``weights``, else $RAYINIT_DINOV2_WEIGHTS (FileNotFoundError if none)."""
+    config's backbone ``weights``, else $RAYINIT_DINOV2_WEIGHTS (FileNotFoundError if none); an
+    EfficientNet-Lite0 backbone reads the installed wheel's ImageNet weights."""
     model = RayModel(config)
+    if isinstance(model.feature_extractor, EfficientNetBackbone):
+        model.feature_extractor.load_weights()
     if isinstance(model.feature_extractor, DinoV2):
         path = dinov2_weights or model.config["backbone"].get("weights") or os.environ.get(DINOV2_ENV)
         if not path:
