@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/run_scaling.py [--scene ../shared/data/fox] [--n 2 4 8 16 32 43]
         [--no-rays] [--features sift xfeat-lighterglue ...] [--json runs/run_scaling.json]
         [--plot docs/images/run_scaling.png]
+    .venv/bin/python benchmarks/run_scaling.py --video 150 --n 100 --features xfeat-lighterglue sift
 
 For every N, N frames spread evenly over the scene's sequence are linked into a folder and these
 commands run, each in its own process (so its peak memory is its own: ``os.wait4``'s ``ru_maxrss``):
@@ -18,9 +19,11 @@ commands run, each in its own process (so its peak memory is its own: ``os.wait4
 - SfM auto: the same loading, features and matching, then ``--sfm auto`` (incremental, checks, and the
   further strategies only while images are left out: their mapping seconds are printed);
 - with ``--features A B ...``: ``rayinit run IMAGES -o OUT --features A`` (auto mode, all outputs) for
-  each, side by side, split into extraction, matching, verification, mapping and the rest (start-up,
-  imports, the learned fallback where SfM leaves images out, refinement, outputs), and the ratio to the
-  first conf's run.
+  each, side by side, split into extraction, pair selection, matching, verification, mapping, a
+  cascade's later passes and the rest (start-up, imports, the learned fallback where SfM leaves images
+  out, refinement, outputs), and the ratio to the first conf's run;
+- with ``--video FRAMES``: instead, a synthetic hand-held capture of FRAMES frames (480 px) written as an
+  MP4, and ``rayinit run VIDEO --frames N --features A`` for each N and conf.
 
 Wall-clock seconds include process start and imports (about 2-3 s). The accuracy of the poses is not
 measured here (see ``rayinit benchmark``).
@@ -71,14 +74,17 @@ def _child(which: str, images: str, work: Path, env: dict) -> tuple[dict, dict]:
     return run, next((json.loads(x) for x in run["tail"] if x.startswith("{")), {})
 
 
-def run_features(images: str, out: Path, name: str, env: dict) -> dict:
+def run_features(images: str, out: Path, name: str, env: dict, extra: list[str] | None = None) -> dict:
     """``rayinit run IMAGES --features NAME`` (auto mode), timed, with its stage split from the report."""
-    cmd = [sys.executable, "-m", "rayinit.cli", "run", images, "-o", str(out), "--features", name, "-q"]
+    cmd = [sys.executable, "-m", "rayinit.cli", "run", images, "-o", str(out), "--features", name, "-q",
+           *(extra or [])]
     res = timed(cmd, env)
     report = json.loads((out / "report.json").read_text()) if res["rc"] == 0 else {}
     sfm = report.get("sfm", {}).get("timings", {})
-    split = {"extraction": sfm.get("features", 0.0), "matching": sfm.get("matching", 0.0),
-             "verification": sfm.get("verification", 0.0), "mapping": sfm.get("mapping", 0.0)}
+    split = {"extraction": sfm.get("features", 0.0), "pair selection": sfm.get("pair_selection", 0.0),
+             "matching": sfm.get("matching", 0.0), "verification": sfm.get("verification", 0.0),
+             "mapping": sfm.get("mapping", 0.0),
+             "cascade": sum(p["seconds"] for p in report.get("sfm", {}).get("cascade", []))}
     split["rest"] = res["seconds"] - sum(split.values())
     return {**res, "split": split, "sfm_registered": report.get("sfm", {}).get("registered")}
 
@@ -139,16 +145,54 @@ def main(scene: Path, ns: list[int], threads: int, rays: bool = True, features: 
     return rows
 
 
+def synthetic_video(path: Path, frames: int, size: int = 480, seed: int = 5) -> Path:
+    """A hand-held capture of the synthetic scene of ``seed`` (``rayinit.data.synthetic``, a partial arc in
+    order) as an MP4 of ``frames`` frames of ``size`` px, 10 frames per second."""
+    import cv2
+
+    from rayinit.data.synthetic import synthesize
+
+    views = synthesize(seed, frames, size=size, style="capture", rig="handheld")
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (size, size))
+    for rgb in views.images:
+        writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    writer.release()
+    return path
+
+
+def video_main(ns: list[int], threads: int, features: list[str], frames: int) -> list[dict]:
+    """``rayinit run VIDEO --frames N --features F`` on a synthetic hand-held video of ``frames`` frames,
+    for each N and F: seconds, peak MB, the stage split and the images SfM posed."""
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1"}
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="rayinit-video-") as tmp:
+        tmp = Path(tmp)
+        clip = synthetic_video(tmp / "capture.mp4", frames)
+        for n in ns:
+            row = {"n": n, "features": {}}
+            for name in features:
+                res = run_features(str(clip), tmp / f"run_{n}_{name}", name, env, ["--frames", str(n)])
+                row["features"][name] = res
+                split = ", ".join(f"{k} {v:.1f}" for k, v in res["split"].items())
+                print(f"video, {n} frames, --features {name}: {res['seconds']:.1f} s, "
+                      f"{res['peak_mb']:.0f} MB peak, SfM posed {res['sfm_registered']}/{n} ({split})",
+                      flush=True)
+            rows.append(row)
+    return rows
+
+
 def features_table(rows: list[dict]) -> str:
     """``rayinit run`` by features conf: seconds, ratio to the first conf, the split, SfM-posed images."""
-    lines = ["| N | features | run s | x first | extraction s | matching s | verification s | mapping s | "
-             "rest s | SfM posed |", "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| N | features | run s | x first | extraction s | pair selection s | matching s | "
+             "verification s | mapping s | cascade s | rest s | SfM posed |",
+             "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         first = next(iter(r["features"].values()), None)
         for name, res in r["features"].items():
             s = res["split"]
             cells = [r["n"], name, f"{res['seconds']:.1f}", f"{res['seconds'] / first['seconds']:.2f}",
-                     *(f"{s[k]:.1f}" for k in ("extraction", "matching", "verification", "mapping", "rest")),
+                     *(f"{s[k]:.1f}" for k in ("extraction", "pair selection", "matching", "verification",
+                                               "mapping", "cascade", "rest")),
                      f"{res['sfm_registered']}/{r['n']}"]
             lines.append("| " + " | ".join(map(str, cells)) + " |")
     return "\n".join(lines)
@@ -221,11 +265,18 @@ if __name__ == "__main__":
     parser.add_argument("--no-rays", action="store_true", help="only COLMAP alone and the SfM auto stage")
     parser.add_argument("--features", nargs="+", default=None, metavar="NAME",
                         help="also rayinit run (auto) with each of these features confs, side by side")
+    parser.add_argument("--video", type=int, default=None, metavar="FRAMES",
+                        help="instead: rayinit run on a synthetic hand-held video of FRAMES frames with "
+                        "--frames N for each --n, for each --features conf")
     parser.add_argument("--json", type=Path, default=REPO / "runs" / "run_scaling.json")
     parser.add_argument("--plot", type=Path, default=REPO / "runs" / "run_scaling.png")
     args = parser.parse_args()
     import platform
 
+    if args.video:
+        rows = video_main(args.n, args.threads, args.features or ["xfeat-lighterglue"], args.video)
+        print(features_table(rows))
+        sys.exit(0)
     result = main(args.scene, args.n, args.threads, rays=not args.no_rays, features=args.features)
     print(table(result))
     if args.features:

@@ -389,7 +389,8 @@ def _sfm(method: Method, image_set, work: Path, conf: dict, shared: dict) -> tup
 
     database, db_seconds = _database(image_set, work, conf, shared)
     t0 = time.perf_counter()
-    result = sfm.map_database(conf, image_set, database, database.parent)
+    map_ = sfm.map_and_cascade if conf["verify"] else sfm.map_database  # COLMAP alone: no cascade
+    result = map_(conf, image_set, database, database.parent)
     sol = result.solution
     extra = {"registered": int(sol.posed.sum()), "models": result.n_models, "strategy": result.strategy,
              "K": original_K(image_set, sol.K), "seconds": round(db_seconds + time.perf_counter() - t0, 3)}

@@ -60,7 +60,7 @@ def _epipolar_errors(rendered, name: str) -> tuple[list[np.ndarray], list[np.nda
     conf = {**sfm.confs["default"], "features": name}
     database = tmp / f"{name}.db"
     timings = features.main(conf, image_set, database)
-    assert set(timings) == {"extraction", "matching", "verification"}
+    assert set(timings) == {"extraction", "pair_selection", "matching", "verification"}
     raw, inliers = [], []
     db = pycolmap.Database.open(str(database))
     try:

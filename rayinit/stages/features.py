@@ -26,7 +26,6 @@ weights come from the installed wheels.
 from __future__ import annotations
 
 import contextlib
-import itertools
 import json
 import logging
 import math
@@ -37,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from rayinit import extractors, matchers
+from rayinit import extractors, matchers, pairs
 from rayinit.stages.images import ImageSet
 from rayinit.stages.matches import UNINFORMATIVE, read
 
@@ -128,7 +127,7 @@ def verified(conf: dict, database: str | os.PathLike) -> dict[str, float]:
 
 def extraction_key(conf: dict) -> str:
     """The settings of an SfM conf that ``extract`` depends on, as a string (equal keys, equal output)."""
-    keys = ("camera_model",) if _learned(conf) else (
+    keys = ("camera_model", "pairs") if _learned(conf) else (
         "max_num_features", "max_image_size", "first_octave", "camera_model")
     return json.dumps([conf.get("features", "sift")] + [conf[k] for k in keys])
 
@@ -379,20 +378,99 @@ def learned_matches(name: str, conf: dict, image_set: ImageSet, database: str | 
     """The learned conf ``name``: a new database with cameras, keypoints and raw matches of every pair
     (not yet verified). Returns seconds of extraction and matching."""
     import torch
+    from tqdm import tqdm
 
     c = spec(name)
     ids = create_database(conf, image_set, database)
+    names = image_set.work_names
     with torch_threads(conf["num_threads"]), torch.inference_mode():
         extractor, matcher = _model(name)
         t0 = time.perf_counter()
-        feats = {im.work_name: _extract(extractor, c["max_size"], im.work) for im in image_set}
+        feats = [_extract(extractor, c["max_size"], im.work)
+                 for im in tqdm(image_set, desc="features", unit="img", disable=None, leave=False)]
         t_extract = time.perf_counter() - t0
         t0 = time.perf_counter()
-        names = image_set.work_names
-        matches = {(a, b): matcher(feats[a], feats[b]) for a, b in itertools.combinations(names, 2)}
+        chosen = pairs.select(conf["pairs"], image_set.names, [f["descriptors"] for f in feats],
+                              [f.get("scores") for f in feats])
+        t_pairs = time.perf_counter() - t0
+        if len(chosen) < len(names) * (len(names) - 1) // 2:
+            log.info("[features] %d of the %d pairs chosen to match (rayinit.pairs)", len(chosen),
+                     len(names) * (len(names) - 1) // 2)
+        t0 = time.perf_counter()
+        matches = {(names[i], names[j]): matcher(feats[i], feats[j])
+                   for i, j in tqdm(chosen, desc="matching", unit="pair", disable=None, leave=False)}
         t_match = time.perf_counter() - t0
-    write_features(database, ids, {n: f["colmap_keypoints"] for n, f in feats.items()}, matches)
-    return {"extraction": t_extract, "matching": t_match}
+    write_features(database, ids, {n: f["colmap_keypoints"] for n, f in zip(names, feats, strict=True)},
+                   matches)
+    return {"extraction": t_extract, "pair_selection": t_pairs, "matching": t_match}
+
+
+def stronger_pass(name: str, conf: dict, image_set: ImageSet, database: str | os.PathLike,
+                  chosen: list[tuple[int, int]]) -> dict[str, float]:
+    """A cascade's later pass: the learned conf ``name`` on the pairs ``chosen`` (indices into
+    ``image_set``) added to ``database``: its keypoints appended to each image's, its matches of a pair to
+    the pair's (their rows offset by the keypoints before), then every pair verified again (``verify``,
+    with the SfM conf ``conf``'s options). Returns seconds of its extraction, matching and verification."""
+    import torch
+    from tqdm import tqdm
+
+    c = spec(name)
+    used = sorted({i for pair in chosen for i in pair})
+    with torch_threads(conf["num_threads"]), torch.inference_mode():
+        extractor, matcher = _model(name)
+        t0 = time.perf_counter()
+        feats = {i: _extract(extractor, c["max_size"], image_set[i].work)
+                 for i in tqdm(used, desc=f"features ({name})", unit="img", disable=None, leave=False)}
+        t_extract = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        found = {(i, j): matcher(feats[i], feats[j])
+                 for i, j in tqdm(chosen, desc=f"matching ({name})", unit="pair", disable=None, leave=False)}
+        t_match = time.perf_counter() - t0
+    db = pycolmap.Database.open(str(database))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        iid = {i: ids[image_set[i].work_name] for i in used}
+        offset = {}
+        for i in used:
+            old = db.read_keypoints(iid[i])[:, :2] if db.exists_keypoints(iid[i]) else np.zeros((0, 2))
+            offset[i] = len(old)
+            db.update_keypoints(iid[i], np.ascontiguousarray(np.concatenate(
+                [old, feats[i]["colmap_keypoints"]]), dtype=np.float32))
+        for (i, j), m in found.items():
+            old = np.zeros((0, 2), np.uint32)
+            if db.exists_matches(iid[i], iid[j]):
+                old = np.asarray(db.read_matches(iid[i], iid[j])).reshape(-1, 2)
+                db.delete_matches(iid[i], iid[j])
+            m = np.asarray(m, np.int64).reshape(-1, 2) + [offset[i], offset[j]]
+            db.write_matches(iid[i], iid[j], np.ascontiguousarray(np.concatenate([old, m]), dtype=np.uint32))
+    finally:
+        db.close()
+    t0 = time.perf_counter()
+    verify(conf, database)
+    return {"extraction": t_extract, "matching": t_match, "verification": time.perf_counter() - t0}
+
+
+def cascade_pairs(conf: dict, database: str | os.PathLike, image_set: ImageSet, left: list[int]
+                  ) -> list[tuple[int, int]]:
+    """The pairs a cascade's later pass matches for the images ``left`` (not posed, failing the checks):
+    each with every other image up to the pair conf's ``exhaustive_up_to`` images (``rayinit.pairs``),
+    above with its ``retrieval`` + 2 x ``sequential`` partners of most raw matches in ``database``."""
+    n = len(image_set)
+    if n <= conf["pairs"]["exhaustive_up_to"]:
+        return sorted({(min(i, j), max(i, j)) for i in left for j in range(n) if j != i})
+    contents = read(database, image_set, putative=True)
+    counts = np.zeros((n, n))
+    for pair_id, m in contents.putative.items():
+        a, b = pycolmap.pair_id_to_image_pair(pair_id)
+        if a in contents.index and b in contents.index:
+            i, j = contents.index[a], contents.index[b]
+            counts[i, j] = counts[j, i] = len(m)
+    keep = conf["pairs"]["retrieval"] + 2 * conf["pairs"]["sequential"]
+    chosen = set()
+    for i in left:
+        order = [j for j in np.argsort(-counts[i], kind="stable") if j != i][:keep]
+        chosen |= {(min(i, j), max(i, j)) for j in order}
+    return sorted(chosen)
 
 
 @contextlib.contextmanager
@@ -457,12 +535,14 @@ def _model(name: str) -> tuple:
 
 
 def _parts(name: str) -> list[tuple]:
-    """(module, conf) of the extractor and the matcher of a learned conf (none for ``sift``)."""
+    """(module, conf) of the extractor and the matcher of a learned conf and of its cascade's later passes
+    (none for ``sift``)."""
     c = spec(name)
+    later = [part for then in c.get("then", ()) for part in _parts(then)]
     if c["extractor"] is None:
-        return []
+        return later
     return [(extractors.module(c["extractor"]["name"]), c["extractor"]),
-            (matchers.module(c["matcher"]["name"]), c["matcher"])]
+            (matchers.module(c["matcher"]["name"]), c["matcher"])] + later
 
 
 def check_installed(name: str) -> None:

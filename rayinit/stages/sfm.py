@@ -26,8 +26,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 
+from rayinit import pairs
 from rayinit.solution import Solution
 from rayinit.stages import features, sfm_checks
 from rayinit.stages.features import set_option
@@ -62,7 +64,9 @@ _BASE = {"camera_model": "SIMPLE_RADIAL", "num_threads": 2, "seed": 0,
          # checks: the rayinit.stages.sfm_checks conf (None: the one of the features conf,
          # sfm_checks.for_features)
          "strategy": "auto", "verify": True, "checks": None,
-         "max_image_size": 3200, "first_octave": -1, "features": "sift"}
+         "max_image_size": 3200, "first_octave": -1, "features": "sift",
+         # which pairs a learned matcher runs on (rayinit.pairs; SIFT matches every pair)
+         "pairs": pairs.confs["default"]}
 confs = {
     "default": {**_BASE, "max_num_features": 8192},
     "fast": {**_BASE, "max_num_features": 4096},
@@ -94,6 +98,7 @@ class SfMResult:
     report: dict = field(default_factory=dict)
     screened: dict = field(default_factory=dict)  # ``features.screen_pairs``: the pairs not used as support
     screening: dict = field(default_factory=lambda: dict(features.SCREENING))  # the rule that screened them
+    cascade: list = field(default_factory=list)  # a cascade's later passes: features, images, pairs, posed
 
     @property
     def n_registered(self) -> int:
@@ -162,8 +167,35 @@ def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: 
     if not mapping:
         return SfMResult(database, None, Solution.empty(len(image_set)), 0, timings, screened=screened,
                          screening=rule)
-    return dataclasses.replace(map_database(conf, image_set, database, work_dir, timings), screened=screened,
-                               screening=rule)
+    return map_and_cascade(conf, image_set, database, work_dir, timings, screened)
+
+
+def map_and_cascade(conf: dict, image_set: ImageSet, database: Path, work_dir: Path,
+                    timings: dict | None = None, screened: dict | None = None) -> SfMResult:
+    """``map_database``, then, for a cascade features conf (``features.confs``' "then"), each later pass
+    while images are left out (unregistered or failing the checks): the stronger matcher on their pairs
+    (``features.cascade_pairs``) added to the database, screened, and mapping with the checks again."""
+    rule = features.screening_rule(conf["features"])
+    result = map_database(conf, image_set, database, work_dir, timings)
+    timings, passes = result.timings, []
+    for name in features.spec(conf["features"]).get("then", ()):
+        left = [int(i) for i in np.flatnonzero(~result.solution.posed)]
+        if not left:
+            break
+        chosen = features.cascade_pairs(conf, database, image_set, left)
+        log.info("[sfm] %d of %d image(s) not posed: %s on their %d pair(s), then mapping again ...",
+                 len(left), len(image_set), name, len(chosen))
+        t0 = time.perf_counter()
+        steps = features.stronger_pass(name, conf, image_set, database, chosen)
+        screened = features.screen_pairs(database, image_set, rule)
+        result = map_database(conf, image_set, database, work_dir)
+        # the first pass's steps keep their keys; a later pass's are suffixed with its name
+        timings |= {f"{key}_{name}": value for key, value in steps.items()}
+        timings[f"mapping_{name}"] = result.timings["mapping"]
+        passes.append({"features": name, "images": [image_set[i].name for i in left], "pairs": len(chosen),
+                       "posed": result.n_registered, "seconds": round(time.perf_counter() - t0, 3)})
+    return dataclasses.replace(result, timings=timings, screened=screened or {}, screening=rule,
+                               cascade=passes)
 
 
 def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path,
@@ -230,7 +262,7 @@ def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path) -> tuple[
     screened = features.screen_pairs(database, plain, result.screening, quiet=True)
     timings = {**result.timings, "verification_no_exif": time.perf_counter() - t0}
     retry = dataclasses.replace(map_database(conf, plain, database, folder, timings), screened=screened,
-                                screening=result.screening)
+                                screening=result.screening, cascade=result.cascade)
     better = retry.n_registered > result.n_registered
     record = {"used": "default" if better else "exif", "retried": True,
               "posed_with_exif": result.n_registered, "posed_without_exif": retry.n_registered}
@@ -248,4 +280,4 @@ def report_record(result: SfMResult, prior: dict, seconds: float, n: int) -> dic
     log.info("[sfm] posed %d of %d images (%s) in %.1f s", result.n_registered, n, tried or "-", seconds)
     return {"registered": result.n_registered, "models": result.n_models, "strategy": result.strategy,
             "timings": result.timings, "candidates": candidates, "focal_prior": prior,
-            "pairs_not_support": result.screened}
+            "pairs_not_support": result.screened, "cascade": result.cascade}

@@ -1,0 +1,72 @@
+"""The matcher cascade of the SfM stage: where the first pass leaves images out, a stronger pass on their
+pairs adds its keypoints and matches to the one database, and SfM with its checks runs again."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from rayinit.stages import features, images, sfm
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+FOX4 = ["0001.jpg", "0012.jpg", "0027.jpg", "0042.jpg"]
+
+
+def _database_contents(database: Path) -> tuple[dict, dict]:
+    db = pycolmap.Database.open(str(database))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        keypoints = {name: len(db.read_keypoints(i)) for name, i in ids.items()}
+        names = sorted(ids)
+        matches = {(a, b): np.asarray(db.read_matches(ids[a], ids[b])).reshape(-1, 2)
+                   for k, a in enumerate(names) for b in names[k + 1:] if db.exists_matches(ids[a], ids[b])}
+    finally:
+        db.close()
+    return keypoints, matches
+
+
+def test_a_stronger_pass_poses_what_a_weak_first_pass_left(tmp_path, monkeypatch):
+    if not (SHARED / "fox").is_dir():
+        pytest.skip(f"shared data not found at {SHARED}")
+    folder = tmp_path / "fox"
+    folder.mkdir()
+    for name in FOX4:
+        (folder / name).symlink_to(SHARED / "fox" / "images" / name)
+    image_set = images.main(images.confs["fast"], folder, tmp_path / "work")
+    base = features.confs["xfeat-lighterglue"]
+    weak = {**base, "extractor": {"name": "xfeat", "max_keypoints": 48}, "max_size": 256}
+    monkeypatch.setitem(features.confs, "weak", weak)
+    monkeypatch.setitem(features.confs, "weak+lighterglue", {**weak, "then": ["xfeat-lighterglue"]})
+    conf = {**sfm.confs["fast"], "features": "weak"}
+    alone = sfm.main(conf, image_set, tmp_path / "alone")
+    first_kp, first_matches = _database_contents(alone.database)
+    assert alone.n_registered < 4 and not alone.cascade
+
+    result = sfm.main({**conf, "features": "weak+lighterglue"}, image_set, tmp_path / "cascade")
+    assert result.n_registered == 4 and result.complete
+    (record,) = result.cascade
+    left = [image_set[i].name for i in np.flatnonzero(~alone.solution.posed)]
+    assert record["features"] == "xfeat-lighterglue" and record["images"] == left and record["posed"] == 4
+    assert sfm.report_record(result, {"used": "default"}, 1.0, 4)["cascade"] == result.cascade
+    assert {"extraction_xfeat-lighterglue", "matching_xfeat-lighterglue"} <= set(result.timings)
+
+    keypoints, matches = _database_contents(result.database)
+    for name, k in keypoints.items():  # the first pass's keypoints first, the stronger pass's after them
+        assert k > first_kp[name] + 100
+    for pair, m in matches.items():
+        old = first_matches.get(pair, np.zeros((0, 2)))
+        np.testing.assert_array_equal(m[: len(old)], old)
+        a, b = pair
+        assert np.all(m[len(old):, 0] >= first_kp[a]) and np.all(m[:, 0] < keypoints[a])
+        assert np.all(m[len(old):, 1] >= first_kp[b]) and np.all(m[:, 1] < keypoints[b])
+    assert features.missing_packages("weak+lighterglue") == []
+
+
+def test_cascade_pairs_of_the_images_left_out(tmp_path):
+    conf = {**sfm.confs["default"], "pairs": {**sfm.confs["default"]["pairs"], "exhaustive_up_to": 12}}
+    image_set = type("Five", (), {"__len__": lambda self: 5})()
+    assert features.cascade_pairs(conf, tmp_path / "unused.db", image_set, [1, 3]) == [
+        (0, 1), (0, 3), (1, 2), (1, 3), (1, 4), (2, 3), (3, 4)]
