@@ -40,7 +40,8 @@ def _smaller(name: str) -> dict:
     return {**c, "max_size": 640, "extractor": {**c["extractor"], "max_keypoints": 1024}}
 
 
-EXTRA = {f"{name}-640": _smaller(name) for name in ("aliked-lightglue", "disk-lightglue")}  # not stage confs
+# candidate later passes that are not confs of the stage (aliked-lightglue-640 is one)
+EXTRA = {f"{name}-640": _smaller(name) for name in ("disk-lightglue",)}
 
 
 def errors_of(result: sfm.SfMResult, image_set, gt_R: np.ndarray) -> dict[int, float]:

@@ -13,8 +13,9 @@ automatic: a stop already in the file is skipped, training continues from ``chec
         --png docs/images/learning_curves.png
 
 ``--plot`` draws every file as one curve (synthetic and real panels), fits rot@15 = a + b log10(scenes)
-per recipe on its stops and prints the fit and the scenes (and CPU hours, at the recipe's measured
-CPU seconds per scene) that the line predicts for 50 % and 80 % on the synthetic split.
+per recipe on its stops (both splits: b is the slope per decade of scenes) and prints the fits and the
+scenes (and CPU hours, at the recipe's measured CPU seconds per scene) that the synthetic line predicts
+for 50 % and 80 %.
 """
 
 from __future__ import annotations
@@ -131,6 +132,9 @@ def plot(files: list[Path], png: Path) -> None:
         a, b = fit(rows)
         need = {p: extrapolate(a, b, p) for p in (0.5, 0.8)}
         last = rows[-1]
+        a_real, b_real = fit(rows, "real")
+        print(f"{name}: real rot@15 = {a_real:.3f} + {b_real:.3f} log10(scenes) (no-information "
+              f"{last['real']['no_information_rot@15']:.3f}); last {last['real']['rot@15']:.3f}")
         print(f"{name}: synthetic rot@15 = {a:.3f} + {b:.3f} log10(scenes); "
               f"last {last['synthetic']['rot@15']:.3f} "
               f"at {rows[-1]['scenes_seen']} scenes ({rows[-1]['cpu_s'] / 3600:.2f} CPU h); "

@@ -70,3 +70,22 @@ def test_cascade_pairs_of_the_images_left_out(tmp_path):
     image_set = type("Five", (), {"__len__": lambda self: 5})()
     assert features.cascade_pairs(conf, tmp_path / "unused.db", image_set, [1, 3]) == [
         (0, 1), (0, 3), (1, 2), (1, 3), (1, 4), (2, 3), (3, 4)]
+
+
+def test_no_later_pass_where_the_first_poses_every_image(tmp_path, monkeypatch):
+    if not (SHARED / "fox").is_dir():
+        pytest.skip(f"shared data not found at {SHARED}")
+    folder = tmp_path / "fox"
+    folder.mkdir()
+    for name in ["0014.jpg", "0019.jpg", "0022.jpg"]:
+        (folder / name).symlink_to(SHARED / "fox" / "images" / name)
+    image_set = images.main(images.confs["fast"], folder, tmp_path / "work")
+    monkeypatch.setitem(features.confs, "lighterglue+more",
+                        {**features.confs["xfeat-lighterglue"], "then": ["aliked-lightglue"]})
+
+    def never(*args, **kwargs):
+        raise AssertionError("a later pass ran although the first posed every image")
+
+    monkeypatch.setattr(features, "stronger_pass", never)
+    result = sfm.main({**sfm.confs["fast"], "features": "lighterglue+more"}, image_set, tmp_path / "sfm")
+    assert result.complete and result.cascade == []

@@ -62,7 +62,16 @@ confs: dict[str, dict] = {
     "disk-lightglue": {"extractor": {"name": "disk", "max_keypoints": 2048},
                        "matcher": {"name": "lightglue", "features": "disk", **_LIGHTGLUE},
                        "max_size": 1024, "screening": {"max_log10_nfa": -20.0}},  # LighterGlue's value
+    # ALIKED at 640 px with 1024 keypoints: about a third of the 1024-px conf's time (BENCHMARKS section 12)
+    "aliked-lightglue-640": {"extractor": {"name": "aliked", "model_name": "aliked-n16",
+                                           "max_keypoints": 1024},
+                             "matcher": {"name": "lightglue", "features": "aliked", **_LIGHTGLUE},
+                             "max_size": 640, "screening": {"max_log10_nfa": -20.0}},
 }
+# the cascade: XFeat + LighterGlue first; where SfM leaves images out or they fail the checks, ALIKED +
+# LightGlue at 640 px on their pairs, into the same database, and SfM again (``rayinit.stages.sfm``'s
+# ``map_and_cascade``; the later pass chosen on the training split: BENCHMARKS.md section 13)
+confs["cascade"] = {**confs["xfeat-lighterglue"], "then": ["aliked-lightglue-640"]}
 NAMES = tuple(confs)
 # what ``rayinit run`` uses without --features: XFeat + LighterGlue up to LEARNED_UP_TO images (better than
 # SIFT on the real validation split at N = 3, 5, 8: BENCHMARKS section 8), SIFT above (LighterGlue runs on

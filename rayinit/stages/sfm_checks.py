@@ -105,8 +105,10 @@ _SIFT = {
 # per features conf (rayinit.stages.features); "default" for the others (for_features). XFeat + LighterGlue
 # matches 3-10 times as many points as SIFT: two images count as linked where they share 50 3-D points
 # (the rest as for SIFT; on its training evidence: rot@15 42.7 vs 45.6 %, wrong 6.3 vs 22.0 % of posed
-# images against the SIFT-tuned rule before the two-view evidence)
+# images against the SIFT-tuned rule before the two-view evidence); the cascade's database holds its first
+# pass, XFeat + LighterGlue, and where images were left out ALIKED + LightGlue matches of the same density
 confs = {"default": _SIFT, "sift": _SIFT, "xfeat-lighterglue": {**_SIFT, "min_shared_points": 50}}
+confs["cascade"] = confs["xfeat-lighterglue"]
 TRI_ANGLES = (1, 2, 4, 8)  # degrees: image_stats counts points triangulated at least this wide
 LINKS = (5, 15, 50)  # shared 3-D points: image_stats groups images linked by at least this many
 
