@@ -42,9 +42,12 @@ def similarity(descriptors: list, scores: list | None, keypoints: int, min_cossi
         if scores is not None and len(d) > keypoints:
             d = d[torch.as_tensor(scores[k]).reshape(-1).argsort(descending=True)[:keypoints]]
         kept.append(torch.nn.functional.normalize(d[:keypoints], dim=1))
+    from tqdm import tqdm
+
     n = len(kept)
     out = np.zeros((n, n))
-    for i, j in itertools.combinations(range(n), 2):
+    for i, j in tqdm(itertools.combinations(range(n), 2), total=n * (n - 1) // 2, desc="pair selection",
+                     unit="pair", disable=None, leave=False):
         if len(kept[i]) == 0 or len(kept[j]) == 0:
             continue
         sim = kept[i] @ kept[j].T

@@ -140,9 +140,19 @@ def reconstruct(conf: dict, image_set: ImageSet, database: str | os.PathLike, ou
     shutil.rmtree(output, ignore_errors=True)
     output.mkdir(parents=True)
     pycolmap.set_random_seed(conf["seed"])
-    run = pycolmap.incremental_mapping if strategies[strategy]["mapper"] == "incremental" else \
-        pycolmap.global_mapping
-    models = run(database, image_set.work_dir, output, options)
+    if strategies[strategy]["mapper"] == "incremental":  # a progress bar of the images registered
+        from tqdm import tqdm
+
+        with tqdm(total=len(image_set), desc=f"mapping ({strategy})", unit="img", disable=None,
+                  leave=False) as bar:
+            def step(k: int) -> None:
+                bar.update(min(k, bar.total - bar.n))
+
+            models = pycolmap.incremental_mapping(database, image_set.work_dir, output, options,
+                                                  initial_image_pair_callback=lambda: step(2),
+                                                  next_image_callback=lambda: step(1))
+    else:
+        models = pycolmap.global_mapping(database, image_set.work_dir, output, options)
     if not models:
         return None, 0
     best = max(models.values(), key=lambda r: r.num_reg_images())
