@@ -59,7 +59,10 @@ def device_config(config: str, dry_run: bool, workers: int, cuda: bool) -> dict:
                 threads=2 if cuda else 1)
     if dry_run:
         conf["name"] = f"{conf['name']}-dry-run"
-        conf["model"] = {**conf["model"], **copy.deepcopy(DRY_MODEL), "name": "dry_run"}
+        dry = copy.deepcopy(DRY_MODEL)
+        if conf["model"]["backbone"]["name"] == "efficientnet":  # keep it: its weights must load there
+            dry["backbone"] = {"name": "efficientnet"}
+        conf["model"] = {**conf["model"], **dry, "name": "dry_run"}
         conf["batch_size"] = 2
         conf["data"].update(render_size=32, n_views=[2, 3])
         conf["optim"]["warmup_steps"] = 2
@@ -195,7 +198,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m rayinit.device_train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, help="where the returned files go (the device tool's $OUT)")
-    parser.add_argument("--config", default="device_cnn_small",
+    parser.add_argument("--config", default="device_effnet_capture",
                         help="train config (a name in configs/train or a JSON path)")
     parser.add_argument("--budget-minutes", type=float, default=None,
                         help="everything ends within this many minutes of --t0 (default 8.5; dry run 0.3)")

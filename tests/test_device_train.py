@@ -32,8 +32,8 @@ def test_dry_run_writes_the_returned_files(tmp_path):
     # spawned workers, as for rendering on CUDA: they must start and import without the blocked packages
     # and files of at most 50 KiB, so that the weights (130 KB) come back in 3 shards
     # (a 2-minute budget: the dry run's fixed steps must not be cut short on a loaded machine)
-    cmd = ["bash", "scripts/device_train.sh", "--dry-run", "--worker-start", "spawn",
-           "--max-file-mib", "0.05", "--budget-minutes", "2"]
+    cmd = ["bash", "scripts/device_train.sh", "--dry-run", "--config", "device_cnn_small", "--worker-start",
+           "spawn", "--max-file-mib", "0.05", "--budget-minutes", "2"]
     subprocess.run(cmd, cwd=REPO, env=env, check=True, timeout=300, capture_output=True)
     shards = [f"model-0000{i}-of-00003.safetensors" for i in (1, 2, 3)]
     others = {"model.json", "metrics.csv", "summary.json", "log.txt"}
@@ -53,6 +53,36 @@ def test_dry_run_writes_the_returned_files(tmp_path):
     model = load_model(join(out / "model", tmp_path / "joined" / "model"))
     assert model.config["name"] == "dry_run" and model.training_info["step"] == summary["steps"]
     assert "device_train:" in (out / "log.txt").read_text()
+
+
+def test_the_default_recipe_reads_the_carried_efficientnet_weights(tmp_path):
+    """The default device recipe (EfficientNet-Lite0 backbone): its dry run loads the weight file at
+    runs/device/efficientnet-lite0.pth, where the command carries it (the device has no pip), exactly."""
+    from rayinit.models.efficientnet import WEIGHTS_ENV, load_lite0, weights_path
+
+    repo = tmp_path / "repo"  # the command's working tree, with the carried file
+    repo.mkdir()
+    for name in ("rayinit", "configs", "scripts"):
+        (repo / name).symlink_to(REPO / name)
+    (repo / "runs" / "device").mkdir(parents=True)
+    sd = torch.load(weights_path(), weights_only=True)
+    sd["_conv_stem.weight"] = 2 * sd["_conv_stem.weight"]  # marked: these must be the weights it trains on
+    torch.save(sd, repo / "runs" / "device" / "efficientnet-lite0.pth")
+    out = tmp_path / "OUT"
+    env = {**without_device_missing_packages(), "OUT": str(out)}
+    env.pop(WEIGHTS_ENV, None)
+    subprocess.run(["bash", "scripts/device_train.sh", "--dry-run", "--budget-minutes", "2"], cwd=repo,
+                   env=env, check=True, timeout=300, capture_output=True)
+    assert json.loads((out / "summary.json").read_text())["config"] == "device_effnet_capture-dry-run"
+    model = load_model(out / "model")
+    assert model.config["backbone"]["name"] == "efficientnet"
+    stem = model.feature_extractor.net._conv_stem.weight
+    assert torch.equal(stem, 2 * load_lite0()._conv_stem.weight)  # the carried file's, frozen in training
+    (repo / "runs" / "device" / "efficientnet-lite0.pth").unlink()
+    env[WEIGHTS_ENV] = str(tmp_path / "missing.pth")
+    failed = subprocess.run(["bash", "scripts/device_train.sh", "--dry-run"], cwd=repo, env=env,
+                            timeout=300, capture_output=True, text=True)
+    assert failed.returncode != 0 and "missing.pth" in failed.stdout + failed.stderr
 
 
 def test_rayinit_train_runs_without_them(tmp_path):
