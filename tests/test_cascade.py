@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
+from scipy.spatial.transform import Rotation
 
+from rayinit.solution import Solution
 from rayinit.stages import features, images, sfm
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -89,3 +91,25 @@ def test_no_later_pass_where_the_first_poses_every_image(tmp_path, monkeypatch):
     monkeypatch.setattr(features, "stronger_pass", never)
     result = sfm.main({**sfm.confs["fast"], "features": "lighterglue+more"}, image_set, tmp_path / "sfm")
     assert result.complete and result.cascade == []
+
+
+def _result(rotations: dict[int, np.ndarray], focal: dict[int, float], n: int = 4) -> sfm.SfMResult:
+    solution = Solution.empty(n)
+    for i, R in rotations.items():
+        solution.R[i], solution.K[i] = R, np.diag([focal[i], focal[i], 1.0])
+        solution.sources[i] = "sfm"
+    return sfm.SfMResult(Path("db"), None, solution)
+
+
+def test_a_later_model_must_agree_with_the_one_before():
+    R = {i: Rotation.from_euler("y", 20 * i, degrees=True).as_matrix() for i in range(4)}
+    f = {i: 500.0 for i in range(4)}
+    before = _result({0: R[0], 1: R[1], 2: R[2]}, f)
+    world = Rotation.from_euler("xyz", [30, -40, 10], degrees=True).as_matrix()  # any world frame
+    assert sfm.cascade_disagreement(before, _result({i: R[i] @ world for i in range(4)}, f)) is None
+    assert "not more than 3" in sfm.cascade_disagreement(before, _result({0: R[0], 1: R[1], 2: R[2]}, f))
+    assert "leaves out" in sfm.cascade_disagreement(
+        _result({0: R[0], 1: R[1]}, f), _result({0: R[0], 2: R[2], 3: R[3]}, f))
+    turned = {**R, 2: Rotation.from_euler("y", 70, degrees=True).as_matrix()}  # image 2 off by 30 deg
+    assert "rotations" in sfm.cascade_disagreement(before, _result(turned, f))
+    assert "focal" in sfm.cascade_disagreement(before, _result(R, {**f, 1: 600.0}))

@@ -180,11 +180,38 @@ def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: 
     return map_and_cascade(conf, image_set, database, work_dir, timings, screened)
 
 
+CASCADE_AGREEMENT = {"rotation_deg": 10.0, "focal_ratio": 0.10}
+
+
+def cascade_disagreement(before: SfMResult, after: SfMResult) -> str | None:
+    """Why a later pass's model ``after`` may not replace ``before`` (None where it may): it must pose
+    more images, keep every image ``before`` posed, with relative rotations within ``rotation_deg`` of
+    before's (median over the other images) and focal lengths within ``focal_ratio``: a stronger
+    matcher adds images, it does not overturn what the checked first model found."""
+    kept = np.flatnonzero(before.solution.posed)
+    if after.n_registered <= before.n_registered:
+        return f"it poses {after.n_registered} images, not more than {before.n_registered}"
+    if not after.solution.posed[kept].all():
+        return "it leaves out images the model before it posed"
+    if len(kept) >= 2:
+        rot_before = {int(i): before.solution.R[i] for i in kept}
+        rot_after = {int(i): after.solution.R[i] for i in kept}
+        worst = max(sfm_checks.agreement(rot_before, rot_after).values())
+        if worst > CASCADE_AGREEMENT["rotation_deg"]:
+            return f"its relative rotations of the images posed before differ by up to {worst:.1f} deg"
+    if len(kept):
+        ratio = after.solution.K[kept, 0, 0] / before.solution.K[kept, 0, 0]
+        if np.abs(ratio - 1).max() > CASCADE_AGREEMENT["focal_ratio"]:
+            return f"it changes their focal lengths by up to {100 * np.abs(ratio - 1).max():.0f} %"
+    return None
+
+
 def map_and_cascade(conf: dict, image_set: ImageSet, database: Path, work_dir: Path,
                     timings: dict | None = None, screened: dict | None = None) -> SfMResult:
     """``map_database``, then, for a cascade features conf (``features.confs``' "then"), each later pass
     while images are left out (unregistered or failing the checks): the stronger matcher on their pairs
-    (``features.cascade_pairs``) added to the database, screened, and mapping with the checks again."""
+    (``features.cascade_pairs``) added to the database, screened, and mapping with the checks again; its
+    model replaces the one before only where it agrees with it (``cascade_disagreement``)."""
     rule = features.screening_rule(conf["features"])
     result = map_database(conf, image_set, database, work_dir, timings)
     timings, passes = result.timings, []
@@ -198,12 +225,18 @@ def map_and_cascade(conf: dict, image_set: ImageSet, database: Path, work_dir: P
         t0 = time.perf_counter()
         steps = features.stronger_pass(name, conf, image_set, database, chosen)
         screened = features.screen_pairs(database, image_set, rule)
-        result = map_database(conf, image_set, database, work_dir)
+        later = map_database(conf, image_set, database, work_dir / name)
         # the first pass's steps keep their keys; a later pass's are suffixed with its name
         timings |= {f"{key}_{name}": value for key, value in steps.items()}
-        timings[f"mapping_{name}"] = result.timings["mapping"]
+        timings[f"mapping_{name}"] = later.timings["mapping"]
+        why = cascade_disagreement(result, later)
+        if why:
+            log.info("[sfm] %s: the model after %s is not kept (%s)", conf["features"], name, why)
+        else:
+            result = later
         passes.append({"features": name, "images": [image_set[i].name for i in left], "pairs": len(chosen),
-                       "posed": result.n_registered, "seconds": round(time.perf_counter() - t0, 3)})
+                       "posed": result.n_registered, "kept": not why, "not_kept_because": why or None,
+                       "seconds": round(time.perf_counter() - t0, 3)})
     return dataclasses.replace(result, timings=timings, screened=screened or {}, screening=rule,
                                cascade=passes)
 
