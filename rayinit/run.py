@@ -91,7 +91,8 @@ report.json, camera-to-world OpenGL in transforms.json; K in pixels of the uprig
 Video: IMAGES_DIR may be a video file (.mp4, .mov, .avi, .mkv, .webm, ...; OpenCV reads it): --frames N
 (default 24) of its frames are used, the video cut into N equal stretches and the sharpest of 4 frames
 spread over each kept (rayinit.io.video), named frame_NNNNN.jpg after their index; report.json "video"
-lists them (index, time, sharpness). Every pair is matched (time grows with N squared).
+lists them (index, time, sharpness). Above 12 images a learned matcher runs only on chosen pairs
+(rayinit.pairs: each frame's neighbours and its most similar frames); SIFT matches every pair.
 
 Input rules: unreadable files (corrupt, no permission, broken symlinks), images under 16 px on the
 shorter side or of one colour, and duplicates are skipped with a warning while >= 2 good images
@@ -452,8 +453,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--frames", type=int, default=24, metavar="N",
                         help="IMAGES_DIR a video: how many frames to use (default 24): the video cut into N "
                         "equal stretches, the sharpest of 4 frames spread over each (rayinit.io.video). "
-                        "Every pair is matched, so time grows with N squared; above 12 the default features "
-                        "are SIFT")
+                        "Above 12 the default features are SIFT (every pair matched); a learned --features "
+                        "matches each frame with its neighbours and its most similar frames (rayinit.pairs)")
     parser.add_argument("--fast", action="store_true", help="smaller processing copies (800 px) and SIFT "
                         "with fewer features (unless --features says otherwise): faster, less accurate")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines, only warnings")

@@ -84,14 +84,18 @@ confs: dict[str, dict] = {
 confs["cascade"] = {**confs["xfeat-lighterglue"], "then": ["aliked-lightglue-640"]}
 NAMES = tuple(confs)
 # what ``rayinit run`` uses without --features: XFeat + LighterGlue up to LEARNED_UP_TO images (better than
-# SIFT on the real validation split at N = 3, 5, 8: BENCHMARKS section 8), SIFT above (LighterGlue runs on
-# every pair, so its time grows with N^2; dense sets are where SIFT already poses every image)
+# SIFT on the real validation split at N = 3, 5, 8: BENCHMARKS section 8), SIFT above (with the pairs of
+# rayinit.pairs LighterGlue still took 2.46x SIFT's time at N = 32: BENCHMARKS section 13; dense sets are
+# where SIFT already poses every image). The cascade is not the default: its written focal was worse.
 DEFAULT, DEFAULT_ABOVE, LEARNED_UP_TO = "xfeat-lighterglue", "sift", 12
-HELP = ("local features and matcher of every image pair (rayinit.stages.features): sift (pycolmap SIFT), "
+HELP = ("local features and matcher of the image pairs (rayinit.stages.features): sift (pycolmap SIFT), "
         "xfeat-lighterglue, xfeat-mnn (XFeat with LighterGlue or mutual nearest neighbours), "
-        "aliked-lightglue, disk-lightglue (ALIKED or DISK with LightGlue, on kornia; slower: README, 'Which "
-        f"features'); learned weights come from installed wheels, nothing is downloaded. Default: {DEFAULT} "
-        f"up to {LEARNED_UP_TO} images, {DEFAULT_ABOVE} above (measured: BENCHMARKS.md section 8)")
+        "aliked-lightglue, disk-lightglue, aliked-lightglue-640 (ALIKED or DISK with LightGlue, on kornia; "
+        "slower: README, 'Which features'), cascade (xfeat-lighterglue, then aliked-lightglue-640 on the "
+        "pairs of the images SfM leaves out: more poses and better rotations on the validation split, a "
+        "worse focal); learned weights come from installed wheels, nothing is downloaded. Default: "
+        f"{DEFAULT} up to {LEARNED_UP_TO} images, {DEFAULT_ABOVE} above (measured: BENCHMARKS.md sections 8 "
+        "and 13)")
 LEARNED = tuple(name for name, c in confs.items() if c["extractor"] is not None)
 
 
