@@ -127,6 +127,10 @@ def mapper_options(strategy: str, conf: dict):
         target.random_seed = conf["seed"]
     for key, value in spec["options"].items():
         set_option(options, key, value)
+    if conf.get("fixed_intrinsics"):  # the cameras' priors held: no focal or distortion estimated
+        prefix = "ba_" if spec["mapper"] == "incremental" else "mapper.bundle_adjustment."
+        for name in ("refine_focal_length", "refine_extra_params"):
+            set_option(options, prefix + name, False)
     return options
 
 
@@ -225,7 +229,10 @@ def map_and_cascade(conf: dict, image_set: ImageSet, database: Path, work_dir: P
         t0 = time.perf_counter()
         steps = features.stronger_pass(name, conf, image_set, database, chosen)
         screened = features.screen_pairs(database, image_set, rule)
-        later = map_database(conf, image_set, database, work_dir / name)
+        # where the first pass posed fewer than two images nothing measured the focal: the later model
+        # (a few views, matched by a second matcher) keeps the priors' (BENCHMARKS.md section 13)
+        fixed = result.n_registered < 2
+        later = map_database({**conf, "fixed_intrinsics": fixed}, image_set, database, work_dir / name)
         # the first pass's steps keep their keys; a later pass's are suffixed with its name
         timings |= {f"{key}_{name}": value for key, value in steps.items()}
         timings[f"mapping_{name}"] = later.timings["mapping"]
@@ -235,7 +242,8 @@ def map_and_cascade(conf: dict, image_set: ImageSet, database: Path, work_dir: P
         else:
             result = later
         passes.append({"features": name, "images": [image_set[i].name for i in left], "pairs": len(chosen),
-                       "posed": result.n_registered, "kept": not why, "not_kept_because": why or None,
+                       "posed": result.n_registered, "fixed_intrinsics": fixed, "kept": not why,
+                       "not_kept_because": why or None,
                        "seconds": round(time.perf_counter() - t0, 3)})
     return dataclasses.replace(result, timings=timings, screened=screened or {}, screening=rule,
                                cascade=passes)
