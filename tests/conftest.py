@@ -22,6 +22,19 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
+@pytest.fixture
+def fox_subset(tmp_path, shared_data):
+    """``fox_subset(names)``: a new folder under ``tmp_path`` linking those photos of shared/data/fox."""
+    def link(names: list[str], folder: str = "fox") -> Path:
+        out = tmp_path / folder
+        out.mkdir()
+        for name in names:
+            (out / name).symlink_to(shared_data / "fox" / "images" / name)
+        return out
+
+    return link
+
+
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory) -> Path:
     """A tiny random-weights ray model (perturbed so its rays depend on the input), saved as a file."""

@@ -7,13 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-import pytest
 from scipy.spatial.transform import Rotation
 
 from rayinit.solution import Solution
 from rayinit.stages import features, images, sfm
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FOX4 = ["0001.jpg", "0012.jpg", "0027.jpg", "0042.jpg"]
 
 
@@ -30,14 +28,8 @@ def _database_contents(database: Path) -> tuple[dict, dict]:
     return keypoints, matches
 
 
-def test_a_stronger_pass_poses_what_a_weak_first_pass_left(tmp_path, monkeypatch):
-    if not (SHARED / "fox").is_dir():
-        pytest.skip(f"shared data not found at {SHARED}")
-    folder = tmp_path / "fox"
-    folder.mkdir()
-    for name in FOX4:
-        (folder / name).symlink_to(SHARED / "fox" / "images" / name)
-    image_set = images.main(images.confs["fast"], folder, tmp_path / "work")
+def test_a_stronger_pass_poses_what_a_weak_first_pass_left(tmp_path, monkeypatch, fox_subset):
+    image_set = images.main(images.confs["fast"], fox_subset(FOX4), tmp_path / "work")
     base = features.confs["xfeat-lighterglue"]
     weak = {**base, "extractor": {"name": "xfeat", "max_keypoints": 48}, "max_size": 256}
     monkeypatch.setitem(features.confs, "weak", weak)
@@ -74,13 +66,8 @@ def test_cascade_pairs_of_the_images_left_out(tmp_path):
         (0, 1), (0, 3), (1, 2), (1, 3), (1, 4), (2, 3), (3, 4)]
 
 
-def test_no_later_pass_where_the_first_poses_every_image(tmp_path, monkeypatch):
-    if not (SHARED / "fox").is_dir():
-        pytest.skip(f"shared data not found at {SHARED}")
-    folder = tmp_path / "fox"
-    folder.mkdir()
-    for name in ["0014.jpg", "0019.jpg", "0022.jpg"]:
-        (folder / name).symlink_to(SHARED / "fox" / "images" / name)
+def test_no_later_pass_where_the_first_poses_every_image(tmp_path, monkeypatch, fox_subset):
+    folder = fox_subset(["0014.jpg", "0019.jpg", "0022.jpg"])
     image_set = images.main(images.confs["fast"], folder, tmp_path / "work")
     monkeypatch.setitem(features.confs, "lighterglue+more",
                         {**features.confs["xfeat-lighterglue"], "then": ["aliked-lightglue"]})
@@ -113,3 +100,16 @@ def test_a_later_model_must_agree_with_the_one_before():
     turned = {**R, 2: Rotation.from_euler("y", 70, degrees=True).as_matrix()}  # image 2 off by 30 deg
     assert "rotations" in sfm.cascade_disagreement(before, _result(turned, f))
     assert "focal" in sfm.cascade_disagreement(before, _result(R, {**f, 1: 600.0}))
+
+
+def test_fixed_intrinsics_hold_the_priors_in_every_mapper():
+    for name in sfm.strategies:
+        free = sfm.mapper_options(name, sfm.confs["default"])
+        held = sfm.mapper_options(name, {**sfm.confs["default"], "fixed_intrinsics": True})
+        if sfm.strategies[name]["mapper"] == "incremental":
+            assert free.ba_refine_focal_length and free.ba_refine_extra_params
+            assert not held.ba_refine_focal_length and not held.ba_refine_extra_params
+        else:
+            ba_free, ba_held = free.mapper.bundle_adjustment, held.mapper.bundle_adjustment
+            assert ba_free.refine_focal_length and ba_free.refine_extra_params
+            assert not ba_held.refine_focal_length and not ba_held.refine_extra_params

@@ -5,7 +5,6 @@ the chosen pairs."""
 from __future__ import annotations
 
 import itertools
-from pathlib import Path
 
 import pycolmap
 import pytest
@@ -14,7 +13,6 @@ import torch
 from rayinit import pairs
 from rayinit.stages import features, images, sfm
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 CONF = {"exhaustive_up_to": 4, "retrieval": 2, "sequential": 1, "keypoints": 64, "min_cossim": 0.8}
 
 
@@ -70,13 +68,8 @@ def test_frames_get_their_neighbours_and_loop_candidates():
     assert set(pairs.select({**CONF, "keypoints": 16}, names, descriptors, scores)) >= {(0, 1)}
 
 
-def test_the_features_stage_matches_only_the_chosen_pairs(tmp_path):
-    if not (SHARED / "fox").is_dir():
-        pytest.skip(f"shared data not found at {SHARED}")
-    folder = tmp_path / "fox"
-    folder.mkdir()
-    for name in sorted(p.name for p in (SHARED / "fox" / "images").iterdir())[:6]:
-        (folder / name).symlink_to(SHARED / "fox" / "images" / name)
+def test_the_features_stage_matches_only_the_chosen_pairs(tmp_path, fox_subset, shared_data):
+    folder = fox_subset(sorted(p.name for p in (shared_data / "fox" / "images").iterdir())[:6])
     image_set = images.main(images.confs["fast"], folder, tmp_path / "work")
     conf = {**sfm.confs["fast"], "features": "xfeat-lighterglue", "pairs": {**CONF, "retrieval": 1}}
     database = tmp_path / "db.db"
