@@ -35,6 +35,7 @@ def similarity(descriptors: list, scores: list | None, keypoints: int, min_cossi
     """(N, N) co-visibility signal: mutual nearest neighbours (cosine > ``min_cossim``) between the
     ``keypoints`` strongest (by ``scores``; else the first) L2-normalised descriptors of each pair."""
     import torch
+    from tqdm import tqdm
 
     kept = []
     for k, d in enumerate(descriptors):
@@ -42,8 +43,6 @@ def similarity(descriptors: list, scores: list | None, keypoints: int, min_cossi
         if scores is not None and len(d) > keypoints:
             d = d[torch.as_tensor(scores[k]).reshape(-1).argsort(descending=True)[:keypoints]]
         kept.append(torch.nn.functional.normalize(d[:keypoints], dim=1))
-    from tqdm import tqdm
-
     n = len(kept)
     out = np.zeros((n, n))
     for i, j in tqdm(itertools.combinations(range(n), 2), total=n * (n - 1) // 2, desc="pair selection",

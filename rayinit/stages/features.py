@@ -401,32 +401,43 @@ def learned_matches(name: str, conf: dict, image_set: ImageSet, database: str | 
     """The learned conf ``name``: a new database with cameras, keypoints and raw matches of the pairs
     ``rayinit.pairs`` chooses (not yet verified). Returns seconds of extraction, pair selection and
     matching."""
+    ids = create_database(conf, image_set, database)
+    names, n = image_set.work_names, len(image_set)
+
+    def choose(feats: dict[int, dict]) -> list[tuple[int, int]]:
+        return pairs.select(conf["pairs"], image_set.names, [feats[i]["descriptors"] for i in range(n)],
+                            [feats[i].get("scores") for i in range(n)])
+
+    feats, found, seconds = _features_and_matches(name, conf, image_set, range(n), choose)
+    every = n * (n - 1) // 2
+    if len(found) < every:
+        log.info("[features] %d of the %d pairs chosen to match (rayinit.pairs)", len(found), every)
+    write_features(database, ids, {names[i]: f["colmap_keypoints"] for i, f in feats.items()},
+                   {(names[i], names[j]): m for (i, j), m in found.items()})
+    return seconds
+
+
+def _features_and_matches(name: str, conf: dict, image_set: ImageSet, used, choose
+                          ) -> tuple[dict[int, dict], dict[tuple[int, int], np.ndarray], dict[str, float]]:
+    """The learned conf ``name`` on the images ``used`` (indices into ``image_set``): their features,
+    the matches of the pairs ``choose(features)`` names, and seconds of extraction, pair selection and
+    matching (on the SfM conf's ``num_threads`` torch threads)."""
     import torch
     from tqdm import tqdm
 
     c = spec(name)
-    ids = create_database(conf, image_set, database)
-    names = image_set.work_names
     with torch_threads(conf["num_threads"]), torch.inference_mode():
         extractor, matcher = _model(name)
         t0 = time.perf_counter()
-        feats = [_extract(extractor, c["max_size"], im.work)
-                 for im in tqdm(image_set, desc="features", unit="img", disable=None, leave=False)]
-        t_extract = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        chosen = pairs.select(conf["pairs"], image_set.names, [f["descriptors"] for f in feats],
-                              [f.get("scores") for f in feats])
-        t_pairs = time.perf_counter() - t0
-        if len(chosen) < len(names) * (len(names) - 1) // 2:
-            log.info("[features] %d of the %d pairs chosen to match (rayinit.pairs)", len(chosen),
-                     len(names) * (len(names) - 1) // 2)
-        t0 = time.perf_counter()
-        matches = {(names[i], names[j]): matcher(feats[i], feats[j])
-                   for i, j in tqdm(chosen, desc="matching", unit="pair", disable=None, leave=False)}
-        t_match = time.perf_counter() - t0
-    write_features(database, ids, {n: f["colmap_keypoints"] for n, f in zip(names, feats, strict=True)},
-                   matches)
-    return {"extraction": t_extract, "pair_selection": t_pairs, "matching": t_match}
+        feats = {i: _extract(extractor, c["max_size"], image_set[i].work)
+                 for i in tqdm(used, desc=f"features ({name})", unit="img", disable=None, leave=False)}
+        t1 = time.perf_counter()
+        chosen = choose(feats)
+        t2 = time.perf_counter()
+        found = {(i, j): matcher(feats[i], feats[j])
+                 for i, j in tqdm(chosen, desc=f"matching ({name})", unit="pair", disable=None, leave=False)}
+    seconds = {"extraction": t1 - t0, "pair_selection": t2 - t1, "matching": time.perf_counter() - t2}
+    return feats, found, seconds
 
 
 def stronger_pass(name: str, conf: dict, image_set: ImageSet, database: str | os.PathLike,
@@ -435,21 +446,9 @@ def stronger_pass(name: str, conf: dict, image_set: ImageSet, database: str | os
     ``image_set``) added to ``database``: its keypoints appended to each image's, its matches of a pair to
     the pair's (their rows offset by the keypoints before), then every pair verified again (``verify``,
     with the SfM conf ``conf``'s options). Returns seconds of its extraction, matching and verification."""
-    import torch
-    from tqdm import tqdm
-
-    c = spec(name)
     used = sorted({i for pair in chosen for i in pair})
-    with torch_threads(conf["num_threads"]), torch.inference_mode():
-        extractor, matcher = _model(name)
-        t0 = time.perf_counter()
-        feats = {i: _extract(extractor, c["max_size"], image_set[i].work)
-                 for i in tqdm(used, desc=f"features ({name})", unit="img", disable=None, leave=False)}
-        t_extract = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        found = {(i, j): matcher(feats[i], feats[j])
-                 for i, j in tqdm(chosen, desc=f"matching ({name})", unit="pair", disable=None, leave=False)}
-        t_match = time.perf_counter() - t0
+    feats, found, seconds = _features_and_matches(name, conf, image_set, used, lambda _: chosen)
+    del seconds["pair_selection"]  # the pairs were given
     db = pycolmap.Database.open(str(database))
     try:
         ids = {im.name: im.image_id for im in db.read_all_images()}
@@ -471,7 +470,7 @@ def stronger_pass(name: str, conf: dict, image_set: ImageSet, database: str | os
         db.close()
     t0 = time.perf_counter()
     verify(conf, database)
-    return {"extraction": t_extract, "matching": t_match, "verification": time.perf_counter() - t0}
+    return seconds | {"verification": time.perf_counter() - t0}
 
 
 def cascade_pairs(conf: dict, database: str | os.PathLike, image_set: ImageSet, left: list[int]
