@@ -110,6 +110,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import logging
 import time
 from importlib import metadata
@@ -206,7 +207,8 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
         result = None
         if mode in ("auto", "sfm"):  # 2. features and SfM
             t0 = time.perf_counter()
-            image_set, result, prior = sfm.main_with_focal_retry(conf["sfm"], image_set, work)
+            held = functools.partial(_learned_focals, conf["fallback"], threads) if mode == "auto" else None
+            image_set, result, prior = sfm.main_with_focal_retry(conf["sfm"], image_set, work, held)
             timings["sfm"] = time.perf_counter() - t0
             report["sfm"] = sfm.report_record(result, prior, timings["sfm"], len(image_set))
             report["warnings"] = features_stage.screening_warnings(result.screened)
@@ -229,6 +231,13 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
                     text=text, write=write, levels=levels)
     timings["total"] = time.perf_counter() - t_run
     return report
+
+
+def _learned_focals(conf: dict, threads: int | None, image_set: images.ImageSet) -> tuple:
+    """``fallback.learned_focals`` with torch on ``threads``: what a cascade's later pass holds where the
+    first pass measured no focal."""
+    with features_stage.torch_threads(threads):
+        return fallback.learned_focals(conf, image_set)
 
 
 def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_poses: bool, model: str,

@@ -109,6 +109,24 @@ def predict(image_set: ImageSet, model: str = "default", method: str = "diffusio
                                   guidance=mode["final"], sampler_guidance=mode["sampler"])
 
 
+def learned_focals(conf: dict, image_set: ImageSet) -> tuple[np.ndarray | None, str]:
+    """Per image the focal (work pixels) the fallback gives images SfM did not measure: the unguided
+    prediction's cameras through ``align.choose_intrinsics`` without SfM (the EXIF focal, else the
+    group's median predicted focal where plausible, else the prior), and the rules used ("predicted",
+    "exif", "prior", joined by "+"); (None, "prior") where the model is missing or its prediction fails."""
+    conf = {**confs["default"], **conf}
+    try:
+        prediction = predict(image_set, conf["model"], conf["method"], 1, conf["device"], conf["seed"],
+                             conf["predict"]["steps"])[0]
+    except (FileNotFoundError, RuntimeError) as err:
+        log.info("[rays] no learned focal (%s): the priors' focal is held", err)
+        return None, "prior"
+    everything = np.ones(len(image_set), dtype=bool)
+    K, _, how = align.choose_intrinsics({**align.confs["default"], **conf["align"]}, prediction, image_set,
+                                        None, everything)
+    return (K[:, 0, 0] + K[:, 1, 1]) / 2, "+".join(sorted(set(how)))
+
+
 def is_guided(name: str) -> bool:
     """Whether ``--guidance name`` steers the prediction by the matches at all."""
     return any(value is not None for value in GUIDANCE[name].values())

@@ -183,11 +183,12 @@ def match_sift(conf: dict, database: str | os.PathLike) -> None:
                               device=pycolmap.Device.cpu)
 
 
-def set_priors(database: str | os.PathLike, image_set: ImageSet) -> None:
+def set_priors(database: str | os.PathLike, image_set: ImageSet, focals: np.ndarray | None = None) -> None:
     """Every database camera set to rayinit's prior of its images (``InputImage.prior_focal``: the EXIF
     focal, else 1.2 x the longer side; principal point at the centre, no distortion), with
     ``has_prior_focal_length`` where the focal comes from EXIF: what pycolmap read from a file's EXIF
-    itself is replaced."""
+    itself is replaced. ``focals`` (per image of ``image_set``, work pixels) replace the priors' focal
+    (marked as a prior)."""
     db = pycolmap.Database.open(str(database))
     try:
         done = set()
@@ -195,13 +196,14 @@ def set_priors(database: str | os.PathLike, image_set: ImageSet) -> None:
             if im.name not in image_set.work_names or im.camera_id in done:
                 continue
             done.add(im.camera_id)
-            image = image_set[image_set.index(im.name)]
+            k = image_set.index(im.name)
+            image = image_set[k]
             camera = db.read_camera(im.camera_id)
             params = np.zeros(len(camera.params), dtype=np.float64)
-            params[list(camera.focal_length_idxs())] = image.prior_focal
+            params[list(camera.focal_length_idxs())] = image.prior_focal if focals is None else focals[k]
             params[list(camera.principal_point_idxs())] = (camera.width / 2, camera.height / 2)
             camera.params = params
-            camera.has_prior_focal_length = image.focal_prior == "exif"
+            camera.has_prior_focal_length = image.focal_prior == "exif" or focals is not None
             db.update_camera(camera)
     finally:
         db.close()

@@ -23,6 +23,7 @@ import logging
 import os
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +38,10 @@ from rayinit.stages.images import ImageSet
 from rayinit.stages.matches import guidance_matches
 
 log = logging.getLogger("rayinit")
+
+# per image the focal (work pixels) a cascade's later pass holds where the first pass measured none, and
+# its source; (None, ...) where it has none
+HeldFocal = Callable[[ImageSet], tuple["np.ndarray | None", str]]
 
 # Mapping strategies, each on the same database (features + two-view geometries). Option names are
 # pycolmap's; a dotted name sets a nested option ("mapper.init_min_num_inliers").
@@ -163,9 +168,11 @@ def reconstruct(conf: dict, image_set: ImageSet, database: str | os.PathLike, ou
     return (best if best.num_reg_images() >= 2 else None), len(models)
 
 
-def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: bool = True) -> SfMResult:
+def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: bool = True,
+         held_focal: HeldFocal | None = None) -> SfMResult:
     """Features, matches and (with ``mapping``) SfM of ``image_set`` in ``work_dir`` with
-    ``conf["strategy"]`` (a name in ``strategies``, or "auto": the checked choice of ``sfm_checks``)."""
+    ``conf["strategy"]`` (a name in ``strategies``, or "auto": the checked choice of ``sfm_checks``);
+    ``held_focal`` as in ``map_and_cascade``."""
     conf = {**confs["default"], **conf}
     check_strategy(conf["strategy"])
     work_dir = Path(work_dir)
@@ -181,7 +188,7 @@ def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: 
     if not mapping:
         return SfMResult(database, None, Solution.empty(len(image_set)), 0, timings, screened=screened,
                          screening=rule)
-    return map_and_cascade(conf, image_set, database, work_dir, timings, screened)
+    return map_and_cascade(conf, image_set, database, work_dir, timings, screened, held_focal)
 
 
 CASCADE_AGREEMENT = {"rotation_deg": 10.0, "focal_ratio": 0.10}
@@ -211,11 +218,16 @@ def cascade_disagreement(before: SfMResult, after: SfMResult) -> str | None:
 
 
 def map_and_cascade(conf: dict, image_set: ImageSet, database: Path, work_dir: Path,
-                    timings: dict | None = None, screened: dict | None = None) -> SfMResult:
+                    timings: dict | None = None, screened: dict | None = None,
+                    held_focal: HeldFocal | None = None) -> SfMResult:
     """``map_database``, then, for a cascade features conf (``features.confs``' "then"), each later pass
     while images are left out (unregistered or failing the checks): the stronger matcher on their pairs
     (``features.cascade_pairs``) added to the database, screened, and mapping with the checks again; its
-    model replaces the one before only where it agrees with it (``cascade_disagreement``)."""
+    model replaces the one before only where it agrees with it (``cascade_disagreement``). Where the
+    first pass posed fewer than two images no geometry measured the focal: the later pass holds the
+    cameras' intrinsics (``fixed_intrinsics``) at ``held_focal(image_set)`` (per image, work pixels, and
+    its source: the learned prediction's, as the fallback would place them) where given, else at the
+    priors."""
     rule = features.screening_rule(conf["features"])
     result = map_database(conf, image_set, database, work_dir, timings)
     timings, passes = result.timings, []
@@ -224,14 +236,15 @@ def map_and_cascade(conf: dict, image_set: ImageSet, database: Path, work_dir: P
         if not left:
             break
         chosen = features.cascade_pairs(conf, database, image_set, left)
+        fixed = result.n_registered < 2
+        held = _hold_focal(database, image_set, held_focal) if fixed else None
         log.info("[sfm] %d of %d image(s) not posed: %s on their %d pair(s), then mapping again ...",
                  len(left), len(image_set), name, len(chosen))
         t0 = time.perf_counter()
         steps = features.stronger_pass(name, conf, image_set, database, chosen)
         screened = features.screen_pairs(database, image_set, rule)
-        # where the first pass posed fewer than two images nothing measured the focal: the later model
-        # (a few views, matched by a second matcher) keeps the priors' (BENCHMARKS.md section 13)
-        fixed = result.n_registered < 2
+        # a later model's own focal on a few views, matched by a second matcher, was 16-39 % off where
+        # the fallback's learned focal was within 10 % (BENCHMARKS.md section 13)
         later = map_database({**conf, "fixed_intrinsics": fixed}, image_set, database, work_dir / name)
         # the first pass's steps keep their keys; a later pass's are suffixed with its name
         timings |= {f"{key}_{name}": value for key, value in steps.items()}
@@ -242,11 +255,22 @@ def map_and_cascade(conf: dict, image_set: ImageSet, database: Path, work_dir: P
         else:
             result = later
         passes.append({"features": name, "images": [image_set[i].name for i in left], "pairs": len(chosen),
-                       "posed": result.n_registered, "fixed_intrinsics": fixed, "kept": not why,
-                       "not_kept_because": why or None,
+                       "posed": result.n_registered, "fixed_intrinsics": fixed, "held_focal": held,
+                       "kept": not why, "not_kept_because": why or None,
                        "seconds": round(time.perf_counter() - t0, 3)})
     return dataclasses.replace(result, timings=timings, screened=screened or {}, screening=rule,
                                cascade=passes)
+
+
+def _hold_focal(database: Path, image_set: ImageSet, held_focal: HeldFocal | None) -> str:
+    """The database's cameras set to ``held_focal``'s focals (where given and it gives them) or to the
+    priors; returns the source of the focal held ("prior" or held_focal's)."""
+    focals, source = held_focal(image_set) if held_focal is not None else (None, "prior")
+    features.set_priors(database, image_set, focals)
+    if focals is not None:
+        log.info("[sfm] the later pass holds each camera's focal at the %s one (%s px)", source,
+                 ", ".join(f"{f:.0f}" for f in dict.fromkeys(np.round(focals))))
+    return source if focals is not None else "prior"
 
 
 def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path,
@@ -284,17 +308,19 @@ def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path
     return result
 
 
-def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path) -> tuple[ImageSet, SfMResult, dict]:
+def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path, held_focal: HeldFocal | None = None
+                          ) -> tuple[ImageSet, SfMResult, dict]:
     """``main`` in ``work / "sfm"``, logged. Where images carry an EXIF focal and SfM with that prior leaves
     any image out (no model, images unregistered or failing the checks, a focal far from its prior among
     them), SfM once more without it (COLMAP's 1.2 x the longer side) on the same features and matches,
     verified again under the new priors: a wrong EXIF focal (a 77 mm "35 mm equivalent" of a 26 mm lens)
     otherwise poses few images, and wrongly. The run with more images passing the checks is kept (ties:
     the EXIF one), and with it its image set (the later stages use the same prior). Returns the image
-    set, the result and the report's ``focal_prior`` record: the prior "used", and each try's count."""
+    set, the result and the report's ``focal_prior`` record: the prior "used", and each try's count.
+    ``held_focal`` as in ``map_and_cascade``."""
     log.info("[sfm] %s features, matching every pair, mapping (strategy %s) ...", conf["features"],
              conf["strategy"])
-    result = main(conf, image_set, work / "sfm")
+    result = main(conf, image_set, work / "sfm", held_focal=held_focal)
     if not any(im.focal_35mm for im in image_set):
         return image_set, result, {"used": "default"}
     if result.complete:
