@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+import pytest
 from scipy.spatial.transform import Rotation
 
 from rayinit.solution import Solution
@@ -113,3 +114,67 @@ def test_fixed_intrinsics_hold_the_priors_in_every_mapper():
             ba_free, ba_held = free.mapper.bundle_adjustment, held.mapper.bundle_adjustment
             assert ba_free.refine_focal_length and ba_free.refine_extra_params
             assert not ba_held.refine_focal_length and not ba_held.refine_extra_params
+
+
+def test_where_the_first_pass_posed_none_the_later_pass_holds_the_given_focal(tmp_path, monkeypatch,
+                                                                              fox_subset):
+    image_set = images.main(images.confs["fast"], fox_subset(FOX4), tmp_path / "work")
+    weak = {**features.confs["xfeat-lighterglue"], "extractor": {"name": "xfeat", "max_keypoints": 8},
+            "max_size": 128}
+    monkeypatch.setitem(features.confs, "weak", weak)
+    monkeypatch.setitem(features.confs, "weak+lighterglue", {**weak, "then": ["xfeat-lighterglue"]})
+    conf = {**sfm.confs["fast"], "features": "weak+lighterglue"}
+    asked = []
+
+    def held_focal(given):  # a focal unlike the 1.2 x prior, the same for the shared camera
+        asked.append(len(given))
+        return np.full(len(given), 0.9 * max(given[0].work_size)), "predicted"
+
+    result = sfm.main(conf, image_set, tmp_path / "sfm", held_focal=held_focal)
+    (record,) = result.cascade
+    assert asked == [4] and record["fixed_intrinsics"] and record["held_focal"] == "predicted"
+    assert result.n_registered >= 2
+    posed = np.flatnonzero(result.solution.posed)
+    focal = 0.9 * max(image_set[0].work_size)
+    np.testing.assert_allclose(result.solution.K[posed][:, [0, 1], [0, 1]], focal, rtol=1e-9)
+
+    plain = sfm.main(conf, image_set, tmp_path / "plain")  # without one: the priors' focal held
+    assert plain.cascade[0]["held_focal"] == "prior"
+    posed = np.flatnonzero(plain.solution.posed)
+    np.testing.assert_allclose(plain.solution.K[posed][:, 0, 0], image_set[0].prior_focal, rtol=1e-9)
+
+
+def test_held_focals_are_those_the_fallback_places_with(tmp_path, fox_subset):
+    from rayinit.stages import align, fallback
+
+    image_set = images.main(images.confs["fast"], fox_subset(FOX4[:3]), tmp_path / "work")
+    focals, source = fallback.learned_focals({"predict": {"steps": 2}}, image_set)
+    prediction = fallback.predict(image_set, steps=2)[0]
+    K, _, how = align.choose_intrinsics(align.confs["default"], prediction, image_set, None,
+                                        np.ones(3, dtype=bool))
+    np.testing.assert_allclose(focals, (K[:, 0, 0] + K[:, 1, 1]) / 2)
+    assert source == "+".join(sorted(set(how))) and len(set(focals.round(6))) == 1  # one shared camera
+    assert fallback.learned_focals({"model": str(tmp_path / "missing.safetensors")}, image_set) == (
+        None, "prior")
+
+
+def test_rayinit_run_gives_the_sfm_stage_the_fallbacks_focal_in_auto_mode_only(tmp_path, monkeypatch,
+                                                                                fox_subset):
+    from rayinit import run
+    from rayinit.stages import fallback
+
+    folder = fox_subset(FOX4[:2])
+    given = {}
+
+    def stop(conf, image_set, work, held_focal=None):
+        given["held"] = held_focal
+        raise RuntimeError("stopped after the SfM stage's arguments")
+
+    monkeypatch.setattr(sfm, "main_with_focal_retry", stop)
+    monkeypatch.setattr(fallback, "learned_focals", lambda conf, image_set: (conf["model"], len(image_set)))
+    for mode, expected in (("auto", ("default", 2)), ("sfm", None)):
+        with pytest.raises(RuntimeError, match="stopped after"):
+            run.main(folder, tmp_path / f"out_{mode}", mode=mode, features="sift")
+        held = given.pop("held")
+        assert (held if held is None else held(images.main(images.confs["fast"], folder,
+                                                           tmp_path / f"w_{mode}"))) == expected

@@ -82,6 +82,9 @@ confs: dict[str, dict] = {
 # LightGlue at 640 px on their pairs, into the same database, and SfM again (``rayinit.stages.sfm``'s
 # ``map_and_cascade``; the later pass chosen on the training split: BENCHMARKS.md section 13)
 confs["cascade"] = {**confs["xfeat-lighterglue"], "then": ["aliked-lightglue-640"]}
+# a cheaper first pass: XFeat's mutual nearest neighbours on every pair, LighterGlue and then ALIKED only
+# on the pairs of the images each pass before left out
+confs["cascade-fast"] = {**confs["xfeat-mnn"], "then": ["xfeat-lighterglue", "aliked-lightglue-640"]}
 NAMES = tuple(confs)
 # what ``rayinit run`` uses without --features: XFeat + LighterGlue up to LEARNED_UP_TO images (better than
 # SIFT on the real validation split at N = 3, 5, 8: BENCHMARKS section 8), SIFT above (with the pairs of
