@@ -25,7 +25,7 @@ import pycolmap
 
 from rayinit import cli, run
 from rayinit.solution import Solution, solution_from_reconstruction
-from rayinit.stages import confidence, export, fallback, features, images, refine, sfm
+from rayinit.stages import confidence, features, images, sfm
 from rayinit.workspace import session, tidy
 
 
@@ -46,7 +46,9 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
     if not (workspace / "database.db").is_file() or not (workspace / "images").is_dir():
         raise FileNotFoundError(f"{workspace}: expected database.db and images/ (a COLMAP workspace)")
     tidy(out)
-    mine = {"num_threads": threads} if threads else {}  # pycolmap's and Ceres' threads (default: the confs')
+    conf = run.configure("default", mode="auto", sfm_strategy=None, refine_poses=True, model=model,
+                         method="diffusion", samples=1, device="cpu", seed=seed, guidance="final", steps=None,
+                         features=None, unsupported=unsupported, threads=threads)
     t_start = time.perf_counter()
     with session() as work:
         database = work / "database.db"
@@ -57,7 +59,7 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
         screened = features.screen_pairs(database, image_set)
         rec = largest_model(workspace)
         if rec is None:
-            rec, _ = sfm.reconstruct({**sfm.confs["default"], **mine}, image_set, database, work / "sfm")
+            rec, _ = sfm.reconstruct(conf["sfm"], image_set, database, work / "sfm")
         n = len(image_set)
         posed = Solution.empty(n) if rec is None else solution_from_reconstruction(rec, image_set)
         result = sfm.SfMResult(database, rec, posed, screened=screened)
@@ -65,15 +67,10 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
         report = {"options": {"unsupported": unsupported}, "warnings": features.screening_warnings(screened),
                   "sfm": {"pairs_not_support": screened}}  # where rayinit run's report has it
         if not result.complete:  # 3: the learned fallback for the rest, 4: refined, the start chosen
-            conf = {**fallback.confs["default"], "model": model, "seed": seed}
-            with features.torch_threads(threads):
-                starts = fallback.main(conf, image_set, result, work, report, {})
-                solution = refine.main({**refine.confs["default"], **mine}, starts, image_set, work, report,
-                                       {})
-        levels, write = confidence.main(unsupported, solution, image_set.names)  # 5: confidence, outputs
+            solution = run.place_and_refine(conf, image_set, result, work, report, {}, threads=threads)
         report["timings"] = {"total": time.perf_counter() - t_start}
-        export.main(export.confs["default"], solution, image_set, out, report=report, overwrite=overwrite,
-                    write=write, levels=levels)
+        run.write_outputs(conf, solution, image_set, out, report, unsupported=unsupported,  # 5
+                          overwrite=overwrite)
     return report
 
 

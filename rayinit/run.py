@@ -216,21 +216,41 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
             solution = _sfm_only(result, image_set, images_dir)
         elif mode == "auto" and result.complete:
             solution = result.solution
-        else:  # 3. the learned fallback, 4. refinement and the choice of start (torch on --threads if given)
-            with features_stage.torch_threads(threads):
-                starts = fallback.main(conf["fallback"], image_set, result, work, report, timings)
-                solution = refine.main(conf["refine"], starts, image_set, work, report, timings,
-                                       enabled=refine_poses, guide=conf["fallback"]["guide"])
+        else:  # 3. the learned fallback, 4. refinement and the choice of start
+            solution = place_and_refine(conf, image_set, result, work, report, timings,
+                                        refine_poses=refine_poses, threads=threads)
         if result is not None and "images" in result.report:
             solution.info["sfm_checks"] = dict(zip(image_set.names, result.report["images"], strict=True))
-        levels, write = confidence.main(unsupported, solution, image_set.names)  # 5. confidence, outputs
         timings["total_before_export"] = time.perf_counter() - t_run
         report["timings"] = timings
-        log.info("[export] writing %s ...", out_dir)
-        export.main(conf["export"], solution, image_set, out_dir, report=report, overwrite=overwrite,
-                    text=text, write=write, levels=levels)
+        write_outputs(conf, solution, image_set, out_dir, report, unsupported=unsupported,  # 5.
+                      overwrite=overwrite, text=text)
     timings["total"] = time.perf_counter() - t_run
     return report
+
+
+def place_and_refine(conf: dict, image_set: images.ImageSet, result: sfm.SfMResult | None, work: Path,
+                     report: dict, timings: dict, refine_poses: bool = True, threads: int | None = None
+                     ) -> Solution:
+    """Stages 3 and 4 of the recipe, written once (``rayinit run`` and pipelines/ call it): the learned
+    fallback for the images ``result`` (the SfM stage's; None in ``--mode rays``) left out, then
+    refinement and the choice of start, torch on ``threads`` where given. ``conf``: the run's (``configure``);
+    world-to-camera OpenCV poses in the SfM model's world (the prediction's own without one)."""
+    with features_stage.torch_threads(threads):
+        starts = fallback.main(conf["fallback"], image_set, result, work, report, timings)
+        return refine.main(conf["refine"], starts, image_set, work, report, timings, enabled=refine_poses,
+                           guide=conf["fallback"]["guide"])
+
+
+def write_outputs(conf: dict, solution: Solution, image_set: images.ImageSet, out_dir: str | Path,
+                  report: dict, unsupported: str = "drop", overwrite: bool = False, text: bool = False
+                  ) -> None:
+    """Stage 5 of the recipe, written once: each pose's confidence level, then the outputs of the poses
+    ``unsupported`` lets through (``export.main``: atomically into OUT_DIR, report.json last)."""
+    levels, write = confidence.main(unsupported, solution, image_set.names)
+    log.info("[export] writing %s ...", out_dir)
+    export.main(conf["export"], solution, image_set, out_dir, report=report, overwrite=overwrite, text=text,
+                write=write, levels=levels)
 
 
 def _learned_focals(conf: dict, threads: int | None, image_set: images.ImageSet) -> tuple:

@@ -91,3 +91,30 @@ def test_layout_rules_catch_each_break(tmp_path):
     assert "rayinit.run (the recipe) imports the tool rayinit.benchmark" in found
     assert "rayinit.stages.confidence (stage) imports the recipe rayinit.run" in found
     assert "rayinit.stages.nameless: a stage without 'Stage N:' at the start of its docstring" in found
+
+
+RECIPE = ("fallback.main", "refine.main", "confidence.main", "export.main")
+
+
+def stage_calls(source: str) -> set[str]:
+    """The ``module.main`` calls among ``RECIPE`` in ``source``."""
+    calls = set()
+    for node in ast.walk(ast.parse(source)):
+        func = node.func if isinstance(node, ast.Call) else None
+        if isinstance(func, ast.Attribute) and isinstance(func.value, ast.Name):
+            calls.add(f"{func.value.id}.{func.attr}")
+    return calls & set(RECIPE)
+
+
+def test_the_stage_sequence_is_written_once():
+    """Stages 3-5 are called from rayinit/run.py's recipe only; pipelines/, the benchmark and the plugin
+    call the recipe (``run.main``, ``run.place_and_refine``, ``run.write_outputs``)."""
+    assert stage_calls("from x import fallback\ns = fallback.main(c)\nexport.main(c, s)\n") == {
+        "fallback.main", "export.main"}
+    found = {}
+    folders = [ROOT / name for name in ("pipelines", "benchmarks", "scripts")]
+    for path in [*PACKAGE.rglob("*.py"), *(p for folder in folders for p in folder.glob("*.py"))]:
+        calls = stage_calls(path.read_text())
+        if calls:
+            found[str(path.relative_to(ROOT))] = calls
+    assert found == {"rayinit/run.py": set(RECIPE)}
