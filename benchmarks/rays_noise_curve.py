@@ -17,8 +17,8 @@ import math
 
 import torch
 
+from rayinit.conventions import camera_centers
 from rayinit.geometry import (
-    camera_centers,
     cameras_to_rays,
     normalize_scene,
     rays_to_cameras,

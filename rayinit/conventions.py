@@ -7,15 +7,27 @@ Internal convention, used everywhere else in rayinit:
     centred principal point is (W / 2, H / 2).
 
 Every function here converts between that convention and one external one, batched over cameras,
-in float64 numpy. Each pair is an exact inverse (tested).
+in float64 numpy (``camera_centers`` also takes torch tensors). Each pair is an exact inverse (tested).
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any, TypeVar
+
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
+
+ArrayOrTensor = TypeVar("ArrayOrTensor", np.ndarray, "torch.Tensor")
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0])  # flips camera y and z axes (its own inverse)
 OPENCV_TO_PYTORCH3D = np.diag([-1.0, -1.0, 1.0])  # flips camera x and y axes (its own inverse)
+
+
+def _is_tensor(a: Any) -> bool:
+    """A torch tensor (duck-typed, so this module never imports torch)."""
+    return hasattr(a, "detach") and hasattr(a, "device")
 
 
 def _batch(a: np.ndarray, ndim: int) -> np.ndarray:
@@ -23,10 +35,21 @@ def _batch(a: np.ndarray, ndim: int) -> np.ndarray:
     return a[None] if a.ndim == ndim else a
 
 
-def camera_centers(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """World-to-camera (R, t) -> camera centres c = -R^T t, (N, 3)."""
-    R, t = _batch(R, 2), _batch(t, 1)
-    return -np.einsum("nji,nj->ni", R, t)
+def camera_centers(R: ArrayOrTensor, t: ArrayOrTensor) -> ArrayOrTensor:
+    """World-to-camera OpenCV (R, t) -> camera centres c = -R^T t, (N, 3); numpy or torch.
+
+    The one definition: a torch tensor ``R`` gives a tensor of its dtype and device (autograd kept),
+    anything else float64 numpy; (3, 3) / (3,) count as one camera. Only operations numpy and torch share
+    (no torch import here), elementwise, so no matmul precision mode (TF32) applies.
+    """
+    if not _is_tensor(R):
+        R, t = _batch(R, 2), _batch(t, 1)
+    elif R.ndim == 2:
+        R, t = R[None], t[None]
+    if tuple(R.shape[-2:]) != (3, 3) or R.ndim != 3 or t.ndim != 2 or t.shape[-1] != 3:
+        raise ValueError(f"camera_centers needs R (N, 3, 3) and t (N, 3), got {tuple(R.shape)} and "
+                         f"{tuple(t.shape)}")
+    return -(R[:, 0, :] * t[:, 0:1] + R[:, 1, :] * t[:, 1:2] + R[:, 2, :] * t[:, 2:3])
 
 
 def world_to_camera_from_centers(R: np.ndarray, c: np.ndarray) -> np.ndarray:

@@ -24,9 +24,10 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from rayinit.conventions import camera_centers
+
 __all__ = [
     "SceneSimilarity",
-    "camera_centers",
     "cameras_to_rays",
     "cell_centers",
     "denormalize_scene",
@@ -171,12 +172,6 @@ def ndc_coordinates(crop_boxes: Tensor, image_sizes: Tensor, grid: int = 16) -> 
 
 # ----------------------------------------------------------------------------------------------
 # cameras -> rays
-
-
-def camera_centers(R: Tensor, t: Tensor) -> Tensor:
-    """World-to-camera (X_cam = R X + t, OpenCV): camera centres c = -R^T t, (N, 3)."""
-    _check_pose(R, t)
-    return -torch.einsum("nji,nj->ni", R, t)
 
 
 def cameras_to_rays(R: Tensor, t: Tensor, K: Tensor, crop_boxes: Tensor, grid: int = 16) -> Tensor:

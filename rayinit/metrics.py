@@ -33,7 +33,6 @@ __all__ = [
     "accuracy_curve",
     "auc",
     "camera_center_errors",
-    "camera_centers",
     "center_accuracy",
     "center_auc",
     "evaluate_cameras",
@@ -202,12 +201,6 @@ def umeyama(src: Any, dst: Any, with_scale: bool = True) -> tuple[float, np.ndar
     return s, R, t
 
 
-def camera_centers(R: Any, t: Any) -> np.ndarray:
-    """Camera centres ``c = -R^T t`` (N, 3) of world-to-camera, column-vector (OpenCV) poses."""
-    R = _rotations(R, "R")
-    return conventions.camera_centers(R, _vectors(t, "t", R.shape[0]))
-
-
 def camera_center_errors(
     R_pred: Any, t_pred: Any, R_gt: Any, t_gt: Any, valid: Any | None = None
 ) -> np.ndarray:
@@ -220,7 +213,7 @@ def camera_center_errors(
     """
     R_gt = _rotations(R_gt, "R_gt")
     n = R_gt.shape[0]
-    c_gt = camera_centers(R_gt, t_gt)
+    c_gt = conventions.camera_centers(R_gt, _vectors(t_gt, "t_gt", n))
     mask = _valid_mask(valid, n)
     R_pred = _rotations(R_pred, "R_pred")
     t_pred = _vectors(t_pred, "t_pred")
@@ -228,7 +221,7 @@ def camera_center_errors(
         raise ValueError(f"predicted ({R_pred.shape[0]}, {t_pred.shape[0]}) and true ({n}) counts differ")
     # invalid cameras may hold nan / garbage: keep them out of the maths
     R_pred = np.where(mask[:, None, None], R_pred, np.eye(3))
-    c_pred = camera_centers(R_pred, np.where(mask[:, None], t_pred, 0.0))
+    c_pred = conventions.camera_centers(R_pred, np.where(mask[:, None], t_pred, 0.0))
     err = np.full(n, np.inf)
     if n == 1:
         err[mask] = 0.0

@@ -39,6 +39,25 @@ def test_centers_round_trip():
     assert np.allclose(np.einsum("nij,nj->ni", R, c) + t, 0, atol=TOL)  # the centre maps to the camera origin
 
 
+def test_camera_centers_numpy_and_torch_agree_with_the_former_definitions():
+    """One definition for numpy and torch: equal bit for bit to the former numpy and torch einsums."""
+    import torch
+
+    R, t, _, _ = random_cameras(200, 3)
+    R, t = R * np.geomspace(1e-3, 1e3, 200)[:, None, None], t * 100.0
+    c = C.camera_centers(R, t)
+    assert c.dtype == np.float64 and np.array_equal(c, -np.einsum("nji,nj->ni", R, t))
+    for dtype in (torch.float64, torch.float32):
+        Rt, tt = torch.as_tensor(R, dtype=dtype), torch.as_tensor(t, dtype=dtype)
+        ct = C.camera_centers(Rt, tt)
+        assert isinstance(ct, torch.Tensor) and ct.dtype == dtype
+        assert torch.equal(ct, -torch.einsum("nji,nj->ni", Rt, tt))
+    assert np.array_equal(C.camera_centers(R[0], t[0]), c[:1])  # one unbatched camera
+    assert C.camera_centers(torch.as_tensor(R[0]), torch.as_tensor(t[0])).shape == (1, 3)
+    with pytest.raises(ValueError, match="camera_centers needs"):
+        C.camera_centers(R, np.zeros((200, 4)))
+
+
 def test_homogeneous():
     R, t, _, _ = random_cameras(5, 1)
     M = C.to_homogeneous(R, t)

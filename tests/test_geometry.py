@@ -7,9 +7,9 @@ import math
 import pytest
 import torch
 
+from rayinit.conventions import camera_centers
 from rayinit.geometry import (
     SceneSimilarity,
-    camera_centers,
     cameras_to_rays,
     cell_centers,
     denormalize_scene,

@@ -7,6 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from rayinit import metrics as M
+from rayinit.conventions import camera_centers
 
 
 def random_rotations(n: int, seed: int) -> np.ndarray:
@@ -29,7 +30,7 @@ def random_cameras(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 def world_similarity(R, t, s, Q, u):
     """Same cameras in a new world frame X' = s Q X + u: R' = R Q^T, c' = s Q c + u, t' = -R' c'."""
-    c = M.camera_centers(R, t)
+    c = camera_centers(R, t)
     R2 = R @ Q.T
     c2 = s * c @ Q.T + u
     t2 = -np.einsum("nij,nj->ni", R2, c2)

@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 from test_guidance import project, random_rig
 
 from rayinit import metrics
+from rayinit.conventions import camera_centers
 from rayinit.guidance import refine_cameras
 from rayinit.stages.matches import PairMatches, by_pair
 from rayinit.stages.two_view import chain, relative_poses
@@ -88,6 +89,6 @@ def test_chain_keeps_fixed_cameras_and_places_the_others_in_their_world():
     for i in (2, 3):
         assert metrics.rotation_angle_deg(R1[i] @ R[i].T) < 0.5
     out = refine_cameras(*(torch.as_tensor(x) for x in (R1, t1, K)), by_pair(pairs), fixed=fixed)
-    c, c1 = metrics.camera_centers(R, t), metrics.camera_centers(out.R.numpy(), out.t.numpy())
+    c, c1 = camera_centers(R, t), camera_centers(out.R.numpy(), out.t.numpy())
     scale = np.linalg.norm(c - c.mean(0), axis=1).mean()
     assert np.linalg.norm(c1[2:4] - c[2:4], axis=1).max() < 0.1 * scale
