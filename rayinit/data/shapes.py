@@ -155,6 +155,7 @@ def _box(half: np.ndarray, n: int = 14) -> tuple[np.ndarray, np.ndarray]:
 
 def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     """Area-weighted smooth vertex normals (V, 3) float32 of a triangle mesh."""
+    # by hand: renders need it where trimesh is absent (device_train); bit-equal to trimesh's (test_shapes)
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     n = np.stack([np.bincount(f.reshape(-1), np.repeat(fn[:, k], 3), minlength=len(v)) for k in range(3)], -1)
     norm = np.linalg.norm(n, axis=1, keepdims=True)
@@ -318,6 +319,7 @@ def _frame_with_z(z: np.ndarray, spin: float) -> np.ndarray:
 
 def sample_surface(mesh: ObjectMesh, rng: np.random.Generator, n: int) -> tuple[np.ndarray, ...]:
     """``n`` random surface points (area-weighted) -> points (n, 3), faces (n,), barycentrics (n, 3)."""
+    # not trimesh.sample (its own draws) nor trimesh at all (absent in device_train); see test_shapes
     v, f = mesh.vertices, mesh.faces
     area = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
     face = rng.choice(len(f), size=n, p=area / area.sum())
