@@ -16,6 +16,7 @@ from tqdm import tqdm
 from rayinit.data import STYLES
 from rayinit.data.synthetic import RIGS, SyntheticViews, synthesize
 from rayinit.data.textures import list_photos
+from rayinit.data.user_mesh import load_mesh
 from rayinit.io.atomic import atomic_output
 from rayinit.io.nerfstudio import write_transforms
 from rayinit.scene import Scene
@@ -26,6 +27,14 @@ photo textures, a background, one light, and an object-centric camera rig; with 
 object rests upright on a table or floor in a room, with props, mostly seen from a hand-held arc.
 Scene k uses seed S + k and is written to DIR/scene_<S + k, 6 digits>; the same seed gives
 byte-identical files.
+
+--mesh FILE renders your own object instead, with exact cameras: any mesh trimesh reads (.obj, .ply,
+.glb / .gltf, .stl, .off, ...), normalised to the random objects' scale, X = scale * (X_file - centre)
+(centre: its bounding-box centre; scale: 1 / the distance of its farthest vertex from it), in the file's
+axes; with --style capture it is also turned to rest upright, X_world = R X + T. Cameras and
+sparse_pc.ply are in those units; "rayinit_synthetic" -> "mesh" records centre and scale (and
+"object_to_world" R, T). It is coloured by its image texture, else its vertex / face colours, else its
+material colour, else plain grey; each seed draws background, light and cameras.
 
 Layout of each scene folder:
   images/000.png ...    RGB renders (SIZE x SIZE)
@@ -58,6 +67,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--photo-dir", metavar="DIR|GLOB", default=None,
                         help="optional photos for textures and backgrounds (folder or glob, e.g. "
                         "'shared/data/train_real/*/images')")
+    parser.add_argument("--mesh", metavar="FILE", default=None,
+                        help="render this mesh file (any format trimesh reads) instead of random objects; "
+                        "see above for its normalisation")
     parser.add_argument("--overwrite", action="store_true", help="replace DIR if it exists")
     parser.set_defaults(func=run)
     return parser
@@ -65,17 +77,18 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     main(args.output, args.scenes, args.views, args.seed, size=args.size, overwrite=args.overwrite,
-         rig=args.rig, photo_dir=args.photo_dir, style=args.style)
+         rig=args.rig, photo_dir=args.photo_dir, style=args.style, mesh=args.mesh)
     return 0
 
 
 def main(out_dir: str | os.PathLike, scenes: int, views: int, seed: int, size: int = 224,
          overwrite: bool = False, rig: str | None = None, photo_dir=None,
-         style: str = "floating") -> list[Path]:
-    """Write ``scenes`` scenes of ``views`` views (seeds ``seed`` ...) under ``out_dir``, atomically.
+         style: str = "floating", mesh: str | os.PathLike | None = None) -> list[Path]:
+    """Write ``scenes`` scenes of ``views`` views (seeds ``seed`` ...) under ``out_dir``, atomically; of the
+    object in the file ``mesh`` where given (``rayinit.data.user_mesh``), else of random objects.
 
-    Raises FileExistsError if ``out_dir`` exists (and is not empty) and not ``overwrite``; returns the
-    scene folders.
+    Raises FileExistsError if ``out_dir`` exists (and is not empty) and not ``overwrite``, FileNotFoundError
+    / ValueError for a missing or unusable ``mesh``; returns the scene folders.
     """
     if scenes < 1 or views < 1 or seed < 0 or size < 8:
         raise ValueError(f"need --scenes >= 1, --views >= 1, --seed >= 0 and --size >= 8, got {scenes}, "
@@ -83,13 +96,18 @@ def main(out_dir: str | os.PathLike, scenes: int, views: int, seed: int, size: i
     if photo_dir is not None and not isinstance(photo_dir, list | tuple) and not list_photos(str(photo_dir)):
         raise FileNotFoundError(f"--photo-dir {photo_dir}: no photos there (a missing folder, or a folder or "
                                 "glob without .jpg / .png files)")
+    user = load_mesh(mesh) if mesh is not None else None
+    given = (user.mesh, [user.material]) if user is not None else None
     out_dir = Path(out_dir)
     names = [scene_name(seed + k) for k in range(scenes)]
     with atomic_output(out_dir, overwrite=overwrite) as tmp:
         tmp.mkdir(parents=True)
         bar = tqdm(names, desc="synth", unit="scene", file=sys.stderr, disable=scenes < 2)
         for k, name in enumerate(bar):
-            views_k = synthesize(seed + k, views, size, rig=rig, photo_dir=photo_dir, style=style)
+            views_k = synthesize(seed + k, views, size, rig=rig, photo_dir=photo_dir, style=style,
+                                 given=given)
+            if user is not None:
+                views_k.meta["mesh"] = user.meta
             write_scene(views_k, tmp / name)
     print(f"wrote {scenes} scene{'s' * (scenes > 1)} x {views} views ({size} px) to {out_dir}")
     return [out_dir / name for name in names]

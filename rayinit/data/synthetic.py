@@ -35,9 +35,11 @@ from rayinit.data.textures import (
     random_material,
     sample_photos,
 )
+from rayinit.metrics import umeyama
 from rayinit.scene import Cameras
 
 RIGS = ("turntable", "hemisphere", "sphere", "handheld")
+GivenObject = tuple[ObjectMesh, list[Material]]  # an object to render instead of the random one
 FLOATING_RIGS = (("turntable", "hemisphere", "sphere"), (0.4, 0.35, 0.25))  # rig=None: (rigs, odds)
 CAPTURE_RIGS = (("handheld", "turntable", "hemisphere"), (0.7, 0.15, 0.15))
 HANDHELD_ARC_DEG = (30.0, 120.0)
@@ -293,16 +295,25 @@ def _unit_rows(x: np.ndarray) -> np.ndarray:
     return x / (np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2]) + 1e-30)
 
 
-def build_scene(seed: int, photo_dir=None) -> SynthScene:
-    """Build the random scene (object, materials, background, light) of ``seed``; deterministic."""
-    mesh, materials, environment, light, _ = _object_and_look(seed, photo_dir)
+def build_scene(seed: int, photo_dir=None, given: GivenObject | None = None) -> SynthScene:
+    """Build the random scene (object, materials, background, light) of ``seed``; deterministic.
+    ``given``: that object and its materials instead of the random ones (see ``_object_and_look``)."""
+    mesh, materials, environment, light, _ = _object_and_look(seed, photo_dir, given)
     return SynthScene(mesh, materials, environment, light)
 
 
-def _object_and_look(seed: int, photo_dir) -> tuple[ObjectMesh, list[Material], Environment, Light, list]:
-    """The object, its materials, background and light of ``seed``, and the photos drawn for it."""
+def _object_and_look(seed: int, photo_dir, given: GivenObject | None = None
+                     ) -> tuple[ObjectMesh, list[Material], Environment, Light, list]:
+    """The object, its materials, background and light of ``seed``, and the photos drawn for it. With
+    ``given`` (a mesh and one material per part, e.g. ``rayinit.data.user_mesh``): that object, with the
+    background, light and photos drawn from a stream of their own (the random objects' scenes unchanged)."""
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
+    if given is not None:
+        rng = np.random.default_rng([seed, 4])
+        noise = ValueNoise(rng)
+        photos = sample_photos(rng, photo_dir)
+        return given[0], list(given[1]), random_environment(rng, noise, photos), random_light(rng), photos
     rng = np.random.default_rng([seed, 0])
     noise = ValueNoise(rng)
     photos = sample_photos(rng, photo_dir)
@@ -318,16 +329,23 @@ def _object_and_look(seed: int, photo_dir) -> tuple[ObjectMesh, list[Material], 
 
 
 def build_capture_scene(seed: int, n_views: int, size: int = 224, rig: str | None = None, photo_dir=None,
-                        max_arc_deg: float | None = None) -> tuple[SynthScene, Cameras, dict]:
-    """The "capture" scene of ``seed`` and its cameras: the object of ``build_scene`` upright on its
-    ground, cameras above that ground (``rig`` None: hand-held arc 70%, turntable or hemisphere), room and
-    props around them (``rayinit.data.capture.furnish``), the key light from above with shadows."""
-    mesh, materials, _, light, photos = _object_and_look(seed, photo_dir)
+                        max_arc_deg: float | None = None, given: GivenObject | None = None
+                        ) -> tuple[SynthScene, Cameras, dict]:
+    """The "capture" scene of ``seed`` and its world-to-camera OpenCV cameras: the object of ``build_scene``
+    (or ``given``) upright on its ground, cameras above that ground (``rig`` None: hand-held arc 70%,
+    turntable or hemisphere), room and props around them (``rayinit.data.capture.furnish``), the key light
+    from above with shadows. A ``given`` object's turn is in the description: "object_to_world" R, T with
+    X_world = R X_given + T."""
+    mesh, materials, _, light, photos = _object_and_look(seed, photo_dir, given)
     rng, rig_rng = np.random.default_rng([seed, 3]), np.random.default_rng([seed, 1])
-    mesh = upright(mesh, rng)
+    resting = upright(mesh, rng)
     kind = str(rig_rng.choice(CAPTURE_RIGS[0], p=CAPTURE_RIGS[1])) if rig is None else rig
-    cameras, rig_info = sample_rig(rig_rng, hull_points(mesh.vertices), n_views, size, kind,
+    cameras, rig_info = sample_rig(rig_rng, hull_points(resting.vertices), n_views, size, kind,
                                    min_elevation_deg=CAPTURE_MIN_ELEVATION_DEG, max_arc_deg=max_arc_deg)
+    if given is not None:  # a rigid turn and shift, recovered exactly from the vertices
+        _, R, T = umeyama(mesh.vertices, resting.vertices, with_scale=False)
+        rig_info["object_to_world"] = {"rotation": R.tolist(), "translation": T.tolist()}
+    mesh = resting
     room = furnish(rng, mesh, cameras.centers, photos)
     d = light.direction
     elevation = max(np.arcsin(min(abs(d[2]), 1.0)), np.radians(CAPTURE_MIN_LIGHT_DEG))
@@ -459,14 +477,15 @@ def mask_boxes(masks: np.ndarray) -> np.ndarray:
 
 def synthesize(seed: int, n_views: int, size: int = 224, rig: str | None = None, photo_dir=None,
                n_points: int = 2048, style: str = "floating",
-               max_arc_deg: float | None = None) -> SyntheticViews:
+               max_arc_deg: float | None = None, given: GivenObject | None = None) -> SyntheticViews:
     """Render ``n_views`` views (``size`` x ``size``) of the random scene of ``seed``: same seed, same bytes.
 
     ``rig``: one of RIGS or None (random per style); ``photo_dir``: optional folder / glob / list of photos
     for textures and backgrounds (never required); ``style``: one of STYLES (module docstring);
     ``max_arc_deg``: at most this angle between the first view's direction from the object and any
     other's (``limit_arc``). The object's shape and materials depend on the seed only, not on
-    ``n_views``, ``size``, ``rig`` or ``style`` (which sets it upright). Cameras are world-to-camera OpenCV
+    ``n_views``, ``size``, ``rig`` or ``style`` (which sets it upright). ``given``: a mesh and its materials
+    to render instead of the random object (``_object_and_look``). Cameras are world-to-camera OpenCV
     (internal convention).
     """
     if n_views < 1 or size < 8:
@@ -474,9 +493,10 @@ def synthesize(seed: int, n_views: int, size: int = 224, rig: str | None = None,
     if style not in STYLES:
         raise ValueError(f"unknown scene style {style!r}; expected one of {STYLES}")
     if style == "capture":
-        scene, cameras, rig_info = build_capture_scene(seed, n_views, size, rig, photo_dir, max_arc_deg)
+        scene, cameras, rig_info = build_capture_scene(seed, n_views, size, rig, photo_dir, max_arc_deg,
+                                                       given)
     else:
-        scene = build_scene(seed, photo_dir)
+        scene = build_scene(seed, photo_dir, given)
         rng = np.random.default_rng([seed, 1])
         cameras, rig_info = sample_rig(rng, scene.hull_points, n_views, size, rig, max_arc_deg=max_arc_deg)
     images, masks, depths = scene.render(cameras)
