@@ -266,16 +266,19 @@ def test_fox_per_image_cameras_on_request(tmp_path):
 
 
 @needs_fox
-def test_tiny_fox_photos_with_absurd_intrinsics_are_not_checked_sfm(tmp_path):
-    """Four fox photos at 64 x 114 px: SfM poses two of them on a focal 3.3 x the prior with k1 of 27 and
-    every geometric check passes; the intrinsics check fails them, so no image is written as SfM-checked
-    with such a camera."""
+@pytest.mark.parametrize("features", ["xfeat-lighterglue", None])
+def test_tiny_fox_photos_with_absurd_intrinsics_are_not_checked_sfm(tmp_path, features):
+    """Four fox photos at 64 x 114 px: on XFeat + LighterGlue SfM poses two of them on a focal 3.3 x the
+    prior with k1 of 27 and every geometric check passes; the intrinsics check fails them, so no image is
+    written as SfM-checked with such a camera. With the default (the cascade, whose later pass holds the
+    intrinsics where the first posed fewer than two images) no SfM-checked image has such a camera either."""
     folder = tmp_path / "small"
     folder.mkdir()
     for src in sorted((FOX / "images").iterdir())[:4]:
         with Image.open(src) as img:
             img.resize((64, 114), Image.Resampling.LANCZOS).save(folder / f"{src.stem}.png")
-    meta, report = _run(folder, tmp_path / "out", "--unsupported", "keep")
+    meta, report = _run(folder, tmp_path / "out", "--unsupported", "keep",
+                        *(["--features", features] if features else []))
     failed = 0
     for r in report["images"]:
         for strategy, record in (r.get("sfm") or {}).items():
@@ -286,4 +289,4 @@ def test_tiny_fox_photos_with_absurd_intrinsics_are_not_checked_sfm(tmp_path):
                 failed += bad
         if r["source"] == "sfm":
             assert abs(r["distortion"][0]) <= 1.0 and 0.25 * 1.2 * 114 <= r["K"][0][0] <= 3.0 * 1.2 * 114
-    assert failed  # the case happened: a mapper posed images on such a camera
+    assert failed or features is None  # the case happened: a mapper posed images on such a camera

@@ -82,23 +82,20 @@ confs: dict[str, dict] = {
 # LightGlue at 640 px on their pairs, into the same database, and SfM again (``rayinit.stages.sfm``'s
 # ``map_and_cascade``; the later pass chosen on the training split: BENCHMARKS.md section 13)
 confs["cascade"] = {**confs["xfeat-lighterglue"], "then": ["aliked-lightglue-640"]}
-# a cheaper first pass: XFeat's mutual nearest neighbours on every pair, LighterGlue and then ALIKED only
-# on the pairs of the images each pass before left out
-confs["cascade-fast"] = {**confs["xfeat-mnn"], "then": ["xfeat-lighterglue", "aliked-lightglue-640"]}
 NAMES = tuple(confs)
-# what ``rayinit run`` uses without --features: XFeat + LighterGlue up to LEARNED_UP_TO images (better than
-# SIFT on the real validation split at N = 3, 5, 8: BENCHMARKS section 8), SIFT above (with the pairs of
-# rayinit.pairs LighterGlue still took 2.46x SIFT's time at N = 32: BENCHMARKS section 13; dense sets are
-# where SIFT already poses every image). The cascade is not the default: its written focal was worse.
-DEFAULT, DEFAULT_ABOVE, LEARNED_UP_TO = "xfeat-lighterglue", "sift", 12
+# what ``rayinit run`` uses without --features: the cascade up to LEARNED_UP_TO images (on the real
+# validation split at N = 3, 5, 8 against XFeat + LighterGlue alone, the default before it: rot@15 +5.7 pp,
+# every image supported +9.1, wrong -3.4, the written focal the same; BENCHMARKS section 13), SIFT above
+# (with the pairs of rayinit.pairs LighterGlue still took 2.46x SIFT's time at N = 32; dense sets are
+# where SIFT already poses every image)
+DEFAULT, DEFAULT_ABOVE, LEARNED_UP_TO = "cascade", "sift", 12
 HELP = ("local features and matcher of the image pairs (rayinit.stages.features): sift (pycolmap SIFT), "
         "xfeat-lighterglue, xfeat-mnn (XFeat with LighterGlue or mutual nearest neighbours), "
         "aliked-lightglue, disk-lightglue, aliked-lightglue-640 (ALIKED or DISK with LightGlue, on kornia; "
         "slower: README, 'Which features'), cascade (xfeat-lighterglue, then aliked-lightglue-640 on the "
-        "pairs of the images SfM leaves out: more poses and better rotations on the validation split, a "
-        "worse focal); learned weights come from installed wheels, nothing is downloaded. Default: "
-        f"{DEFAULT} up to {LEARNED_UP_TO} images, {DEFAULT_ABOVE} above (measured: BENCHMARKS.md sections 8 "
-        "and 13)")
+        "pairs of the images SfM leaves out); learned weights come from installed wheels, nothing is "
+        f"downloaded. Default: {DEFAULT} up to {LEARNED_UP_TO} images, {DEFAULT_ABOVE} above (measured: "
+        "BENCHMARKS.md sections 8 and 13)")
 LEARNED = tuple(name for name, c in confs.items() if c["extractor"] is not None)
 
 

@@ -169,10 +169,10 @@ def reconstruct(conf: dict, image_set: ImageSet, database: str | os.PathLike, ou
 
 
 def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: bool = True,
-         held_focal: HeldFocal | None = None) -> SfMResult:
+         held_focal: HeldFocal | None = None, cascade: bool = True) -> SfMResult:
     """Features, matches and (with ``mapping``) SfM of ``image_set`` in ``work_dir`` with
-    ``conf["strategy"]`` (a name in ``strategies``, or "auto": the checked choice of ``sfm_checks``);
-    ``held_focal`` as in ``map_and_cascade``."""
+    ``conf["strategy"]`` (a name in ``strategies``, or "auto": the checked choice of ``sfm_checks``), then
+    (with ``cascade``) a cascade conf's later passes (``later_passes``, ``held_focal`` as there)."""
     conf = {**confs["default"], **conf}
     check_strategy(conf["strategy"])
     work_dir = Path(work_dir)
@@ -188,7 +188,7 @@ def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: 
     if not mapping:
         return SfMResult(database, None, Solution.empty(len(image_set)), 0, timings, screened=screened,
                          screening=rule)
-    return map_and_cascade(conf, image_set, database, work_dir, timings, screened, held_focal)
+    return map_and_cascade(conf, image_set, database, work_dir, timings, screened, held_focal, cascade)
 
 
 CASCADE_AGREEMENT = {"rotation_deg": 10.0, "focal_ratio": 0.10}
@@ -219,18 +219,27 @@ def cascade_disagreement(before: SfMResult, after: SfMResult) -> str | None:
 
 def map_and_cascade(conf: dict, image_set: ImageSet, database: Path, work_dir: Path,
                     timings: dict | None = None, screened: dict | None = None,
-                    held_focal: HeldFocal | None = None) -> SfMResult:
-    """``map_database``, then, for a cascade features conf (``features.confs``' "then"), each later pass
-    while images are left out (unregistered or failing the checks): the stronger matcher on their pairs
-    (``features.cascade_pairs``) added to the database, screened, and mapping with the checks again; its
-    model replaces the one before only where it agrees with it (``cascade_disagreement``). Where the
-    first pass posed fewer than two images no geometry measured the focal: the later pass holds the
-    cameras' intrinsics (``fixed_intrinsics``) at ``held_focal(image_set)`` (per image, work pixels, and
-    its source: the learned prediction's, as the fallback would place them) where given, else at the
-    priors."""
-    rule = features.screening_rule(conf["features"])
-    result = map_database(conf, image_set, database, work_dir, timings)
-    timings, passes = result.timings, []
+                    held_focal: HeldFocal | None = None, cascade: bool = True) -> SfMResult:
+    """``map_database`` with the features stage's screening record, then (with ``cascade``)
+    ``later_passes``."""
+    result = dataclasses.replace(map_database(conf, image_set, database, work_dir, timings),
+                                 screened=screened or {}, screening=features.screening_rule(conf["features"]))
+    return later_passes(conf, image_set, result, work_dir, held_focal) if cascade else result
+
+
+def later_passes(conf: dict, image_set: ImageSet, result: SfMResult, work_dir: Path,
+                 held_focal: HeldFocal | None = None) -> SfMResult:
+    """For a cascade features conf (``features.confs``' "then"), each later pass while images are left out
+    of ``result`` (unregistered or failing the checks): the stronger matcher on their pairs
+    (``features.cascade_pairs``) added to ``result``'s database, screened, and mapping with the checks
+    again in ``work_dir / NAME``; its model replaces the one before only where it agrees with it
+    (``cascade_disagreement``). Where the pass before posed fewer than two images no geometry measured
+    the focal: the later pass holds the cameras' intrinsics (``fixed_intrinsics``) at
+    ``held_focal(image_set)`` (per image, work pixels, and its source: the learned prediction's, as the
+    fallback would place them) where given, else at the priors."""
+    conf = {**confs["default"], **conf}
+    database, rule = result.database, features.screening_rule(conf["features"])
+    timings, passes, screened = dict(result.timings), [], result.screened
     for name in features.spec(conf["features"]).get("then", ()):
         left = [int(i) for i in np.flatnonzero(~result.solution.posed)]
         if not left:
@@ -258,15 +267,17 @@ def map_and_cascade(conf: dict, image_set: ImageSet, database: Path, work_dir: P
                        "posed": result.n_registered, "fixed_intrinsics": fixed, "held_focal": held,
                        "kept": not why, "not_kept_because": why or None,
                        "seconds": round(time.perf_counter() - t0, 3)})
-    return dataclasses.replace(result, timings=timings, screened=screened or {}, screening=rule,
-                               cascade=passes)
+    return dataclasses.replace(result, timings=timings, screened=screened, screening=rule, cascade=passes)
 
 
 def _hold_focal(database: Path, image_set: ImageSet, held_focal: HeldFocal | None) -> str:
     """The database's cameras set to ``held_focal``'s focals (where given and it gives them) or to the
     priors; returns the source of the focal held ("prior" or held_focal's)."""
     focals, source = held_focal(image_set) if held_focal is not None else (None, "prior")
-    features.set_priors(database, image_set, focals)
+    # marked as known focals either way: the global mapper re-estimates a focal without a prior (its view
+    # graph calibration) even where bundle adjustment holds it
+    features.set_priors(database, image_set, np.array([im.prior_focal for im in image_set])
+                        if focals is None else focals)
     if focals is not None:
         log.info("[sfm] the later pass holds each camera's focal at the %s one (%s px)", source,
                  ", ".join(f"{f:.0f}" for f in dict.fromkeys(np.round(focals))))
@@ -317,12 +328,12 @@ def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path, held_foca
     otherwise poses few images, and wrongly. The run with more images passing the checks is kept (ties:
     the EXIF one), and with it its image set (the later stages use the same prior). Returns the image
     set, the result and the report's ``focal_prior`` record: the prior "used", and each try's count.
-    ``held_focal`` as in ``map_and_cascade``."""
+    A cascade's later passes (``later_passes``, ``held_focal`` as there) run once, on the kept run."""
     log.info("[sfm] %s features, matching every pair, mapping (strategy %s) ...", conf["features"],
              conf["strategy"])
-    result = main(conf, image_set, work / "sfm", held_focal=held_focal)
+    result = main(conf, image_set, work / "sfm", cascade=False)
     if not any(im.focal_35mm for im in image_set):
-        return image_set, result, {"used": "default"}
+        return image_set, later_passes(conf, image_set, result, work / "sfm", held_focal), {"used": "default"}
     if result.complete:
         return image_set, result, {"used": "exif"}
     plain = dataclasses.replace(image_set, images=[dataclasses.replace(im, focal_35mm=None)
@@ -339,14 +350,16 @@ def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path, held_foca
     screened = features.screen_pairs(database, plain, result.screening, quiet=True)
     timings = {**result.timings, "verification_no_exif": time.perf_counter() - t0}
     retry = dataclasses.replace(map_database(conf, plain, database, folder, timings), screened=screened,
-                                screening=result.screening, cascade=result.cascade)
+                                screening=result.screening)
     better = retry.n_registered > result.n_registered
     record = {"used": "default" if better else "exif", "retried": True,
               "posed_with_exif": result.n_registered, "posed_without_exif": retry.n_registered}
     log.info("[sfm] focal prior: %s (posed %d of %d with the EXIF focal, %d without)",
              "COLMAP's default, 1.2 x the longer side (the EXIF focal is ignored)" if better else "EXIF",
              result.n_registered, len(image_set), retry.n_registered)
-    return (plain, retry, record) if better else (image_set, result, record)
+    # a cascade's later passes after the prior is settled: on the first pass's matches of the kept run
+    chosen_set, chosen, folder = (plain, retry, folder) if better else (image_set, result, work / "sfm")
+    return chosen_set, later_passes(conf, chosen_set, chosen, folder, held_focal), record
 
 
 def report_record(result: SfMResult, prior: dict, seconds: float, n: int) -> dict:
