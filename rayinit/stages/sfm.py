@@ -274,14 +274,14 @@ def _hold_focal(database: Path, image_set: ImageSet, held_focal: HeldFocal | Non
     """The database's cameras set to ``held_focal``'s focals (where given and it gives them) or to the
     priors; returns the source of the focal held ("prior" or held_focal's)."""
     focals, source = held_focal(image_set) if held_focal is not None else (None, "prior")
+    if focals is None:
+        focals, source = np.array([im.prior_focal for im in image_set]), "prior"
     # marked as known focals either way: the global mapper re-estimates a focal without a prior (its view
     # graph calibration) even where bundle adjustment holds it
-    features.set_priors(database, image_set, np.array([im.prior_focal for im in image_set])
-                        if focals is None else focals)
-    if focals is not None:
-        log.info("[sfm] the later pass holds each camera's focal at the %s one (%s px)", source,
-                 ", ".join(f"{f:.0f}" for f in dict.fromkeys(np.round(focals))))
-    return source if focals is not None else "prior"
+    features.set_priors(database, image_set, focals)
+    log.info("[sfm] the later pass holds each camera's focal at the %s one (%s px)", source,
+             ", ".join(f"{f:.0f}" for f in dict.fromkeys(np.round(focals))))
+    return source
 
 
 def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path,
