@@ -155,7 +155,7 @@ def summary(out: Path, features_name: str) -> None:
     for r in rows:
         draws.setdefault((r["scene"], r["n"], r["draw"]), []).append(r)
     print(f"{len(draws)} draws of {len({k[0] for k in draws})} training scenes")
-    base = sfm_checks.for_features(features_name)
+    base = sfm_checks.for_features(features.spec(features_name).get("checks", "default"))
     variants = {"incremental, unchecked": None, f"default for {features_name}": {},
                 "SIFT-tuned rule before the two-view evidence": {**sfm_checks.confs["default"], **PREVIOUS}}
     variants |= {f"min_observations={v}": {"min_observations": v} for v in (15, 60, 100, 150)}

@@ -178,3 +178,33 @@ def test_rayinit_run_gives_the_sfm_stage_the_fallbacks_focal_in_auto_mode_only(t
         held = given.pop("held")
         assert (held if held is None else held(images.main(images.confs["fast"], folder,
                                                            tmp_path / f"w_{mode}"))) == expected
+
+
+def test_a_first_conf_is_kept_only_where_it_poses_every_image(tmp_path, monkeypatch, fox_subset):
+    image_set = images.main(images.confs["fast"], fox_subset(FOX4), tmp_path / "work")
+    learned = features.confs["xfeat-lighterglue"]
+    weak = {**learned, "extractor": {"name": "xfeat", "max_keypoints": 48}, "max_size": 256}
+    monkeypatch.setitem(features.confs, "weak", weak)
+    monkeypatch.setitem(features.confs, "sift, then lighterglue", {**learned, "first": "sift"})
+    monkeypatch.setitem(features.confs, "weak, then lighterglue", {**learned, "first": "weak"})
+    conf = sfm.confs["fast"]
+
+    def never(*args, **kwargs):
+        raise AssertionError("the learned matcher ran although the first conf posed every image")
+
+    with monkeypatch.context() as m:
+        m.setattr(features, "learned_matches", never)
+        kept_set, kept, prior = sfm.main_with_focal_retry({**conf, "features": "sift, then lighterglue"},
+                                                          image_set, tmp_path / "a")
+    assert kept.complete and kept.first["features"] == "sift" and kept.first["kept"]
+    assert kept.first["posed"] == 4 and kept.database == tmp_path / "a" / "first" / "sfm" / "database.db"
+    assert kept_set is image_set and prior == {"used": "default"}
+    assert sfm.report_record(kept, prior, 1.0, 4)["first"] == kept.first
+
+    _, after, _ = sfm.main_with_focal_retry({**conf, "features": "weak, then lighterglue"}, image_set,
+                                            tmp_path / "b")
+    alone = sfm.main({**conf, "features": "weak"}, image_set, tmp_path / "weak")
+    assert after.first == {"features": "weak", "posed": alone.n_registered, "kept": False,
+                           "seconds": after.first["seconds"]} and alone.n_registered < 4
+    assert after.complete and after.database == tmp_path / "b" / "sfm" / "database.db"
+    assert after.timings["first_weak"] == after.first["seconds"]

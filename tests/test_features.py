@@ -149,7 +149,11 @@ def test_run_on_fox_poses_every_image_with_each_learned_conf(tmp_path, name):
     report = run.main(folder, tmp_path / "out", features=name, conf="fast")
     assert report["options"]["features"] == name
     assert [r["source"] for r in report["images"]] == ["sfm"] * len(FOX5)
-    assert report["sfm"]["timings"]["verification"] > 0
+    if "first" in features.confs[name]:  # a first conf that poses every image is kept: its own steps
+        assert report["sfm"]["first"] == {**report["sfm"]["first"], "kept": True,
+                                          "features": features.confs[name]["first"]}
+    else:
+        assert report["sfm"]["timings"]["verification"] > 0 and report["sfm"]["first"] is None
     frames = json.loads((tmp_path / "out" / "transforms.json").read_text())["frames"]
     assert len(frames) == len(FOX5)
 

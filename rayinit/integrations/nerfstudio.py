@@ -65,7 +65,7 @@ class RayinitDataParserConfig(DataParserConfig):
     sfm: Literal["auto", "incremental", "incremental_fewview", "global", "global_fewview"] = "auto"
     """rayinit run --sfm: the SfM mapping strategy (auto: the checked choice among them)."""
     features: Literal["sift", "xfeat-lighterglue", "xfeat-mnn", "aliked-lightglue",
-                      "disk-lightglue", "aliked-lightglue-640", "cascade"] | None = None
+                      "disk-lightglue", "aliked-lightglue-640", "cascade", "cascade-sift"] | None = None
     """rayinit run --features: local features and matcher of every image pair (None: rayinit's default)."""
     refine: bool = True
     """rayinit run --refine: bundle-adjust predicted poses on the matches."""

@@ -63,7 +63,8 @@ confs: dict[str, dict] = {
                           "max_size": 1024,
                           # tuned on the training split (BENCHMARKS.md section 11): keeps every right pair
                           # (the worst at -26), drops 56 of the 58 verified pairs of unrelated scenes
-                          "screening": {"max_log10_nfa": -20.0}},
+                          "screening": {"max_log10_nfa": -20.0},
+                          "checks": "xfeat-lighterglue"},  # rayinit.stages.sfm_checks.confs
     "xfeat-mnn": {"extractor": {"name": "xfeat", "max_keypoints": 4096},
                   "matcher": {"name": "mnn", "min_cossim": 0.82}, "max_size": 1024},
     "aliked-lightglue": {"extractor": {"name": "aliked", "model_name": "aliked-n16", "max_keypoints": 2048},
@@ -82,6 +83,9 @@ confs: dict[str, dict] = {
 # LightGlue at 640 px on their pairs, into the same database, and SfM again (``rayinit.stages.sfm``'s
 # ``map_and_cascade``; the later pass chosen on the training split: BENCHMARKS.md section 13)
 confs["cascade"] = {**confs["xfeat-lighterglue"], "then": ["aliked-lightglue-640"]}
+# the same after SIFT, kept where it poses every image and passes the checks (a conf's "first":
+# ``rayinit.stages.sfm.main_with_focal_retry``)
+confs["cascade-sift"] = {**confs["cascade"], "first": "sift"}
 NAMES = tuple(confs)
 # what ``rayinit run`` uses without --features: the cascade up to LEARNED_UP_TO images (on the real
 # validation split at N = 3, 5, 8 against XFeat + LighterGlue alone, the default before it: rot@15 +5.7 pp,

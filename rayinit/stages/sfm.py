@@ -104,6 +104,7 @@ class SfMResult:
     screened: dict = field(default_factory=dict)  # ``features.screen_pairs``: the pairs not used as support
     screening: dict = field(default_factory=lambda: dict(features.SCREENING))  # the rule that screened them
     cascade: list = field(default_factory=list)  # a cascade's later passes: features, images, pairs, posed
+    first: dict | None = None  # a features conf's ``first`` try: its features, images posed, kept, seconds
 
     @property
     def n_registered(self) -> int:
@@ -291,7 +292,7 @@ def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path
     timings = dict(timings or {})
     names = AUTO_ORDER if conf["strategy"] == "auto" else (conf["strategy"],)
     candidates: list[sfm_checks.Candidate] = []
-    checks = conf["checks"] or sfm_checks.for_features(conf["features"])
+    checks = conf["checks"] or sfm_checks.for_features(features.spec(conf["features"]).get("checks", ""))
     t0 = time.perf_counter()
     pairs = None
     if conf["verify"]:  # the verified pairs, for the checks' two-view evidence
@@ -328,7 +329,39 @@ def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path, held_foca
     otherwise poses few images, and wrongly. The run with more images passing the checks is kept (ties:
     the EXIF one), and with it its image set (the later stages use the same prior). Returns the image
     set, the result and the report's ``focal_prior`` record: the prior "used", and each try's count.
-    A cascade's later passes (``later_passes``, ``held_focal`` as there) run once, on the kept run."""
+    A cascade's later passes (``later_passes``, ``held_focal`` as there) run once, on the kept run. A
+    features conf with a ``first`` conf (``features.confs``) runs that first (in ``work / "first"``, with
+    its own retry) and keeps it where it poses every image and passes the checks."""
+    first = features.spec(conf["features"]).get("first")
+    if first is not None:
+        t0 = time.perf_counter()
+        tried_set, tried, record = main_with_focal_retry({**conf, "features": first}, image_set,
+                                                         work / "first")
+        seconds = round(time.perf_counter() - t0, 3)
+        attempt = {"features": first, "posed": tried.n_registered, "kept": tried.complete, "seconds": seconds}
+        if tried.complete:
+            log.info("[sfm] %s posed every image and passed the checks: %s not needed", first,
+                     conf["features"])
+            return tried_set, dataclasses.replace(tried, first=attempt), record
+        log.info("[sfm] %s posed %d of %d image(s) that pass the checks: %s on every pair ...", first,
+                 tried.n_registered, len(image_set), conf["features"])
+        return _after_first(conf, image_set, work, held_focal, attempt)
+    return _after_first(conf, image_set, work, held_focal)
+
+
+def _after_first(conf: dict, image_set: ImageSet, work: Path, held_focal: HeldFocal | None = None,
+                 attempt: dict | None = None) -> tuple[ImageSet, SfMResult, dict]:
+    """``main_with_focal_retry`` of ``conf``'s own features (after its ``first`` conf's ``attempt``)."""
+    chosen_set, chosen, record = _focal_retry(conf, image_set, work, held_focal)
+    if attempt is not None:
+        timings = {**chosen.timings, f"first_{attempt['features']}": attempt["seconds"]}
+        chosen = dataclasses.replace(chosen, first=attempt, timings=timings)
+    return chosen_set, chosen, record
+
+
+def _focal_retry(conf: dict, image_set: ImageSet, work: Path, held_focal: HeldFocal | None = None
+                 ) -> tuple[ImageSet, SfMResult, dict]:
+    """``main_with_focal_retry`` for one features conf (its ``first`` not tried)."""
     log.info("[sfm] %s features, matching every pair, mapping (strategy %s) ...", conf["features"],
              conf["strategy"])
     result = main(conf, image_set, work / "sfm", cascade=False)
@@ -370,4 +403,5 @@ def report_record(result: SfMResult, prior: dict, seconds: float, n: int) -> dic
     log.info("[sfm] posed %d of %d images (%s) in %.1f s", result.n_registered, n, tried or "-", seconds)
     return {"registered": result.n_registered, "models": result.n_models, "strategy": result.strategy,
             "timings": result.timings, "candidates": candidates, "focal_prior": prior,
-            "pairs_not_support": result.screened, "cascade": result.cascade}
+            "pairs_not_support": result.screened, "cascade": result.cascade,
+            "first": result.first}

@@ -102,13 +102,13 @@ _SIFT = {
     "focal_ratio_default": (0.25, 3.0), "focal_ratio_exif": (0.5, 2.0), "max_principal_offset": 0.2,
     "max_distortion": 1.0,
 }
-# per features conf (rayinit.stages.features); "default" for the others (for_features). XFeat + LighterGlue
+# by name, as a features conf names them (rayinit.stages.features: its "checks"; "default" where it names
+# none: for_features). XFeat + LighterGlue
 # matches 3-10 times as many points as SIFT: two images count as linked where they share 50 3-D points
 # (the rest as for SIFT; on its training evidence: rot@15 42.7 vs 45.6 %, wrong 6.3 vs 22.0 % of posed
 # images against the SIFT-tuned rule before the two-view evidence); the cascade's database holds its first
 # pass, XFeat + LighterGlue, and where images were left out ALIKED + LightGlue matches of the same density
 confs = {"default": _SIFT, "sift": _SIFT, "xfeat-lighterglue": {**_SIFT, "min_shared_points": 50}}
-confs["cascade"] = confs["xfeat-lighterglue"]
 TRI_ANGLES = (1, 2, 4, 8)  # degrees: image_stats counts points triangulated at least this wide
 LINKS = (5, 15, 50)  # shared 3-D points: image_stats groups images linked by at least this many
 
@@ -140,8 +140,8 @@ class Choice:
 
 
 def for_features(name: str) -> dict:
-    """The checks' conf for the matches of the features conf ``name`` (``confs``: its own thresholds where
-    they were tuned on its evidence, else ``default``)."""
+    """The checks' conf ``name`` (``confs``; a features conf's "checks": thresholds tuned on its evidence),
+    ``default`` where there is none of that name."""
     return confs.get(name, confs["default"])
 
 
