@@ -934,9 +934,10 @@ def test_a_run_with_guidance_leaves_no_empty_torch_folder_in_tmpdir(tmp_path, ti
 # a damaged installation: one line naming the file and the package, before any stage
 
 
-@pytest.mark.parametrize("damage", ["random bytes", "truncated", "missing"])
+@pytest.mark.parametrize("damage", ["random bytes", "truncated", "bytes changed", "missing"])
 def test_a_damaged_feature_weight_file_is_one_line_before_any_stage(tmp_path, damage):
-    """The installed XFeat weights replaced by random bytes, cut short or removed (a copy of the package
+    """The installed XFeat weights replaced by random bytes, cut short, changed in the middle (the archive's
+    directory intact, a tensor's checksum not) or removed (a copy of the package
     found first on the path): exit 2 and one line naming the file and the pip command that repairs it,
     before the images are read."""
     import importlib.util
@@ -949,6 +950,10 @@ def test_a_damaged_feature_weight_file_is_one_line_before_any_stage(tmp_path, da
         weights.write_bytes(np.random.default_rng(0).bytes(weights.stat().st_size))
     elif damage == "truncated":
         weights.write_bytes(weights.read_bytes()[:100_000])
+    elif damage == "bytes changed":
+        data = bytearray(weights.read_bytes())
+        data[len(data) // 2: len(data) // 2 + 64] = bytes(64)
+        weights.write_bytes(bytes(data))
     else:
         weights.unlink()
     photos = photo_folder(tmp_path / "in")

@@ -576,8 +576,8 @@ def _parts(name: str) -> list[tuple]:
 
 def check_installed(name: str) -> None:
     """``DamagedInstall`` where the conf ``name`` cannot run here: a package its extractor or matcher
-    needs is not installed, or a weight file they read from an installed package is missing or cannot be
-    read by torch (run before any stage; once per process)."""
+    needs is not installed, or a weight file they read from an installed package is missing or damaged
+    (``_check_weights``; run before any stage; once per process)."""
     if name in _CHECKED or not _parts(name):
         return
     if pip := missing_packages(name):
@@ -590,10 +590,12 @@ def check_installed(name: str) -> None:
 
 
 def _check_weights(package: str, pip: str, relative: str) -> None:
-    """``DamagedInstall`` unless ``relative`` under the installed ``package`` is a torch file of tensors."""
+    """``DamagedInstall`` unless ``relative`` under the installed ``package`` is a whole torch file: a zip
+    archive whose members' checksums hold, with the pickled record of its tensors (``data.pkl``). Checked
+    without importing torch (a run that SIFT poses wholly never needs it)."""
     import importlib.metadata
-
-    import torch
+    import zipfile
+    import zlib
 
     try:
         version = f"=={importlib.metadata.version(pip)}"
@@ -605,14 +607,17 @@ def _check_weights(package: str, pip: str, relative: str) -> None:
         raise DamagedInstall(f"the installed package {pip} is damaged: {path or relative} is missing; "
                              f"{repair}")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        ok = isinstance(state, dict) and bool(state) and all(
-            isinstance(v, torch.Tensor) or (isinstance(v, dict) and v) for v in state.values())
-    except Exception as err:  # noqa: BLE001 - torch raises many kinds for damaged files
+        with zipfile.ZipFile(path) as archive:
+            broken = archive.testzip()
+            record = any(n.endswith("/data.pkl") or n == "data.pkl" for n in archive.namelist())
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as err:
         raise DamagedInstall(f"the installed package {pip} is damaged: {path} cannot be read "
                              f"({str(err).splitlines()[0] if str(err) else type(err).__name__}); {repair}"
                              ) from None
-    if not ok:
+    if broken is not None:
+        raise DamagedInstall(f"the installed package {pip} is damaged: {path} cannot be read ({broken} "
+                             f"fails its checksum); {repair}")
+    if not record:
         raise DamagedInstall(f"the installed package {pip} is damaged: {path} holds no weights; {repair}")
 
 
