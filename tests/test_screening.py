@@ -70,7 +70,8 @@ def test_noise_images_are_never_support(tmp_path, capsys):
         noise = np.random.default_rng(i).integers(0, 255, (480, 640, 3), dtype=np.uint8)
         Image.fromarray(noise).save(folder / f"n{i}.jpg", quality=90)
     code, report = _run(folder, tmp_path / "out", capsys)
-    assert report["options"]["features"] == features.DEFAULT == "cascade"
+    assert report["options"]["features"] == features.DEFAULT == "cascade-sift"
+    assert report["sfm"]["first"]["kept"] is False  # SIFT poses none: the learned cascade ran
     assert code == confidence.NO_SUPPORT and set(_levels(report)) == {"unsupported"}, _levels(report)
 
 

@@ -16,6 +16,9 @@ Named confs (``confs``), chosen with ``rayinit run --features NAME``; a learned 
   ``aliked-lightglue-640`` on their pairs (``stronger_pass``: its keypoints and matches appended to the
   same database), and SfM again (``rayinit.stages.sfm.map_and_cascade``). A conf's ``then`` lists such
   later passes.
+- ``cascade-sift`` (the default up to 12 images): SIFT first, kept where SfM poses every image and the
+  checks pass; else the cascade from a new database (a conf's ``first``:
+  ``rayinit.stages.sfm.main_with_focal_retry``).
 
 A learned matcher runs on the pairs ``rayinit.pairs`` chooses: every pair up to 12 images; above, the
 sequential neighbours of numbered frames and each image's most similar images (mutual nearest
@@ -87,17 +90,19 @@ confs["cascade"] = {**confs["xfeat-lighterglue"], "then": ["aliked-lightglue-640
 # ``rayinit.stages.sfm.main_with_focal_retry``)
 confs["cascade-sift"] = {**confs["cascade"], "first": "sift"}
 NAMES = tuple(confs)
-# what ``rayinit run`` uses without --features: the cascade up to LEARNED_UP_TO images (on the real
-# validation split at N = 3, 5, 8 against XFeat + LighterGlue alone, the default before it: rot@15 +5.7 pp,
-# every image supported +9.1, wrong -3.4, the written focal the same; BENCHMARKS section 13), SIFT above
-# (with the pairs of rayinit.pairs LighterGlue still took 2.46x SIFT's time at N = 32; dense sets are
-# where SIFT already poses every image)
-DEFAULT, DEFAULT_ABOVE, LEARNED_UP_TO = "cascade", "sift", 12
+# what ``rayinit run`` uses without --features: SIFT, then the cascade, up to LEARNED_UP_TO images (on the
+# real validation split at N = 3, 5, 8 against the cascade alone: every rotation the same, cc@0.1 +0.3 pp,
+# f@10 +4.4, a run 1.3-1.5 s instead of 16-21 s where SIFT poses every image, SIFT's seconds more where it
+# does not; the cascade against XFeat + LighterGlue: rot@15 +5.7 pp, every image supported +9.1, wrong
+# -3.4; BENCHMARKS section 13), SIFT above (with the pairs of rayinit.pairs LighterGlue still took 2.46x
+# SIFT's time at N = 32; dense sets are where SIFT already poses every image)
+DEFAULT, DEFAULT_ABOVE, LEARNED_UP_TO = "cascade-sift", "sift", 12
 HELP = ("local features and matcher of the image pairs (rayinit.stages.features): sift (pycolmap SIFT), "
         "xfeat-lighterglue, xfeat-mnn (XFeat with LighterGlue or mutual nearest neighbours), "
         "aliked-lightglue, disk-lightglue, aliked-lightglue-640 (ALIKED or DISK with LightGlue, on kornia; "
         "slower: README, 'Which features'), cascade (xfeat-lighterglue, then aliked-lightglue-640 on the "
-        "pairs of the images SfM leaves out); learned weights come from installed wheels, nothing is "
+        "pairs of the images SfM leaves out), cascade-sift (SIFT, kept where it poses every image and "
+        "passes the checks, else the cascade); learned weights come from installed wheels, nothing is "
         f"downloaded. Default: {DEFAULT} up to {LEARNED_UP_TO} images, {DEFAULT_ABOVE} above (measured: "
         "BENCHMARKS.md sections 8 and 13)")
 LEARNED = tuple(name for name, c in confs.items() if c["extractor"] is not None)
@@ -591,11 +596,11 @@ def check_installed(name: str) -> None:
 
 def _check_weights(package: str, pip: str, relative: str) -> None:
     """``DamagedInstall`` unless ``relative`` under the installed ``package`` is a whole torch file: a zip
-    archive whose members' checksums hold, with the pickled record of its tensors (``data.pkl``). Checked
-    without importing torch (a run that SIFT poses wholly never needs it)."""
+    archive (torch's format) whose members' checksums hold, with the pickled record of its tensors, checked
+    without importing torch (a run that SIFT poses wholly never needs it); a file in torch's legacy format
+    (not a zip: DISK's weights) must load as a dict of tensors."""
     import importlib.metadata
     import zipfile
-    import zlib
 
     try:
         version = f"=={importlib.metadata.version(pip)}"
@@ -607,18 +612,38 @@ def _check_weights(package: str, pip: str, relative: str) -> None:
         raise DamagedInstall(f"the installed package {pip} is damaged: {path or relative} is missing; "
                              f"{repair}")
     try:
-        with zipfile.ZipFile(path) as archive:
-            broken = archive.testzip()
-            record = any(n.endswith("/data.pkl") or n == "data.pkl" for n in archive.namelist())
-    except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as err:
-        raise DamagedInstall(f"the installed package {pip} is damaged: {path} cannot be read "
-                             f"({str(err).splitlines()[0] if str(err) else type(err).__name__}); {repair}"
-                             ) from None
+        why = _archive_damage(path) if zipfile.is_zipfile(path) else _legacy_damage(path)
+    except Exception as err:  # noqa: BLE001 - zipfile and zlib raise many kinds for damaged archives
+        why = f"cannot be read ({str(err).splitlines()[0] if str(err) else type(err).__name__})"
+    if why:
+        raise DamagedInstall(f"the installed package {pip} is damaged: {path} {why}; {repair}")
+
+
+def _archive_damage(path: Path) -> str | None:
+    """What is wrong with the torch zip archive ``path`` (None: nothing): a member failing its checksum, or
+    no pickled record of tensors."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as archive:
+        broken = archive.testzip()
+        record = any(n == "data.pkl" or n.endswith("/data.pkl") for n in archive.namelist())
     if broken is not None:
-        raise DamagedInstall(f"the installed package {pip} is damaged: {path} cannot be read ({broken} "
-                             f"fails its checksum); {repair}")
-    if not record:
-        raise DamagedInstall(f"the installed package {pip} is damaged: {path} holds no weights; {repair}")
+        return f"cannot be read ({broken} fails its checksum)"
+    return None if record else "holds no weights"
+
+
+def _legacy_damage(path: Path) -> str | None:
+    """What is wrong with the legacy-format torch file ``path`` (None: nothing): it does not load, or holds
+    no tensors."""
+    import torch
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - torch raises many kinds for damaged files
+        return f"cannot be read ({str(err).splitlines()[0] if str(err) else type(err).__name__})"
+    ok = isinstance(state, dict) and bool(state) and all(
+        isinstance(v, torch.Tensor) or (isinstance(v, dict) and v) for v in state.values())
+    return None if ok else "holds no weights"
 
 
 def missing_packages(name: str) -> list[str]:
