@@ -8,7 +8,7 @@ draws of the *training* scenes (the validation scenes are kept for ``rayinit ben
 Per draw (N = 3, 5, 8, one draw per scene and N; scenes in a fixed shuffled order, so a partial run covers
 every kind): the SfM stage (``--sfm auto`` with its checks) on the first pass's matches; where it leaves
 images out, each ``--then`` conf as the cascade's later pass on a copy of that database
-(``rayinit.stages.features.stronger_pass`` on ``cascade_pairs``, screening, mapping and the checks again).
+(``rayinit.stages.sfm.features.stronger_pass`` on ``cascade_pairs``, screening, mapping and the checks again).
 One JSON line per draw and pass: the images posed (and passing the checks), each one's median
 relative-rotation error to the other posed images against the known cameras, and the pass's seconds.
 ``--summary`` prints, per later pass, over the draws where the first pass left images out: images posed
@@ -27,11 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from rayinit import benchmark
+from rayinit import benchmark, verification
 from rayinit.data.splits import load_split
 from rayinit.io import read_scene
 from rayinit.metrics import per_image_rotation_errors
-from rayinit.stages import features, images, sfm, sfm_checks
+from rayinit.stages import images, sfm
+from rayinit.stages.sfm import checks as sfm_checks
+from rayinit.stages.sfm import features
 
 
 def _smaller(name: str) -> dict:
@@ -79,7 +81,7 @@ def one_draw(scene, ids, first: str, then: list[str], work: Path) -> list[dict]:
         t0 = time.perf_counter()
         chosen = features.cascade_pairs(conf, database, image_set, left)
         features.stronger_pass(name, conf, image_set, database, chosen)
-        features.screen_pairs(database, image_set, rule, quiet=True)
+        verification.screen_pairs(database, image_set, rule, quiet=True)
         after = sfm.map_database(conf, image_set, database, folder)
         rows.append({"pass": name, "errors": errors_of(after, image_set, gt_R), "pairs": len(chosen),
                      "seconds": time.perf_counter() - t0})

@@ -1,5 +1,5 @@
 """Seconds per image to extract and per pair to match, and matches per pair, for every features conf
-of ``rayinit.stages.features`` (and variants of LightGlue's early stopping and point pruning) on N photos.
+of ``rayinit.stages.sfm.features`` (and variants of LightGlue's early stopping and point pruning) on N photos.
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/features_speed.py [--scene ../shared/data/fox] [--n 8]
         [--threads 2] [--json runs/features_speed.json]
@@ -62,7 +62,9 @@ def verified_inliers(database: Path) -> list[int]:
 
 
 def measure(label: str, image_set, work: Path, threads: int) -> dict | None:
-    from rayinit.stages import features, sfm
+    from rayinit import verification
+    from rayinit.stages import sfm
+    from rayinit.stages.sfm import features
 
     base = label.split(",")[0]
     if base not in features.confs:
@@ -84,7 +86,7 @@ def measure(label: str, image_set, work: Path, threads: int) -> dict | None:
         features._model(name)  # loaded before timing
         t = features.learned_matches(name, conf, image_set, db)
         raw = _raw_matches(db)
-        features.verify(conf, db)
+        verification.verify(conf, db)
     finally:
         del features.confs[name]
         features._MODELS.pop(name, None)

@@ -1,5 +1,5 @@
 """What chance gives a verified pair, measured on the *training* scenes: the data the pair screening of
-``rayinit.stages.features.screen_pairs`` (the a-contrario test and the same-view rule) was tuned on.
+``rayinit.verification.screen_pairs`` (the a-contrario test and the same-view rule) was tuned on.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/pair_screening_tuning.py --out runs/screening.jsonl
     .venv/bin/python benchmarks/pair_screening_tuning.py --out runs/screening.jsonl --summary
@@ -26,12 +26,13 @@ import numpy as np
 import pycolmap
 from PIL import Image
 
-from rayinit import benchmark
+from rayinit import benchmark, two_view, verification
 from rayinit.data.splits import load_split
+from rayinit.database import UNINFORMATIVE, PairMatches, read
 from rayinit.io import read_scene
 from rayinit.metrics import rotation_angle_deg
-from rayinit.stages import features, images, sfm, two_view
-from rayinit.stages.matches import UNINFORMATIVE, PairMatches, read
+from rayinit.stages import images, sfm
+from rayinit.stages.sfm import features
 
 
 def _noise_image(path: Path, rng: np.random.Generator) -> None:
@@ -157,9 +158,9 @@ def summary(out: Path) -> None:
         for label, change in variants.items():
             kept = {k: 0 for k in total}
             for r in mine:
-                ok = change is None or features.pair_verdict({**base, **change}, r["n"], r["k"], r["config"],
-                                                             r["size_i"], r["size_j"], r["extent_i"],
-                                                             r["extent_j"], r["still"]) is None
+                ok = change is None or verification.pair_verdict(
+                    {**base, **change}, r["n"], r["k"], r["config"], r["size_i"], r["size_j"], r["extent_i"],
+                    r["extent_j"], r["still"]) is None
                 kept[r["label"]] += ok
             print(f"{label:<44} " + " ".join(f"{kept[k]:>{w}}/{total[k]:<4}" for k, w in
                                               (("right", 5), ("wrong", 5), ("chance", 6))))

@@ -1,5 +1,5 @@
 """Per-image evidence of every SfM strategy on sparse draws of the *training* scenes, with each posed
-image's true rotation error: the data the thresholds of ``rayinit.stages.sfm_checks`` were set from (the
+image's true rotation error: the data the thresholds of ``rayinit.stages.sfm.checks`` were set from (the
 validation scenes are kept for ``rayinit benchmark``).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/sfm_checks_tuning.py --out runs/sfm_tuning.jsonl
@@ -7,7 +7,7 @@ validation scenes are kept for ``rayinit benchmark``).
 
 One JSON line per (scene, N, draw, strategy, image): the image's ``image_stats`` and ``error_deg``, the
 median over the other images the strategy posed of the relative-rotation error against the known
-cameras. ``--summary`` replays the rule of ``rayinit.stages.sfm_checks.decide`` on that evidence for the
+cameras. ``--summary`` replays the rule of ``rayinit.stages.sfm.checks.decide`` on that evidence for the
 default thresholds and variants of each, and prints rot@15 over all pairs, the share of draws with
 every image posed, how many posed images are wrong (> 15 deg) and the share of posed images whose focal
 is within 10 % of the truth (f@10; evidence collected since the intrinsics check records
@@ -25,10 +25,12 @@ import numpy as np
 
 from rayinit import benchmark
 from rayinit.data.splits import load_split
+from rayinit.database import guidance_matches
 from rayinit.io import read_scene
 from rayinit.metrics import per_image_rotation_errors, rotation_angle_deg
-from rayinit.stages import features, images, sfm, sfm_checks
-from rayinit.stages.matches import guidance_matches
+from rayinit.stages import images, sfm
+from rayinit.stages.sfm import checks as sfm_checks
+from rayinit.stages.sfm import features
 
 # the checks before the two-view evidence (commit acc1fb4): the "before" row of every summary
 PREVIOUS = {"min_observations": 30, "small_model": 3, "min_small_model_observations": 60, "two_view_pairs": 0,

@@ -9,9 +9,9 @@ Without a model under WORKSPACE/sparse, incremental mapping is run on the databa
 in the database must be plain file names in WORKSPACE/images (COLMAP's default layout); keypoints are
 used as COLMAP stored them, so the images are read as they are (no EXIF rotation, no downscaling).
 The workspace's own features and matches are used, whatever made them (COLMAP's SIFT, or learned ones
-written by hloc or ``rayinit.stages.features``): this recipe extracts none, so it has no --features option.
-Exit codes and clean-up as ``rayinit run`` (``rayinit.cli.guarded``, ``rayinit.workspace.session``,
-``rayinit.stages.confidence.verdict``: 3 where no pose is supported).
+written by hloc or ``rayinit.stages.sfm.features``): this recipe extracts none, so it has no --features
+option. Exit codes and clean-up as ``rayinit run`` (``rayinit.cli.guarded``, ``rayinit.workspace.session``,
+``rayinit.stages.export.confidence.verdict``: 3 where no pose is supported).
 """
 
 from __future__ import annotations
@@ -23,9 +23,10 @@ from pathlib import Path
 
 import pycolmap
 
-from rayinit import cli, run
+from rayinit import cli, run, verification
 from rayinit.solution import Solution, solution_from_reconstruction
-from rayinit.stages import confidence, features, images, sfm
+from rayinit.stages import images, sfm
+from rayinit.stages.export import confidence
 from rayinit.workspace import session, tidy
 
 
@@ -56,7 +57,7 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
         image_set = images.main(images.confs["colmap"], workspace / "images", work / "images")  # 1
         # 2: the workspace's features, matches (screened as rayinit screens its own: SIFT's rule, whatever
         # made them) and model
-        screened = features.screen_pairs(database, image_set)
+        screened = verification.screen_pairs(database, image_set)
         rec = largest_model(workspace)
         if rec is None:
             rec, _ = sfm.reconstruct(conf["sfm"], image_set, database, work / "sfm")
@@ -64,7 +65,8 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
         posed = Solution.empty(n) if rec is None else solution_from_reconstruction(rec, image_set)
         result = sfm.SfMResult(database, rec, posed, screened=screened)
         solution = posed
-        report = {"options": {"unsupported": unsupported}, "warnings": features.screening_warnings(screened),
+        report = {"options": {"unsupported": unsupported},
+                  "warnings": verification.screening_warnings(screened),
                   "sfm": {"pairs_not_support": screened}}  # where rayinit run's report has it
         if not result.complete:  # 3: the learned fallback for the rest, 4: refined, the start chosen
             solution = run.place_and_refine(conf, image_set, result, work, report, {}, threads=threads)

@@ -25,7 +25,7 @@ from rayinit.benchmark import focal_errors, read_posed, stage_views
 from rayinit.data.scene_dataset import masks_beside
 from rayinit.io import read_scene
 from rayinit.metrics import evaluate_cameras, pair_indices
-from rayinit.stages import features
+from rayinit.stages.sfm import features
 
 
 def pick(n: int, views: int, stride: int, start: int) -> list[int]:

@@ -8,8 +8,8 @@ bundle adjustment where the photos match; the poses without support left out.
 
 The recipe of ``rayinit run PHOTOS_DIR -o OUT_DIR`` (``rayinit.run.main``, auto mode) with the options a
 NeRF user needs, and the ``ns-train`` command to run next where the outputs can be trained on. Exit codes
-and clean-up as ``rayinit run`` (``rayinit.cli.guarded``, ``rayinit.stages.confidence.verdict``): 3 where
-no pose is supported by the photos (then no training command is printed), Ctrl-C (130) and SIGTERM (143)
+and clean-up as ``rayinit run`` (``rayinit.cli.guarded``, ``rayinit.stages.export.confidence.verdict``): 3
+where no pose is supported by the photos (then no training command is printed), Ctrl-C (130) and SIGTERM (143)
 remove the work folder and any partial output, bad input is one line (2).
 """
 
@@ -19,7 +19,9 @@ import argparse
 from pathlib import Path
 
 from rayinit import cli, run
-from rayinit.stages import confidence, features, images
+from rayinit.stages import images
+from rayinit.stages.export import confidence
+from rayinit.stages.sfm import features
 
 
 def main(photos: Path, out: Path, model: str = "default", bboxes: Path | None = None,

@@ -11,9 +11,9 @@ image got a pose, seconds, and the focal it wrote per posed image against the tr
 f the mean of fx and fy: ``focal_errors``; ``focal@5``, ``focal@10`` the shares within 5 % and 10 %).
 
 Methods (``[LABEL=]KIND[+GUIDANCE][:FEATURES][@MODEL]``; MODEL is anything ``rayinit.load_model``
-takes; FEATURES a ``rayinit.stages.features`` conf for the kinds that match images: colmap, sfm, auto, rays):
-  diffusion   the ray diffusion model (deterministic DDPM to the model's stop step); default model "default"
-  regression  ray regression (default model "default_regression")
+takes; FEATURES a ``rayinit.stages.sfm.features`` conf for the kinds that match images: colmap, sfm, auto,
+  rays): diffusion   the ray diffusion model (deterministic DDPM to the model's stop step); default model
+  "default" regression  ray regression (default model "default_regression")
   rt          the R+T regression baseline (default model "default_rt")
   colmap      COLMAP alone: pycolmap SIFT, exhaustive matching, incremental mapping with COLMAP's
               default thresholds (two-view verification included), largest model, no checks; images
@@ -21,7 +21,7 @@ takes; FEATURES a ``rayinit.stages.features`` conf for the kinds that match imag
               cameras as ``rayinit run --camera auto`` groups them
   sfm         the SfM stage of ``rayinit run`` with the strategy given as MODEL (``sfm@global``;
               default ``auto``): a named strategy as it is (no checks), ``auto`` the checked choice
-              (``rayinit.stages.sfm_checks``); images left without a pose are failures. All SfM methods of a
+              (``rayinit.stages.sfm.checks``); images left without a pose are failures. All SfM methods of a
               draw share one feature extraction (and one matching per verification setting); their
               seconds still count the features and matching they use
   auto        the whole ``rayinit run`` pipeline (SfM first, learned fallback with MODEL, alignment,
@@ -167,7 +167,7 @@ def parse_method(spec: str | Method) -> Method:
     kind, _, features = kind.partition(":")
     kind, _, guidance = kind.partition("+")
     if features:
-        from rayinit.stages.features import NAMES
+        from rayinit.stages.sfm.features import NAMES
 
         if kind not in MATCHING_KINDS:
             raise ValueError(f"method {spec!r}: only {', '.join(MATCHING_KINDS)} take :FEATURES")
@@ -345,10 +345,12 @@ def _database(image_set, work: Path, conf: dict, shared: dict) -> tuple[Path, fl
     """A copy of the draw's SfM database for ``conf`` (features extracted and, for learned features,
     matched once per features setting, then verified (and, for rayinit's checked strategies, screened)
     once per verification setting; ``shared`` holds them) and the seconds it took to make."""
-    from rayinit.stages import features as stage
+    from rayinit import verification
+    from rayinit.stages.sfm import features as stage
 
     extracted = stage.extraction_key(conf)
-    # rayinit's checked strategies read screened pairs (features.screen_pairs); COLMAP alone all it verified
+    # rayinit's checked strategies read screened pairs (verification.screen_pairs); COLMAP alone all it
+    # verified
     matched = extracted + json.dumps([conf["two_view"], conf["verify"]], sort_keys=True)
     if matched not in shared:
         if extracted not in shared:
@@ -361,7 +363,7 @@ def _database(image_set, work: Path, conf: dict, shared: dict) -> tuple[Path, fl
         t0 = time.perf_counter()
         stage.verified(conf, path)
         if conf["verify"]:
-            stage.screen_pairs(path, image_set, stage.screening_rule(conf["features"]), quiet=True)
+            verification.screen_pairs(path, image_set, stage.screening_rule(conf["features"]), quiet=True)
         shared[matched] = (path, shared[extracted][1] + time.perf_counter() - t0)
     path, seconds = shared[matched]
     copy_path = work / f"db{len(list(work.glob('db*')))}"
@@ -422,7 +424,7 @@ def original_K(image_set, K: np.ndarray) -> np.ndarray:
 def no_information_K(image_set) -> np.ndarray:
     """The no-information intrinsics (pixels of the original images): COLMAP's default focal prior, 1.2 x
     the longer side, principal point at the image centre."""
-    from rayinit.stages.images import DEFAULT_FOCAL
+    from rayinit.image_set import DEFAULT_FOCAL
 
     K = np.tile(np.eye(3), (len(image_set), 1, 1))
     for k, im in enumerate(image_set):
@@ -461,11 +463,12 @@ def _pipeline(method: Method, images_dir: Path, masks_dir: Path | None, work: Pa
     each image's confidence level (None unposed), and ``supported``: those ``--unsupported drop`` writes
     (SfM, refined or guided)."""
     from rayinit import run
-    from rayinit.stages import confidence, export
+    from rayinit.stages import export
+    from rayinit.stages.export import confidence
 
     conf = {**copy.deepcopy(run_conf), "export": export.confs["minimal"]}
     if threads:
-        conf["sfm"]["num_threads"] = conf["fallback"]["matches"]["num_threads"] = threads
+        conf["sfm"]["num_threads"] = conf["matches"]["num_threads"] = threads
     out = work / f"run_{method.kind}_{len(list(work.glob('run_*')))}"
     # every pose scored; "supported" says which have support
     report = run.main(images_dir, out, mode=method.kind, masks=masks_dir, model=method.model, seed=seed,

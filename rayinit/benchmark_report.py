@@ -67,7 +67,7 @@ def written_focal_errors(r: dict) -> list[float]:
     """The focal errors of the images a record's method writes by default: for the pipeline what
     ``--unsupported drop`` writes (``confidence.supported``; every posed image where it would write
     none), else every posed one."""
-    from rayinit.stages.confidence import supported
+    from rayinit.stages.export.confidence import supported
 
     errors = r.get("focal_errors") or []
     levels = (r.get("extra") or {}).get("levels")

@@ -220,7 +220,7 @@ def test_paired_differences_and_bootstrap_intervals():
 
 
 def test_sfm_methods_share_one_database_per_draw(tmp_path, monkeypatch):
-    from rayinit.stages import features
+    from rayinit.stages.sfm import features
 
     calls = []
     real = features.extract_sift
@@ -238,10 +238,11 @@ def test_sfm_methods_share_one_database_per_draw(tmp_path, monkeypatch):
 
 
 def test_learned_features_are_matched_once_per_draw_and_verified_per_setting(tmp_path, monkeypatch):
-    from rayinit.stages import features
+    from rayinit import verification
+    from rayinit.stages.sfm import features
 
     calls = {"learned": 0, "verify": 0}
-    real_learned, real_verify = features.learned_matches, features.verify
+    real_learned, real_verify = features.learned_matches, verification.verify
 
     def learned(*a, **k):
         calls["learned"] += 1
@@ -252,7 +253,7 @@ def test_learned_features_are_matched_once_per_draw_and_verified_per_setting(tmp
         return real_verify(*a, **k)
 
     monkeypatch.setattr(features, "learned_matches", learned)
-    monkeypatch.setattr(features, "verify", verify)
+    monkeypatch.setattr(verification, "verify", verify)
     conf = {**SMALL, "synthetic": {**SMALL["synthetic"], "size": 256}, "n_views": [3], "draws": 1,
             "methods": ["colmap:xfeat-mnn", "sfm:xfeat-mnn@incremental", "sfm:xfeat-mnn@global"],
             "sfm_threads": 1}

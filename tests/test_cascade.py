@@ -11,7 +11,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from rayinit.solution import Solution
-from rayinit.stages import features, images, sfm
+from rayinit.stages import images, sfm
+from rayinit.stages.sfm import features
 
 FOX4 = ["0001.jpg", "0012.jpg", "0027.jpg", "0042.jpg"]
 
@@ -145,7 +146,8 @@ def test_where_the_first_pass_posed_none_the_later_pass_holds_the_given_focal(tm
 
 
 def test_held_focals_are_those_the_fallback_places_with(tmp_path, fox_subset):
-    from rayinit.stages import align, fallback
+    from rayinit.stages import fallback
+    from rayinit.stages.fallback import align
 
     image_set = images.main(images.confs["fast"], fox_subset(FOX4[:3]), tmp_path / "work")
     focals, source = fallback.learned_focals({"predict": {"steps": 2}}, image_set)

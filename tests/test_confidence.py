@@ -20,7 +20,8 @@ from rayinit import cli, run
 from rayinit.conventions import world_to_camera_from_centers
 from rayinit.io import read_ply, read_scene
 from rayinit.solution import Solution
-from rayinit.stages import confidence, fallback
+from rayinit.stages import fallback
+from rayinit.stages.export import confidence
 
 OTHER = "zz_other.png"
 

@@ -1,4 +1,4 @@
-"""The features stage (rayinit.stages.features): learned keypoints land where the true cameras say, the
+"""The features stage (rayinit.stages.sfm.features): learned keypoints land where the true cameras say, the
 database is what pycolmap reads, every learned conf poses fox through ``rayinit run``, nothing is downloaded,
 and only one OpenCV build is installed."""
 
@@ -17,10 +17,11 @@ import numpy as np
 import pycolmap
 import pytest
 
-from rayinit import metrics, run, synth
+from rayinit import database, metrics, run, synth
 from rayinit.data.synthetic import synthesize
 from rayinit.epipolar import fundamental_matrix, sampson_distances
-from rayinit.stages import features, images, sfm
+from rayinit.stages import images, sfm
+from rayinit.stages.sfm import features
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
@@ -105,13 +106,13 @@ def test_an_extractor_and_a_matcher_combine_by_name(rendered, monkeypatch):
 def test_keypoints_and_matches_round_trip_through_pycolmap(tmp_path, rendered):
     image_set = rendered[0]
     conf = sfm.confs["default"]
-    ids = features.create_database(conf, image_set, tmp_path / "db.db")
+    ids = database.create_database(conf, image_set, tmp_path / "db.db")
     rng = np.random.default_rng(0)
     names = image_set.work_names
     kp = {n: rng.uniform(0.5, 383.5, (40 + 10 * k, 2)) for k, n in enumerate(names)}
     m01 = np.stack([rng.permutation(40)[:25], rng.permutation(50)[:25]], 1)
     m21 = np.stack([rng.permutation(60)[:30], rng.permutation(50)[:30]], 1)  # written in the other order
-    features.write_features(tmp_path / "db.db", ids, kp,
+    database.write_features(tmp_path / "db.db", ids, kp,
                             {(names[0], names[1]): m01, (names[2], names[1]): m21})
     db = pycolmap.Database.open(str(tmp_path / "db.db"))
     try:

@@ -23,12 +23,12 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from PIL import Image
 
-from rayinit import cli
+from rayinit import cli, image_set
 from rayinit.io import read_cameras_json, read_llff, read_transforms
 from rayinit.io.bboxes import read_bboxes
 from rayinit.models import load_model
 from rayinit.stages import images
-from rayinit.stages.confidence import NO_SUPPORT
+from rayinit.stages.export.confidence import NO_SUPPORT
 
 FUZZ = settings(max_examples=60, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -380,7 +380,7 @@ def test_pixel_modes(tmp_path_factory, mode, fmt, seed):
         return
     for image in s:
         with Image.open(image.work) as work:  # 8-bit RGB, or a link to an 8-bit RGB / grey original
-            assert work.mode in ("RGB", "L") and images.plain_8bit(image.work), (mode, fmt, work.mode)
+            assert work.mode in ("RGB", "L") and image_set.plain_8bit(image.work), (mode, fmt, work.mode)
     dest = tmp_path_factory.mktemp("copies")
     for copy in copy_images(s, np.arange(len(s)), dest):
         stored = cv2.imread(str(copy), cv2.IMREAD_UNCHANGED)

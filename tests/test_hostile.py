@@ -22,7 +22,7 @@ import pytest
 import torch
 from PIL import Image
 
-from rayinit import cli, convert, run, synth
+from rayinit import cli, convert, image_set, run, synth
 from rayinit.io import (
     read_cameras_json,
     read_colmap,
@@ -35,7 +35,8 @@ from rayinit.io.atomic import _HOST, _temp_sibling, remove_leftovers, size_text
 from rayinit.io.bboxes import read_bboxes
 from rayinit.models import check_device, load_model
 from rayinit.scene import Cameras, Scene
-from rayinit.stages import confidence, images
+from rayinit.stages import images
+from rayinit.stages.export import confidence
 from rayinit.workspace import bytes_needed
 
 # the exit code of the runs here that finish with every pose a guess (the tiny model, images without
@@ -812,7 +813,7 @@ def test_images_in_other_pixel_modes_are_written_as_8bit_rgb(tmp_path, tiny_mode
         assert written.mode == "RGB"
         pixels = np.asarray(written, dtype=np.float64)
     with Image.open(odd) as original:
-        expected = np.asarray(images.to_rgb(original), dtype=np.float64)
+        expected = np.asarray(image_set.to_rgb(original), dtype=np.float64)
     assert np.abs(pixels - expected).mean() < 8  # the same colours (JPEG re-encoding of noise aside)
     assert pixels.std() > 20
     for name in ("a0.png", "a1.png"):  # plain files stay byte copies
@@ -966,7 +967,7 @@ def test_features_whose_packages_are_missing_name_the_pip_packages(tmp_path, cap
     """A features conf whose extractor needs a package that is not installed: exit 2 (the option cannot
     be served here), one line naming the pip package (not the import name), before any stage."""
     from rayinit.extractors import aliked
-    from rayinit.stages import features
+    from rayinit.stages.sfm import features
 
     monkeypatch.setattr(features, "_CHECKED", set())
     monkeypatch.setattr(aliked, "PACKAGES", {**aliked.PACKAGES, "no_such_module_xyz": "no-such-package-xyz"})

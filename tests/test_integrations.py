@@ -363,7 +363,7 @@ def test_check_nerfstudio_script(shared_data):
 
 
 def test_plugin_features_choices_are_the_features_confs():
-    from rayinit.stages import features
+    from rayinit.stages.sfm import features
 
     tree = ast.parse(PLUGIN.read_text())
     cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "RayinitDataParserConfig")

@@ -16,7 +16,10 @@ import pycolmap
 import pytest
 from PIL import Image
 
-from rayinit.stages import features, images, sfm, sfm_checks
+from rayinit.image_set import InputImage
+from rayinit.stages import images, sfm
+from rayinit.stages.sfm import checks as sfm_checks
+from rayinit.stages.sfm import features
 
 FOX = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "fox"
 FOX_FOCAL = 687.8  # px at 540 x 960 (fox/transforms.json: fl_x 687.76, fl_y 687.25)
@@ -92,8 +95,8 @@ def test_damaged_exif_is_one_warning_and_the_default_prior(tmp_path):
 # cameras grouped by what made them
 
 
-def _image(name, size=(64, 48), make=None, model=None, focal=None) -> images.InputImage:
-    return images.InputImage(name, Path(name), size, 1, Path(name), size, "RGB", make=make, model=model,
+def _image(name, size=(64, 48), make=None, model=None, focal=None) -> InputImage:
+    return InputImage(name, Path(name), size, 1, Path(name), size, "RGB", make=make, model=model,
                              focal_35mm=focal)
 
 

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from rayinit import pairs
-from rayinit.stages import features, images, sfm
+from rayinit.stages import images, sfm
+from rayinit.stages.sfm import features
 
 CONF = {"exhaustive_up_to": 4, "retrieval": 2, "sequential": 1, "keypoints": 64, "min_cossim": 0.8}
 

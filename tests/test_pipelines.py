@@ -190,7 +190,7 @@ def test_every_recipe_exits_as_rayinit_run_where_no_pose_is_supported(tmp_path, 
     leave nothing in $TMPDIR (no glog files)."""
     from test_hostile import photo_folder
 
-    from rayinit.stages import confidence
+    from rayinit.stages.export import confidence
 
     photos = photo_folder(tmp_path / "photos", size=(160, 120))
     ws = tmp_path / "ws"

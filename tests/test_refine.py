@@ -1,4 +1,5 @@
-"""Alignment, sample choice and the refinement recipe (rayinit.stages.align, rayinit.stages.refine)."""
+"""Alignment, sample choice and the refinement recipe (rayinit.similarity, rayinit.stages.fallback.align,
+rayinit.stages.refine)."""
 
 from pathlib import Path
 
@@ -14,10 +15,13 @@ from rayinit.conventions import (
     world_to_camera_from_centers,
 )
 from rayinit.epipolar import fundamental_matrix, sampson_distances
+from rayinit.image_set import ImageSet, InputImage
 from rayinit.io import read_scene
 from rayinit.metrics import evaluate_cameras, rotation_angle_deg
+from rayinit.similarity import fit_similarity
 from rayinit.solution import Solution
-from rayinit.stages import align, fallback, images, refine, sfm
+from rayinit.stages import fallback, images, refine, sfm
+from rayinit.stages.fallback import align
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FOX8 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg", "0022.jpg", "0025.jpg", "0026.jpg", "0027.jpg"]
@@ -56,13 +60,13 @@ def test_fit_similarity_exact_for_three_and_two_cameras():
     s, Q, T = random_similarity()
     R_dst, t_dst = apply_similarity(R, t, s, Q, T)
     for k, method in ((5, "umeyama"), (3, "umeyama"), (2, "rotations")):
-        sim = align.fit_similarity(R[:k], t[:k], R_dst[:k], t_dst[:k])
+        sim = fit_similarity(R[:k], t[:k], R_dst[:k], t_dst[:k])
         assert sim.method == method
         assert np.isclose(sim.scale, s) and np.allclose(sim.rotation, Q, atol=1e-9)
         R_al, t_al = sim.apply(R, t)  # all cameras, also those not fitted
         assert np.allclose(R_al, R_dst, atol=1e-9) and np.allclose(t_al, t_dst, atol=1e-8)
     with pytest.raises(ValueError, match="at least 2"):
-        align.fit_similarity(R[:1], t[:1], R_dst[:1], t_dst[:1])
+        fit_similarity(R[:1], t[:1], R_dst[:1], t_dst[:1])
 
 
 def test_two_camera_rule_takes_rotation_from_orientations():
@@ -74,7 +78,7 @@ def test_two_camera_rule_takes_rotation_from_orientations():
     c = camera_centers(R, t)
     c_bad = c.copy()
     c_bad[1] = c[0] + Rotation.from_rotvec([0, 0, 0.4]).apply(c[1] - c[0])  # baseline turned 23 deg
-    sim = align.fit_similarity(R[:2], world_to_camera_from_centers(R[:2], c_bad[:2]), R_dst[:2], t_dst[:2])
+    sim = fit_similarity(R[:2], world_to_camera_from_centers(R[:2], c_bad[:2]), R_dst[:2], t_dst[:2])
     assert np.allclose(sim.rotation, Q, atol=1e-9) and np.isclose(sim.scale, s)
     assert sim.center_residual > 0.1  # the disagreement is reported
 
@@ -85,7 +89,7 @@ def test_collinear_centres_use_the_rotation_rule():
     t = world_to_camera_from_centers(R, c)
     s, Q, T = random_similarity(5)
     R_dst, t_dst = apply_similarity(R, t, s, Q, T)
-    sim = align.fit_similarity(R, t, R_dst, t_dst)
+    sim = fit_similarity(R, t, R_dst, t_dst)
     assert sim.method == "rotations" and np.allclose(sim.rotation, Q, atol=1e-9)
 
 
@@ -118,9 +122,9 @@ def test_select_sample_prefers_the_sample_consistent_with_matches():
 
 
 def fake_image_set(n, size=(640, 480)):
-    ims = [images.InputImage(f"im{i}.jpg", Path(f"/x/im{i}.jpg"), size, 1, Path(f"/w/im{i}.jpg"), size, "RGB")
+    ims = [InputImage(f"im{i}.jpg", Path(f"/x/im{i}.jpg"), size, 1, Path(f"/w/im{i}.jpg"), size, "RGB")
            for i in range(n)]
-    return images.ImageSet(ims, Path("/x"), Path("/w"))
+    return ImageSet(ims, Path("/x"), Path("/w"))
 
 
 def test_merge_places_unregistered_images_in_the_sfm_world():
@@ -278,7 +282,7 @@ def test_refinement_on_train_real(tmp_path, scene):
 def test_guidance_matches_verified_and_putative(fox):
     """Guidance matches: fox pairs come verified and agree with the true epipolar geometry; the noise image
     has no verified pair, and a pair appears as putative only where it has no verified geometry."""
-    from rayinit.stages.matches import guidance_matches
+    from rayinit.database import guidance_matches
 
     pairs = guidance_matches(fox["database"], fox["images"], max_per_pair=50)
     sol = gt_solution(fox, 0.0, seed=0, sources=["sfm"] * 8)

@@ -18,7 +18,8 @@ from rayinit.conventions import apply_similarity, camera_centers, world_to_camer
 from rayinit.data.synthetic import synthesize
 from rayinit.io import read_ply, read_scene, read_transforms
 from rayinit.metrics import evaluate_cameras, rotation_angle_deg
-from rayinit.stages import confidence, export, fallback, refine
+from rayinit.stages import export, fallback, refine
+from rayinit.stages.export import confidence
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FOX6 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg", "0022.jpg", "0025.jpg"]
@@ -462,8 +463,7 @@ def test_guided_refinement_keeps_the_start_that_fits_the_matches(tmp_path, monke
         (d / name).symlink_to(base / "images" / name)
     gt = read_scene(base / "transforms.json")
     monkeypatch.setattr(fallback, "predict", wrong_prediction(oracle(gt, deg=0.0), start))
-    fast = run.confs["fast"]["fallback"]
-    conf = {**run.confs["fast"], "fallback": {**fast, "matches": {**fast["matches"], "num_threads": 1}}}
+    conf = {**run.confs["fast"], "matches": {**run.confs["fast"]["matches"], "num_threads": 1}}
     report = run.main(d, tmp_path / "out", mode="rays", guidance="final", conf=conf)
     fits = report["prediction"]["guidance"]["refined_from"]
     within = fits["matches_within_px"]
@@ -525,8 +525,8 @@ def test_a_wrong_exif_focal_is_tried_once_without(tmp_path, caplog):
 def fake_solution(n: int, tmp: Path) -> tuple:
     """``n`` posed images on a circle (portrait and landscape thumbnails, some long names) at every
     confidence level, with the longest evidence texts, for the picture alone."""
+    from rayinit.image_set import ImageSet, InputImage
     from rayinit.solution import Solution
-    from rayinit.stages.images import ImageSet, InputImage
 
     tmp.mkdir(parents=True, exist_ok=True)
     images = []

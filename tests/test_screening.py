@@ -1,4 +1,4 @@
-"""Chance matches and the same view are not support (rayinit.stages.features.screen_pairs and the guided
+"""Chance matches and the same view are not support (rayinit.verification.screen_pairs and the guided
 level's test): the a-contrario number, the verdicts, and whole runs on noise, unrelated photos and
 re-encodings of one photo."""
 
@@ -10,18 +10,19 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rayinit import cli
-from rayinit.stages import confidence, features
+from rayinit import cli, verification
+from rayinit.stages.export import confidence
+from rayinit.stages.sfm import features
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-RULE = features.SCREENING
+RULE = verification.SCREENING
 
 
 def test_log10_nfa_is_the_orsa_number():
     n, k, p, s = 40, 20, 0.05, 7
     expected = math.log10((n - s) * math.comb(n, k) * math.comb(k, s) * p ** (k - s))
-    assert features.log10_nfa(n, k, p, s) == pytest.approx(expected, abs=1e-9)
-    assert features.log10_nfa(40, 7, 0.05, 7) == math.inf  # no inlier beyond the sample
+    assert verification.log10_nfa(n, k, p, s) == pytest.approx(expected, abs=1e-9)
+    assert verification.log10_nfa(40, 7, 0.05, 7) == math.inf  # no inlier beyond the sample
 
 
 def _uniform_pair(rng, n: int, size=(640, 480)) -> tuple[np.ndarray, np.ndarray]:
@@ -36,18 +37,20 @@ def test_random_matches_never_pass_and_real_geometry_does():
     band = 2 * 4 * math.hypot(*size) / size.prod()  # the share of a random match inside a 4 px band
     for n in (30, 300, 3000):
         k = int(round(3 * band * n)) + 8  # three times what chance gives, and the sample
-        assert features.pair_verdict(RULE, n, k, "UNCALIBRATED", size, size, size, size, 0.1) == "chance"
+        assert verification.pair_verdict(RULE, n, k, "UNCALIBRATED", size, size, size, size, 0.1) == "chance"
     spread = size * 0.8
-    assert features.pair_verdict(RULE, 100, 90, "UNCALIBRATED", size, size, spread, spread, 0.1) is None
+    assert verification.pair_verdict(RULE, 100, 90, "UNCALIBRATED", size, size, spread, spread, 0.1) is None
     corner = np.array([16.0, 16.0])
-    assert features.pair_verdict(RULE, 100, 90, "UNCALIBRATED", size, size, corner, corner, 0.1) == "chance"
+    verdict = verification.pair_verdict(RULE, 100, 90, "UNCALIBRATED", size, size, corner, corner, 0.1)
+    assert verdict == "chance"
 
 
 def test_matches_that_do_not_move_are_the_same_view():
     size = np.array([640.0, 480.0])
-    assert features.pair_verdict(RULE, 500, 500, "PLANAR_OR_PANORAMIC", size, size, size, size,
+    assert verification.pair_verdict(RULE, 500, 500, "PLANAR_OR_PANORAMIC", size, size, size, size,
                                  0.0004) == "same view"
-    assert features.pair_verdict(RULE, 500, 500, "PLANAR_OR_PANORAMIC", size, size, size, size, 0.05) is None
+    assert verification.pair_verdict(RULE, 500, 500, "PLANAR_OR_PANORAMIC", size, size, size, size,
+                                     0.05) is None
 
 
 def _run(folder: Path, out: Path, capsys, *extra: str) -> tuple[int, dict]:

@@ -1,4 +1,4 @@
-"""SfM stage (rayinit.stages.sfm, rayinit.stages.sfm_checks) on real photos: every strategy poses fox; a
+"""SfM stage (rayinit.stages.sfm, rayinit.stages.sfm.checks) on real photos: every strategy poses fox; a
 forward-facing triple that COLMAP's defaults cannot initialise is posed by ``auto`` through a few-view
 strategy; a corrupted pose is rejected by the checks; a wide-baseline turntable triple gives no trusted
 model; one thread is deterministic."""
@@ -12,10 +12,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from rayinit import run
+from rayinit.database import guidance_matches
 from rayinit.io import read_scene, read_transforms
 from rayinit.metrics import evaluate_cameras
-from rayinit.stages import images, sfm, sfm_checks
-from rayinit.stages.matches import guidance_matches
+from rayinit.stages import images, sfm
+from rayinit.stages.sfm import checks as sfm_checks
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FOX8 = ["0014.jpg", "0018.jpg", "0019.jpg", "0021.jpg", "0022.jpg", "0025.jpg", "0026.jpg", "0027.jpg"]

@@ -1,4 +1,4 @@
-"""Relative poses from verified matches and their chaining into a start (rayinit.stages.two_view)."""
+"""Relative poses from verified matches and their chaining into a start (rayinit.two_view)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from test_guidance import project, random_rig
 
 from rayinit import metrics
 from rayinit.conventions import camera_centers
+from rayinit.database import PairMatches, by_pair
 from rayinit.guidance import refine_cameras
-from rayinit.stages.matches import PairMatches, by_pair
-from rayinit.stages.two_view import chain, relative_poses
+from rayinit.two_view import chain, relative_poses
 
 
 def rig_pairs(n: int, seed: int, noise_px: float = 0.0, outliers: float = 0.0

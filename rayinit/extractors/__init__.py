@@ -1,5 +1,5 @@
 """Local feature extractors, one module each, loaded by name (``load``): a features conf of
-``rayinit.stages.features`` names its extractor and its matcher (``rayinit.matchers``), and a new
+``rayinit.stages.sfm.features`` names its extractor and its matcher (``rayinit.matchers``), and a new
 extractor is one new module here and one conf there.
 
 Every module defines ``PACKAGES`` ({import name: pip name} of what it needs beyond rayinit's own),

@@ -35,7 +35,7 @@ from PIL import Image
 from rayinit import __version__
 from rayinit.io import read_transforms
 from rayinit.scene import Scene
-from rayinit.stages.confidence import DROPPED, NO_SUPPORT
+from rayinit.stages.export.confidence import DROPPED, NO_SUPPORT
 from rayinit.stages.images import find_mask, list_images
 
 KEY_LENGTH = 16
@@ -188,7 +188,7 @@ def load(out_dir: str | os.PathLike, keep_unsupported: bool = False) -> Loaded:
     if missing:
         raise ValueError(f"{out_dir}: report.json has no entry for {', '.join(missing[:3])}")
     supported = [i for i, n in enumerate(names) if is_supported(records[n])]
-    outcome = report.get("outcome")  # the run's own verdict (stages.confidence.outcome); older reports: none
+    outcome = report.get("outcome")  # the run's own verdict (export.confidence.outcome); older reports: none
     if (outcome["no_pose_supported"] if outcome else not supported):
         raise NoSupportedPose(
             f"{out_dir}: no pose is supported by the images: all {len(names)} are learned guesses (rayinit "

@@ -1,7 +1,7 @@
 """Dense SIFT: a frozen, hand-crafted backbone (no parameters) giving features on the ray grid.
 
 A model backbone (model config ``"backbone": {"name": "sift"}``); not the pipeline's pycolmap SIFT
-features (``rayinit run --features sift``, ``rayinit.stages.features``) nor the OpenCV SIFT matches that
+features (``rayinit run --features sift``, ``rayinit.stages.sfm.features``) nor the OpenCV SIFT matches that
 check cameras against images (``rayinit.epipolar.opencv_sift_matches``).
 
 At every cell centre of the g x g grid and for every support width in ``scales`` (in cells; OpenCV's

@@ -50,13 +50,13 @@ import hashlib
 import logging
 import os
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageOps
 from tqdm import tqdm
 
+from rayinit.image_set import DEFAULT_FOCAL, ImageSet, InputImage, to_rgb
 from rayinit.io.atomic import FULL_ERRNOS, DiskFull
 from rayinit.io.bboxes import read_bboxes
 
@@ -69,7 +69,6 @@ EXIF_IFD, FOCAL_35MM, MAKE, MODEL = 0x8769, 0xA405, 0x010F, 0x0110
 # 35 mm equivalent focal lengths (mm) rayinit takes as a prior: 10 mm is a fisheye's, 1000 mm a long
 # telephoto's; a tag outside (0, 65535, a 2000 mm "equivalent" of a mis-set writer) is ignored, named
 EXIF_FOCAL_RANGE_MM = (10.0, 1000.0)
-DEFAULT_FOCAL = 1.2  # COLMAP's focal prior without EXIF, times the longer side
 CAMERA_MODES = ("auto", "shared", "per-image")
 MIN_SIDE = 16  # px, shorter side of a processing copy
 MIN_BOX_SIDE = 4  # px of the stored image, shorter side of an object box (--bboxes)
@@ -92,98 +91,6 @@ confs = {
 
 class Unusable(ValueError):
     """A readable image that cannot be used (too small, uniform)."""
-
-
-@dataclass
-class InputImage:
-    """One usable input image. Sizes are (W, H); ``size`` is the upright original (the pixels poses are
-    reported in), ``work_size`` the processing copy at ``work``; ``box`` an object box in work pixels."""
-
-    name: str
-    source: Path
-    size: tuple[int, int]
-    orientation: int
-    work: Path
-    work_size: tuple[int, int]
-    mode: str
-    box: np.ndarray | None = None
-    focal_35mm: float | None = None  # EXIF FocalLengthIn35mmFilm (mm) within EXIF_FOCAL_RANGE_MM, else None
-    make: str | None = None  # EXIF make and model (grouping into cameras)
-    model: str | None = None
-    exif_note: str | None = None  # why a focal tag the file has is not used
-    camera: int = 0  # the camera group (group_cameras)
-
-    @property
-    def exif_focal(self) -> float | None:
-        """Focal length in work pixels from the EXIF 35 mm equivalent (36 mm along the longer side)."""
-        return None if not self.focal_35mm else self.focal_35mm / 36.0 * max(self.work_size)
-
-    @property
-    def prior_focal(self) -> float:
-        """The focal prior in work pixels: the EXIF focal, else DEFAULT_FOCAL x the longer side."""
-        return self.exif_focal or DEFAULT_FOCAL * max(self.work_size)
-
-    @property
-    def focal_prior(self) -> str:
-        """Where ``prior_focal`` comes from: "exif" or "default"."""
-        return "exif" if self.focal_35mm else "default"
-
-    @property
-    def work_name(self) -> str:
-        """The processing copy's file name (the image name in the COLMAP database)."""
-        return self.work.name
-
-    @property
-    def scale(self) -> np.ndarray:
-        """(sx, sy): original pixels per processing pixel; K_original = diag(sx, sy, 1) K_work."""
-        return np.array([self.size[0] / self.work_size[0], self.size[1] / self.work_size[1]])
-
-    @property
-    def rotated(self) -> bool:
-        return self.orientation not in (0, 1)
-
-
-@dataclass
-class ImageSet:
-    """The usable images of a folder, in sorted name order, plus what was skipped and why."""
-
-    images: list[InputImage]
-    root: Path
-    work_dir: Path
-    skipped: list[dict] = field(default_factory=list)
-    warnings: list[str] = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return len(self.images)
-
-    def __getitem__(self, i: int) -> InputImage:
-        return self.images[i]
-
-    def __iter__(self):
-        return iter(self.images)
-
-    @property
-    def names(self) -> list[str]:
-        return [im.name for im in self.images]
-
-    @property
-    def work_names(self) -> list[str]:
-        return [im.work_name for im in self.images]
-
-    def index(self, work_name: str) -> int:
-        """Index of the image whose processing copy is ``work_name`` (a COLMAP database name)."""
-        return self.work_names.index(work_name)
-
-    @property
-    def cameras(self) -> list[int]:
-        """The camera group of every image (``group_cameras``)."""
-        return [im.camera for im in self.images]
-
-    @property
-    def boxes(self) -> list[np.ndarray | None] | None:
-        """Object boxes in work pixels (None where unknown), or None if no image has one."""
-        boxes = [im.box for im in self.images]
-        return boxes if any(b is not None for b in boxes) else None
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -282,21 +189,6 @@ def _orientation(img: Image.Image) -> int:
     return value if 1 <= value <= 8 else 1
 
 
-def to_rgb(img: Image.Image) -> Image.Image:
-    """8-bit RGB; transparency composited on white, 16-bit / float grey scaled to 0..255."""
-    if img.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
-        a = np.asarray(img, dtype=np.float64)
-        hi = a.max() if a.size and a.max() > 255 else 255.0
-        img = Image.fromarray(np.clip(a * (255.0 / max(hi, 1.0)), 0, 255).astype(np.uint8), "L")
-    if img.mode == "P":
-        img = img.convert("RGBA" if "transparency" in img.info else "RGB")
-    if img.mode in ("RGBA", "LA", "PA", "RGBa"):
-        rgba = img.convert("RGBA")
-        white = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
-        return Image.alpha_composite(white, rgba).convert("RGB")
-    return img.convert("RGB")
-
-
 # ----------------------------------------------------------------------------------------------------
 # the stage
 
@@ -335,15 +227,6 @@ def file_digest(path: Path) -> str:
     """SHA-1 of a file, read in chunks (memory does not grow with the file)."""
     with open(path, "rb") as f:
         return hashlib.file_digest(f, "sha1").hexdigest()
-
-
-def plain_8bit(path: Path) -> bool:
-    """True if the image file decodes as 8-bit RGB, L or RGBA, as nerfstudio's and gsplat's loaders
-    expect (CMYK, palette, 16-bit, LA, ... do not)."""
-    with Image.open(path) as img:
-        args = img.tile[0].args if img.tile else ""
-        rawmode = args[0] if isinstance(args, tuple) and args else args  # 'RGB;16B': a 16-bit PNG
-        return img.mode in ("RGB", "L", "RGBA") and "16" not in str(rawmode)
 
 
 def _load_one(path: Path, work_dir: Path, conf: dict, index: int) -> InputImage:

@@ -5,7 +5,7 @@ The recipe, in order:
 
 1. ``prepare_database``: a copy of the matching database whose cameras hold the current intrinsics
    (PINHOLE for predicted ones, the SfM camera for registered ones, focal marked as a prior), matches
-   re-verified under them and screened as the features stage screens them (``features.screen_pairs``:
+   re-verified under them and screened as the features stage screens them (``verification.screen_pairs``:
    a pair no better than chance, or showing the same view, is not support), then weak two-view
    geometries deleted (< ``min_inliers`` inliers, or a
    configuration in ``drop_configs``, e.g. UNCALIBRATED: the intrinsics do not explain the matches),
@@ -31,8 +31,9 @@ The recipe, in order:
    Accepting by "reprojection error went down" is not used: BA lowers it also when it fails.
 4. A last triangulation at the final poses (thresholds of the last round, no BA) gives the points,
    the observations and the reprojection errors reported per image, and the evidence
-   ``rayinit.stages.confidence`` grades: per refined image ``inliers_to_fixed``, its points that a fixed image
-   also sees; for the reference, ``inliers_to_refined``, its points that an anchored refined image sees.
+   ``rayinit.stages.export.confidence`` grades: per refined image ``inliers_to_fixed``, its points that a
+   fixed image also sees; for the reference, ``inliers_to_refined``, its points that an anchored refined
+   image sees.
 """
 
 from __future__ import annotations
@@ -46,14 +47,14 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from rayinit import verification
+from rayinit.database import strong_inliers
+from rayinit.image_set import ImageSet
 from rayinit.io.colmap import colmap_camera
 from rayinit.metrics import rotation_angle_deg
+from rayinit.similarity import fit_similarity
 from rayinit.solution import Solution, linked_components, set_points, shared_points
-from rayinit.stages import features
-from rayinit.stages.align import fit_similarity
-from rayinit.stages.fallback import GUIDE, Starts, pair_inliers
-from rayinit.stages.images import ImageSet
-from rayinit.stages.matches import strong_inliers
+from rayinit.support import GUIDE, Starts, pair_inliers
 
 log = logging.getLogger("rayinit")
 
@@ -85,7 +86,7 @@ def _config_name(geometry) -> str:
 def prepare_database(conf: dict, source: str | os.PathLike, database: str | os.PathLike,
                      solution: Solution, image_set: ImageSet, screening: dict | None = None) -> dict:
     """Copy ``source`` to ``database`` with the solution's intrinsics in its cameras (prior focal), re-run
-    geometric verification under them, screen the pairs by ``screening`` (``features.screen_pairs``; the
+    geometric verification under them, screen the pairs by ``screening`` (``verification.screen_pairs``; the
     rule ``source`` was screened by) and delete the weak two-view geometries. Returns counts."""
     conf = {**confs["default"], **conf}
     database = Path(database)
@@ -102,17 +103,12 @@ def prepare_database(conf: dict, source: str | os.PathLike, database: str | os.P
             camera = colmap_camera(solution.K[i], solution.dist[i], image_set[i].work_size, camera_id)
             camera.has_prior_focal_length = True
             db.update_camera(camera)
-        db.clear_two_view_geometries()
     finally:
         db.close()
-    verifier = pycolmap.GeometricVerifierOptions()
-    verifier.num_threads = conf["num_threads"]
-    geometry = pycolmap.TwoViewGeometryOptions()
-    geometry.ransac.random_seed = conf.get("seed", 0)
-    geometry.compute_relative_pose = True
-    pycolmap.geometric_verification(str(database), verifier_options=verifier,
-                                    two_view_geometry_options=geometry)
-    features.screen_pairs(database, image_set, screening, quiet=True)  # chance, the same view: no support
+    # pycolmap's default two-view options, with each pair's relative pose (``_disagreement``)
+    verification.verify({"num_threads": conf["num_threads"], "seed": conf.get("seed", 0),
+                         "two_view": {"compute_relative_pose": True}}, database)
+    verification.screen_pairs(database, image_set, screening, quiet=True)  # chance, the same view: no support
     db = pycolmap.Database.open(str(database))
     kept, dropped, contradicting = 0, 0, 0
     try:

@@ -19,7 +19,7 @@ OUT_DIR holds
   keypoints of the processing copies scaled to the original pixels, tracks of the final points.
 - ``points3D.ply``: the sparse points with colours (only written when there are points).
 - ``report.json``: per image (every one, written or not) name, source, ``confidence`` (level and its
-  numbers, ``rayinit.stages.confidence``), ``written``, pose, intrinsics, ``camera`` (its camera group)
+  numbers, ``rayinit.stages.export.confidence``), ``written``, pose, intrinsics, ``camera`` (its camera group)
   and ``focal_prior`` (where its camera's focal started from), reprojection error (original pixels),
   observations; ``cameras``: which images share a camera; ``outcome`` (``confidence.outcome``: poses
   posed, supported and written, ``no_pose_supported`` and the ``exit_code`` that says it, with a line in
@@ -51,13 +51,13 @@ import pycolmap
 from PIL import Image, ImageOps
 
 from rayinit import drawing
+from rayinit.image_set import ImageSet, plain_8bit, to_rgb
 from rayinit.io import atomic_output, check_writable, write_transforms
 from rayinit.io.colmap import cameras_to_reconstruction, colmap_camera, write_checked
 from rayinit.io.nerfstudio import json_default
 from rayinit.scene import Cameras, Scene
 from rayinit.solution import Solution
-from rayinit.stages import confidence
-from rayinit.stages.images import ImageSet, plain_8bit, to_rgb
+from rayinit.stages.export import confidence
 
 log = logging.getLogger("rayinit")
 
@@ -87,7 +87,7 @@ def original_cameras(solution: Solution, image_set: ImageSet, index: np.ndarray)
 
 def _save_upright(src: Path, dst: Path, quality: int) -> None:
     """Re-encode ``src`` upright (EXIF orientation applied, tag dropped) as 8-bit RGB / L / RGBA in its own
-    format (other modes converted as the processing copies: ``images.to_rgb``)."""
+    format (other modes converted as the processing copies: ``rayinit.image_set.to_rgb``)."""
     with Image.open(src) as img:
         out = ImageOps.exif_transpose(img)
         if not plain_8bit(src):

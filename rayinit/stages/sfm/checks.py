@@ -65,6 +65,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pycolmap
 
+from rayinit import two_view
+from rayinit.database import PairMatches
+from rayinit.image_set import ImageSet
 from rayinit.metrics import rotation_angle_deg
 from rayinit.solution import (
     NONE,
@@ -73,9 +76,6 @@ from rayinit.solution import (
     reconstruction_stats,
     solution_from_reconstruction,
 )
-from rayinit.stages import two_view
-from rayinit.stages.images import ImageSet
-from rayinit.stages.matches import PairMatches
 
 _SIFT = {
     "min_observations": 20, "max_reprojection_px": 2.0, "min_in_front": 0.99, "min_tri_angle_deg": 2.0,
@@ -102,7 +102,7 @@ _SIFT = {
     "focal_ratio_default": (0.25, 3.0), "focal_ratio_exif": (0.5, 2.0), "max_principal_offset": 0.2,
     "max_distortion": 1.0,
 }
-# by name, as a features conf names them (rayinit.stages.features: its "checks"; "default" where it names
+# by name, as a features conf names them (rayinit.stages.sfm.features: its "checks"; "default" where it names
 # none: for_features). XFeat + LighterGlue
 # matches 3-10 times as many points as SIFT: two images count as linked where they share 50 3-D points
 # (the rest as for SIFT; on its training evidence: rot@15 42.7 vs 45.6 %, wrong 6.3 vs 22.0 % of posed

@@ -1,7 +1,7 @@
 """Stage 5a: confidence per image, the evidence that placed its pose as one of five levels (strongest
 first), and which images ``--unsupported`` writes (``main``).
 
-- ``sfm``: registered by SfM and passed the checks of ``rayinit.stages.sfm_checks``; the record names the
+- ``sfm``: registered by SfM and passed the checks of ``rayinit.stages.sfm.checks``; the record names the
   ``strategy`` that posed it and the ``checks`` it passed (None where SfM ran without checks).
 - ``refined``: the prediction bundle-adjusted on the matches (source "rays+ba") and linked to the fixed
   images (SfM-posed, or the reference) through shared points (``anchored`` True); ``inliers_to_fixed``

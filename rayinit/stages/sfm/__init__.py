@@ -1,15 +1,15 @@
 """Stage 2b: structure from motion with pycolmap on the database of the features stage
-(``rayinit.stages.features``).
+(``rayinit.stages.sfm.features``).
 
 CPU only, ``num_threads`` threads (2 on the target machine), pycolmap logging quiet (errors only).
-``features`` names the features conf (``rayinit.stages.features.confs``; default ``sift``). One camera per
+``features`` names the features conf (``rayinit.stages.sfm.features.confs``; default ``sift``). One camera per
 camera group of the image set (``rayinit.stages.images.group_cameras``: images from one camera share
 it in every mapper), model ``SIMPLE_RADIAL``, focal prior from the EXIF 35 mm equivalent of the input
 file where rayinit's reader accepts it (also for rotated / downscaled processing copies), else COLMAP's
 1.2 x the longer side, given to pycolmap explicitly. The largest model is kept; ``SfMResult.complete``
 tells whether it holds every image (registered and passing the checks, intrinsics included).
 
-Trust rule: every registered image is checked on its own evidence (``rayinit.stages.sfm_checks``, with the
+Trust rule: every registered image is checked on its own evidence (``rayinit.stages.sfm.checks``, with the
 thresholds of the features conf): an image that fails is treated as unregistered (COLMAP can register
 from two-view geometry alone, or from a degenerate initial pair whose points were all filtered, e.g. a
 static background behind a turntable); with fewer than two trusted images the model counts as failed.
@@ -30,12 +30,13 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from rayinit import pairs
+from rayinit import pairs, verification
+from rayinit.database import guidance_matches, set_priors
+from rayinit.image_set import ImageSet
 from rayinit.solution import Solution
-from rayinit.stages import features, sfm_checks
-from rayinit.stages.features import set_option
-from rayinit.stages.images import ImageSet
-from rayinit.stages.matches import guidance_matches
+from rayinit.stages.sfm import checks as sfm_checks
+from rayinit.stages.sfm import features
+from rayinit.verification import set_option
 
 log = logging.getLogger("rayinit")
 
@@ -66,7 +67,7 @@ _BASE = {"camera_model": "SIMPLE_RADIAL", "num_threads": 2, "seed": 0,
          # two-view verification: 10 inliers keep the pairs few-view strategies need; the default
          # strategies still ignore pairs under their own min_num_matches (15)
          "two_view": {"min_num_inliers": 10},
-         # checks: the rayinit.stages.sfm_checks conf (None: the one of the features conf,
+         # checks: the rayinit.stages.sfm.checks conf (None: the one of the features conf,
          # sfm_checks.for_features)
          "strategy": "auto", "verify": True, "checks": None,
          "max_image_size": 3200, "first_octave": -1, "features": "sift",
@@ -101,8 +102,8 @@ class SfMResult:
     timings: dict = field(default_factory=dict)
     strategy: str | None = None
     report: dict = field(default_factory=dict)
-    screened: dict = field(default_factory=dict)  # ``features.screen_pairs``: the pairs not used as support
-    screening: dict = field(default_factory=lambda: dict(features.SCREENING))  # the rule that screened them
+    screened: dict = field(default_factory=dict)  # ``verification.screen_pairs``: pairs not support
+    screening: dict = field(default_factory=lambda: dict(verification.SCREENING))  # the rule they met
     cascade: list = field(default_factory=list)  # a cascade's later passes: features, images, pairs, posed
     first: dict | None = None  # a features conf's ``first`` try: its features, images posed, kept, seconds
 
@@ -183,7 +184,7 @@ def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: 
     steps = features.main(conf, image_set, database)
     t0 = time.perf_counter()
     rule = features.screening_rule(conf["features"])
-    screened = features.screen_pairs(database, image_set, rule)
+    screened = verification.screen_pairs(database, image_set, rule)
     # "features" extraction, "matching" (SIFT: with verification), "verification" (learned features)
     timings = {"features": steps.pop("extraction"), **steps, "screening": time.perf_counter() - t0}
     if not mapping:
@@ -252,7 +253,7 @@ def later_passes(conf: dict, image_set: ImageSet, result: SfMResult, work_dir: P
                  len(left), len(image_set), name, len(chosen))
         t0 = time.perf_counter()
         steps = features.stronger_pass(name, conf, image_set, database, chosen)
-        screened = features.screen_pairs(database, image_set, rule)
+        screened = verification.screen_pairs(database, image_set, rule)
         # a later model's own focal on a few views, matched by a second matcher, was 16-39 % off where
         # the fallback's learned focal was within 10 % (BENCHMARKS.md section 13)
         later = map_database({**conf, "fixed_intrinsics": fixed}, image_set, database, work_dir / name)
@@ -279,7 +280,7 @@ def _hold_focal(database: Path, image_set: ImageSet, held_focal: HeldFocal | Non
         focals, source = np.array([im.prior_focal for im in image_set]), "prior"
     # marked as known focals either way: the global mapper re-estimates a focal without a prior (its view
     # graph calibration) even where bundle adjustment holds it
-    features.set_priors(database, image_set, focals)
+    set_priors(database, image_set, focals)
     log.info("[sfm] the later pass holds each camera's focal at the %s one (%s px)", source,
              ", ".join(f"{f:.0f}" for f in dict.fromkeys(np.round(focals))))
     return source
@@ -378,9 +379,9 @@ def _focal_retry(conf: dict, image_set: ImageSet, work: Path, held_focal: HeldFo
     database = folder / "database.db"
     shutil.copyfile(result.database, database)
     t0 = time.perf_counter()
-    features.set_priors(database, plain)
-    features.verify({**confs["default"], **conf}, database)
-    screened = features.screen_pairs(database, plain, result.screening, quiet=True)
+    set_priors(database, plain)
+    verification.verify({**confs["default"], **conf}, database)
+    screened = verification.screen_pairs(database, plain, result.screening, quiet=True)
     timings = {**result.timings, "verification_no_exif": time.perf_counter() - t0}
     retry = dataclasses.replace(map_database(conf, plain, database, folder, timings), screened=screened,
                                 screening=result.screening)

@@ -1,9 +1,9 @@
 """Stage 3: the learned fallback, for the images SfM did not pose (every image in ``--mode rays``).
 
-Reads the image set (stage 1), the matching database (stage 2a; in ``--mode rays`` this stage runs the
-features stage itself where the matches are needed) and the SfM result (2b, or None). Writes
-``Starts``: the candidate solutions stage 4 refines and chooses from, each with the matches' support
-of its predicted images. In order:
+Reads the image set (stage 1), the matching database and the SfM solution (stage 2, or None; in
+``--mode rays`` the recipe runs the features alone where the matches are needed: ``needs_matches``).
+Writes ``Starts`` (``rayinit.support``): the candidate solutions stage 4 refines and chooses from, each
+with the matches' support of its predicted images. In order:
 
 1. ``predict``: the ray model's cameras for every image (world-to-camera OpenCV in the model's
    normalised world, K in processing pixels), steered by the guidance matches (``rayinit.guidance``:
@@ -17,7 +17,7 @@ of its predicted images. In order:
    matches), with partial SfM guided once more in the SfM world with the SfM cameras fixed
    (``anchored_guidance``: a predicted camera takes that pose only where the matches then support
    it); "two-view", the cameras chained from the strong verified pairs' own relative poses
-   (``rayinit.stages.two_view``), then the final guidance pass.
+   (``rayinit.two_view``), then the final guidance pass.
 
 A predicted image is supported by the matches where at least ``min_inliers`` of its guidance matches,
 and ``min_share`` of them, lie within ``inlier_px`` (Sampson, processing pixels) of the epipolar lines
@@ -29,16 +29,16 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from rayinit.epipolar import fundamental_matrix, sampson_distances
+from rayinit import two_view, verification
+from rayinit.database import PairMatches, by_pair, guidance_matches, verified_matches
+from rayinit.image_set import ImageSet
 from rayinit.solution import Solution
-from rayinit.stages import align, features, sfm, two_view
-from rayinit.stages.images import ImageSet
-from rayinit.stages.matches import PairMatches, by_pair, guidance_matches, verified_matches
+from rayinit.stages.fallback import align
+from rayinit.support import GUIDE, Starts, match_consistency, pair_inlier_masks
 
 log = logging.getLogger("rayinit")
 
@@ -49,17 +49,10 @@ GUIDANCE = {"final": {"sampler": None, "final": "default"},
             "sampler": {"sampler": "sampler", "final": "default"},
             "off": {"sampler": None, "final": None}}
 GUIDANCE_NAMES = tuple(GUIDANCE)
-# which matches guide the prediction (rayinit.stages.matches) and when a guided image counts as
-# supported: at least min_inliers of its matches, and min_share of them, within inlier_px (Sampson,
-# processing pixels) of the guided cameras' epipolar lines (a share, as a turn about the baseline's
-# normal keeps many matches on their lines); stage 4 replaces the first start by another only where its
-# refined cameras put at least min_gain more matches within inlier_px and support one of its images
-GUIDE = {"min_verified": 15, "min_putative": 8, "max_per_pair": 400, "min_inliers": 30, "min_share": 0.5,
-         "inlier_px": 2.0, "min_gain": 30}
 
 confs = {
     "default": {"predict": {"steps": 10}, "guide": GUIDE, "align": align.confs["default"],
-                "matches": sfm.confs["matches_only"], "model": "default", "method": "diffusion",
+                "model": "default", "method": "diffusion",
                 "samples": 1, "device": "cpu", "seed": 0, "guidance": "final",
                 # whether stage 4 refines: then the matches are needed even without guidance
                 "refine": True,
@@ -70,20 +63,6 @@ confs = {
 
 class PredictionFailed(ValueError):
     """The learned prediction raised (e.g. degenerate rays): the run stops with this one line."""
-
-
-@dataclass
-class Starts:
-    """Stage 3's output: the candidate solutions in order (the first stays unless stage 4 finds another
-    clearly better), per candidate the support of its predicted images (``guided_support``), the
-    guidance matches and the matching database (None: no matches)."""
-
-    candidates: dict[str, Solution]
-    supports: dict[str, dict[int, dict]]
-    pairs: list[PairMatches]
-    database: Path | None
-    verified_pairs: int
-    screening: dict = field(default_factory=lambda: dict(features.SCREENING))  # the database's pair rule
 
 
 def predict(image_set: ImageSet, model: str = "default", method: str = "diffusion", samples: int = 1,
@@ -132,20 +111,19 @@ def is_guided(name: str) -> bool:
     return any(value is not None for value in GUIDANCE[name].values())
 
 
-def main(conf: dict, image_set: ImageSet, result: sfm.SfMResult | None, work: Path, report: dict,
-         timings: dict) -> Starts:
-    """The stage (module docstring): ``result`` the SfM stage's (None in ``--mode rays``); ``work`` the
-    run's work folder; ``report`` and ``timings`` get this stage's records."""
+def main(conf: dict, image_set: ImageSet, sfm: Solution | None, database: Path | None,
+         screening: dict | None, report: dict, timings: dict) -> Starts:
+    """The stage (module docstring): ``sfm`` the SfM stage's solution (None in ``--mode rays``),
+    ``database`` the matching database (None: no matches), ``screening`` the rule its pairs were screened
+    by (None: ``verification.SCREENING``); ``report`` and ``timings`` get this stage's records."""
     conf = {**confs["default"], **conf}
-    matched = _matched(conf, image_set, result, work, timings)
-    database = matched.database if matched is not None else None
-    screening = matched.screening if matched is not None else dict(features.SCREENING)
+    screening = dict(verification.SCREENING) if screening is None else screening
     conf = {**conf, "guide": {**conf["guide"], "screening": screening}}  # guided support: the pairs' rule
     g = conf["guide"]
     guided = is_guided(conf["guidance"])
     pairs = guidance_matches(database, image_set, g["min_verified"], g["min_putative"], g["max_per_pair"],
                              conf["seed"]) if database is not None and guided else []
-    registered = result.n_registered if result is not None else 0
+    registered = int(sfm.posed.sum()) if sfm is not None else 0
     predictions = _predict(conf, image_set, pairs, registered, timings)
     matches = verified_matches(database, image_set, conf["sample_min_inliers"]) if database else []
     chosen, consistency = select_sample(predictions, matches)
@@ -168,8 +146,8 @@ def main(conf: dict, image_set: ImageSet, result: sfm.SfMResult | None, work: Pa
     elif len(predictions) > 1 and matches:
         log.info("[rays] sample %d of %d is the most consistent with the matches (median Sampson %.2f px)",
                  chosen, len(predictions), consistency[chosen])
-    sfm_solution = result.solution if result is not None and registered >= 2 else None
-    if result is not None and registered < 2:
+    sfm_solution = sfm if sfm is not None and registered >= 2 else None
+    if sfm is not None and registered < 2:
         log.info("[rays] SfM registered no model: the learned prediction alone")
     solution = align.merge(conf["align"], predictions[chosen], image_set, sfm_solution)
     report["alignment"] = solution.info["merge"]["alignment"]
@@ -178,21 +156,11 @@ def main(conf: dict, image_set: ImageSet, result: sfm.SfMResult | None, work: Pa
     return dataclasses.replace(starts, database=database, verified_pairs=len(matches), screening=screening)
 
 
-def _matched(conf: dict, image_set: ImageSet, result: sfm.SfMResult | None, work: Path, timings: dict
-             ) -> sfm.SfMResult | None:
-    """The SfM stage's result (its matching database); without one (``--mode rays``) the features stage's,
-    where the guidance, several samples or the refinement need matches (else None)."""
-    if result is not None:
-        return result
-    guided = is_guided(conf["guidance"])
-    if not (conf["refine"] or conf["samples"] > 1 or guided):
-        return None
-    log.info("[features] %s features, matching every pair (for guidance / refinement) ...",
-             conf["matches"]["features"])
-    t0 = time.perf_counter()
-    matched = sfm.main(conf["matches"], image_set, work / "sfm", mapping=False)
-    timings["features"] = time.perf_counter() - t0
-    return matched
+def needs_matches(conf: dict) -> bool:
+    """Whether the stage with ``conf`` reads matches where SfM gave none (``--mode rays``): for the
+    guidance, several samples or the refinement."""
+    conf = {**confs["default"], **conf}
+    return bool(conf["refine"] or conf["samples"] > 1 or is_guided(conf["guidance"]))
 
 
 def _predict(conf: dict, image_set: ImageSet, pairs: list[PairMatches], registered: int, timings: dict
@@ -244,18 +212,6 @@ def _starts(conf: dict, prediction: dict, solution: Solution, support: dict, pai
             supports["two-view"] = guided_support({"R": chained.R, "t": chained.t, "K": chained.K}, pairs,
                                                   image_set, g)
     return Starts(candidates, supports, pairs, None, 0)
-
-
-def match_consistency(matches: list, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> float:
-    """World-to-camera OpenCV (R, t), K (work pixels) of all images -> the median over pairs of the median
-    Sampson distance (px) of their verified matches (``matches.verified_matches``); inf without
-    matches."""
-    per_pair = []
-    for i, j, x_i, x_j in matches:
-        F = fundamental_matrix(K[i], R[i], t[i], K[j], R[j], t[j])
-        if np.isfinite(F).all():
-            per_pair.append(float(np.median(sampson_distances(F, x_i, x_j))))
-    return float(np.median(per_pair)) if per_pair else float("inf")
 
 
 def select_sample(predictions: list[dict], matches: list) -> tuple[int, list[float]]:
@@ -326,42 +282,23 @@ def support_record(support: dict[int, dict], image_set: ImageSet) -> dict:
             "inlier_share": {image_set[i].name: s["share"] for i, s in support.items()}}
 
 
-def pair_inliers(R: np.ndarray, t: np.ndarray, K: np.ndarray, pairs: list[PairMatches], inlier_px: float
-                 ) -> list[int]:
-    """World-to-camera OpenCV cameras R, t with K in processing pixels -> per guidance pair, its matches
-    within ``inlier_px`` (Sampson, processing pixels) of their epipolar lines."""
-    return [int(m.sum()) for m in pair_inlier_masks(R, t, K, pairs, inlier_px)]
-
-
-def pair_inlier_masks(R: np.ndarray, t: np.ndarray, K: np.ndarray, pairs: list[PairMatches],
-                      inlier_px: float) -> list[np.ndarray]:
-    """``pair_inliers`` as a mask over each pair's matches (world-to-camera OpenCV R, t; K in processing
-    pixels)."""
-    out = []
-    for p in pairs:
-        F = fundamental_matrix(K[p.i], R[p.i], t[p.i], K[p.j], R[p.j], t[p.j])
-        out.append(sampson_distances(F, p.points_i, p.points_j) < inlier_px if np.isfinite(F).all()
-                   else np.zeros(len(p), dtype=bool))
-    return out
-
-
 def guided_support(prediction: dict, pairs: list[PairMatches], image_set: ImageSet, g: dict
                    ) -> dict[int, dict]:
     """World-to-camera OpenCV cameras (``prediction`` R, t; K in processing pixels) -> per image with
     guidance matches: its energy (``energy_per_image``), how many of its matches lie within
     ``inlier_px`` (Sampson, processing pixels) of the epipolar lines, and whether that is at least
     ``min_inliers`` and ``min_share`` of its matches (a pose the matches support). A pair's matches
-    count only where chance would not put as many on the lines (``features.pair_verdict`` by the rule
+    count only where chance would not put as many on the lines (``verification.pair_verdict`` by the rule
     ``g["screening"]`` the pairs were screened with, at ``inlier_px``: matches bunched in a corner, a
     learned matcher on images that share nothing)."""
     inliers = dict.fromkeys(range(len(image_set)), 0)
     total = dict.fromkeys(range(len(image_set)), 0)
     seen = set()
-    rule = {**g.get("screening", features.SCREENING), "threshold_px": g["inlier_px"]}
+    rule = {**g.get("screening", verification.SCREENING), "threshold_px": g["inlier_px"]}
     for p, mask in zip(pairs, pair_inlier_masks(prediction["R"], prediction["t"], prediction["K"], pairs,
                                                 g["inlier_px"]), strict=True):
         good = int(mask.sum())
-        if good and features.pair_verdict(
+        if good and verification.pair_verdict(
                 rule, len(p), good, "CALIBRATED", image_set[p.i].work_size, image_set[p.j].work_size,
                 np.ptp(p.points_i[mask], 0), np.ptp(p.points_j[mask], 0), None) is not None:
             good = 0

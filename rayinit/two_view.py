@@ -1,7 +1,9 @@
-"""Stage 2b: relative poses of image pairs from their verified matches, chained into a start for the cameras.
+"""Relative poses of image pairs from their verified matches, chained into a start for the cameras: the
+SfM checks' two-view evidence (``rayinit.stages.sfm.checks``) and the fallback's two-view start
+(``rayinit.stages.fallback``).
 
 Conventions: world-to-camera OpenCV poses (``X_cam = R X + t``), ``K`` in pixels of the processing
-copies, pixels with the top-left pixel's centre at (0.5, 0.5) (as ``rayinit.stages.matches``). A relative pose
+copies, pixels with the top-left pixel's centre at (0.5, 0.5) (as ``rayinit.database``). A relative pose
 (i, j) maps camera i's frame to camera j's: ``X_j = R_ji X_i + t_ji``, |t_ji| = 1.
 
 Why: the learned prior is at chance (BENCHMARKS section 5), and from a start at chance neither the
@@ -23,7 +25,7 @@ import numpy as np
 import pycolmap
 
 from rayinit.conventions import camera_centers, nearest_rotation, world_to_camera_from_centers
-from rayinit.stages.matches import PairMatches
+from rayinit.database import PairMatches
 
 __all__ = ["RelativePose", "chain", "confs", "relative_poses"]
 

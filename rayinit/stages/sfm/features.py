@@ -24,13 +24,13 @@ neighbours of their strongest descriptors), so the time grows with N, not N^2. S
 
 Every conf writes the same database: one camera per camera group of the image set
 (``rayinit.stages.images.group_cameras``; model ``camera_model``), each given rayinit's focal prior
-explicitly (``set_priors``: the EXIF focal, else COLMAP's 1.2 x the longer side; principal point at the
-centre; no distortion), so pycolmap never reads a prior from EXIF itself; keypoints in pixels of the
-processing copies with COLMAP's convention (top-left pixel centre at (0.5, 0.5)), raw matches of each
-matched pair, then pycolmap's own two-view verification with the SfM conf's ``two_view`` options. Learned
-extraction runs on a copy whose longer side is the conf's ``max_size`` (never upscaled); models load
-once per process and run in inference mode on ``num_threads`` torch threads. Nothing is downloaded:
-weights come from the installed wheels.
+explicitly (``rayinit.database.set_priors``: the EXIF focal, else COLMAP's 1.2 x the longer side;
+principal point at the centre; no distortion), so pycolmap never reads a prior from EXIF itself;
+keypoints in pixels of the processing copies with COLMAP's convention (top-left pixel centre at (0.5,
+0.5)), raw matches of each matched pair, then pycolmap's own two-view verification with the SfM conf's
+``two_view`` options (``rayinit.verification``). Learned extraction runs on a copy whose longer side is
+the conf's ``max_size`` (never upscaled); models load once per process and run in inference mode on
+``num_threads`` torch threads. Nothing is downloaded: weights come from the installed wheels.
 """
 
 from __future__ import annotations
@@ -38,7 +38,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import math
 import os
 import time
 from pathlib import Path
@@ -46,9 +45,9 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from rayinit import extractors, matchers, pairs
-from rayinit.stages.images import ImageSet
-from rayinit.stages.matches import UNINFORMATIVE, read
+from rayinit import extractors, matchers, pairs, verification
+from rayinit.database import append_features, create_database, read, write_features
+from rayinit.image_set import ImageSet
 
 log = logging.getLogger("rayinit")
 
@@ -64,7 +63,7 @@ confs: dict[str, dict] = {
                           # tuned on the training split (BENCHMARKS.md section 11): keeps every right pair
                           # (the worst at -26), drops 56 of the 58 verified pairs of unrelated scenes
                           "screening": {"max_log10_nfa": -20.0},
-                          "checks": "xfeat-lighterglue"},  # rayinit.stages.sfm_checks.confs
+                          "checks": "xfeat-lighterglue"},  # rayinit.stages.sfm.checks.confs
     "xfeat-mnn": {"extractor": {"name": "xfeat", "max_keypoints": 4096},
                   "matcher": {"name": "mnn", "min_cossim": 0.82}, "max_size": 1024},
     "aliked-lightglue": {"extractor": {"name": "aliked", "model_name": "aliked-n16", "max_keypoints": 2048},
@@ -93,7 +92,7 @@ NAMES = tuple(confs)
 # (with the pairs of rayinit.pairs LighterGlue still took 2.46x SIFT's time at N = 32; dense sets are
 # where SIFT already poses every image)
 DEFAULT, DEFAULT_ABOVE, LEARNED_UP_TO = "cascade", "sift", 12
-HELP = ("local features and matcher of the image pairs (rayinit.stages.features): sift (pycolmap SIFT), "
+HELP = ("local features and matcher of the image pairs (rayinit.stages.sfm.features): sift (pycolmap SIFT), "
         "xfeat-lighterglue, xfeat-mnn (XFeat with LighterGlue or mutual nearest neighbours), "
         "aliked-lightglue, disk-lightglue, aliked-lightglue-640 (ALIKED or DISK with LightGlue, on kornia; "
         "slower: README, 'Which features'), cascade (xfeat-lighterglue, then aliked-lightglue-640 on the "
@@ -146,7 +145,7 @@ def verified(conf: dict, database: str | os.PathLike) -> dict[str, float]:
     ("matching"), or the verification of a learned conf's raw matches ("verification")."""
     t0 = time.perf_counter()
     if _learned(conf):
-        verify(conf, database)
+        verification.verify(conf, database)
         return {"verification": time.perf_counter() - t0}
     match_sift(conf, database)
     return {"matching": time.perf_counter() - t0}
@@ -183,219 +182,21 @@ def match_sift(conf: dict, database: str | os.PathLike) -> None:
     """Exhaustive SIFT matching with geometric verification (two-view geometries) in ``database``."""
     options = pycolmap.FeatureMatchingOptions()
     options.num_threads = conf["num_threads"]
-    pycolmap.match_exhaustive(database, matching_options=options, verification_options=_two_view(conf),
+    pycolmap.match_exhaustive(database, matching_options=options,
+                              verification_options=verification.two_view_options(conf),
                               device=pycolmap.Device.cpu)
 
 
-def set_priors(database: str | os.PathLike, image_set: ImageSet, focals: np.ndarray | None = None) -> None:
-    """Every database camera set to rayinit's prior of its images (``InputImage.prior_focal``: the EXIF
-    focal, else 1.2 x the longer side; principal point at the centre, no distortion), with
-    ``has_prior_focal_length`` where the focal comes from EXIF: what pycolmap read from a file's EXIF
-    itself is replaced. ``focals`` (per image of ``image_set``, work pixels) replace the priors' focal
-    (marked as a prior)."""
-    db = pycolmap.Database.open(str(database))
-    try:
-        done = set()
-        for im in db.read_all_images():
-            if im.name not in image_set.work_names or im.camera_id in done:
-                continue
-            done.add(im.camera_id)
-            k = image_set.index(im.name)
-            image = image_set[k]
-            camera = db.read_camera(im.camera_id)
-            params = np.zeros(len(camera.params), dtype=np.float64)
-            params[list(camera.focal_length_idxs())] = image.prior_focal if focals is None else focals[k]
-            params[list(camera.principal_point_idxs())] = (camera.width / 2, camera.height / 2)
-            camera.params = params
-            camera.has_prior_focal_length = image.focal_prior == "exif" or focals is not None
-            db.update_camera(camera)
-    finally:
-        db.close()
-
-
-def set_option(options, key: str, value) -> None:
-    """Set a (dotted, nested) pycolmap option; an unknown name is an error, not silently ignored."""
-    *path, name = key.split(".")
-    for part in path:
-        options = getattr(options, part)
-    if not hasattr(options, name):
-        raise ValueError(f"unknown pycolmap option {key!r} for {type(options).__name__}")
-    setattr(options, name, value)
-
-
-def _two_view(conf: dict) -> pycolmap.TwoViewGeometryOptions:
-    options = pycolmap.TwoViewGeometryOptions()
-    options.ransac.random_seed = conf["seed"]
-    for key, value in conf["two_view"].items():
-        set_option(options, key, value)
-    return options
-
-
 # ----------------------------------------------------------------------------------------------------
-# the database
-
-
-def create_database(conf: dict, image_set: ImageSet, database: str | os.PathLike) -> dict[str, int]:
-    """A new database holding the processing copies of ``image_set`` with one camera per camera group
-    (``InputImage.camera``; model ``conf["camera_model"]``; rayinit's priors, ``set_priors``) and no
-    features. Returns {work name: image id}."""
-    database = Path(database)
-    database.unlink(missing_ok=True)
-    pycolmap.Database.open(str(database)).close()
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = conf["camera_model"]
-    groups: dict[int, list[str]] = {}
-    for im in image_set:
-        groups.setdefault(im.camera, []).append(im.work_name)
-    for names in groups.values():  # pycolmap's SINGLE mode: one camera for the images of one call
-        pycolmap.import_images(str(database), str(image_set.work_dir), camera_mode=pycolmap.CameraMode.SINGLE,
-                               image_names=names, options=reader)
-    set_priors(database, image_set)
-    db = pycolmap.Database.open(str(database))
-    try:
-        return {im.name: im.image_id for im in db.read_all_images()}
-    finally:
-        db.close()
-
-
-def write_features(database: str | os.PathLike, ids: dict[str, int], keypoints: dict[str, np.ndarray],
-                   matches: dict[tuple[str, str], np.ndarray]) -> None:
-    """Keypoints (work pixels, top-left pixel centre at (0.5, 0.5)) per image name and raw matches (M, 2)
-    (rows of the first and the second image's keypoints) per pair of names into ``database`` (pycolmap
-    stores a pair once and swaps the columns where needed)."""
-    db = pycolmap.Database.open(str(database))
-    try:
-        for name, kp in keypoints.items():
-            db.write_keypoints(ids[name], np.ascontiguousarray(kp, dtype=np.float32).reshape(-1, 2))
-        for (a, b), m in matches.items():
-            db.write_matches(ids[a], ids[b], np.ascontiguousarray(m, dtype=np.uint32).reshape(-1, 2))
-    finally:
-        db.close()
-
-
-def verify(conf: dict, database: str | os.PathLike) -> None:
-    """pycolmap's two-view verification of every matched pair, with the SfM conf's ``two_view`` options,
-    threads and seed (replaces earlier two-view geometries)."""
-    db = pycolmap.Database.open(str(database))
-    try:
-        db.clear_two_view_geometries()
-    finally:
-        db.close()
-    verifier = pycolmap.GeometricVerifierOptions()
-    verifier.num_threads = conf["num_threads"]
-    pycolmap.geometric_verification(str(database), verifier_options=verifier,
-                                    two_view_geometry_options=_two_view(conf))
-
-
-# ----------------------------------------------------------------------------------------------------
-# screening the verified pairs: chance and the same view are not support
-
-# A verified pair is kept only where chance would not give it (``pair_verdict``): the a-contrario test
-# of ORSA (Moisan and Stival) on its match count n, inlier count k and the chance p that a match thrown
-# into the inliers' region lands within the verification threshold of its epipolar line (a band, 2 x
-# threshold x the region's diagonal / its area; a disc of the threshold for a homography), over every
-# minimal sample: log10 NFA = log10((n - s) C(n, k) C(k, s) p^(k - s)) must stay under ``max_log10_nfa``.
-# The region is the box of the pair's inliers in each image ("inliers"; "image": the whole image), so
-# matches bunched in a corner (a learned matcher on images that share nothing) need many more inliers
-# than matches spread over the scene. ``max_log10_nfa`` 0 is the a-contrario bound (fewer than one false
-# alarm expected): SIFT's value; a learned matcher's conf sets its own (``screening_rule``). A pair whose
-# inliers barely move (median displacement under ``min_motion`` of the image size: two re-encodings or
-# copies of one photo) is the same view: its geometry holds no baseline. Tuned on the training split
-# (benchmarks/pair_screening_tuning.py, BENCHMARKS.md section 11: no right pair moves less than 0.016).
-SCREENING = {"max_log10_nfa": 0.0, "region": "inliers", "min_inlier_ratio": 0.0, "min_motion": 0.005,
-             "threshold_px": 4.0}
-_HOMOGRAPHY = ("PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC")
-
-
-def log10_nfa(n: int, k: int, p: float, sample: int) -> float:
-    """log10 of the number of false alarms of ``k`` inliers among ``n`` matches for a model fitted to
-    ``sample`` of them, each match an inlier by chance with probability ``p``."""
-    if k <= sample or n <= sample:
-        return float("inf")
-    lg = math.lgamma
-    ln = (math.log(n - sample) + lg(n + 1) - lg(k + 1) - lg(n - k + 1) + lg(k + 1) - lg(sample + 1)
-          - lg(k - sample + 1) + (k - sample) * math.log(min(max(p, 1e-12), 1.0)))
-    return ln / math.log(10)
+# the screening rule of a conf (``rayinit.verification``: chance and the same view are not support)
 
 
 def screening_rule(name: str) -> dict:
-    """The screening rule of the features conf ``name``: ``SCREENING`` with the conf's own "screening"
-    values (a learned matcher returns few matches between images that share nothing, and most of them
-    fit some geometry, so it needs a lower ``max_log10_nfa`` than the uniform model gives: tuned per conf,
-    BENCHMARKS.md section 11)."""
-    return {**SCREENING, **spec(name).get("screening", {})}
-
-
-def pair_verdict(rule: dict, n: int, k: int, config: str, size_i, size_j, extent_i, extent_j,
-                 still: float | None) -> str | None:
-    """Why a verified pair is not support ("same view", "chance"), or None where it is (``SCREENING``).
-    Sizes and extents (the inliers' box) are (width, height) in pixels of each processing copy; ``still``
-    the inliers' median displacement in image sizes."""
-    if still is not None and still < rule["min_motion"]:
-        return "same view"
-    if n == 0 or k / n < rule["min_inlier_ratio"]:
-        return "chance"
-    sigma, plane = rule["threshold_px"], config in _HOMOGRAPHY
-    chances = []
-    for size, extent in ((size_i, extent_i), (size_j, extent_j)):
-        w, h = (size if rule["region"] == "image" else np.maximum(extent, 2 * sigma))
-        chances.append(math.pi * sigma**2 / (w * h) if plane else 2 * sigma * math.hypot(w, h) / (w * h))
-    if log10_nfa(n, k, max(chances), 4 if plane else 7) > rule["max_log10_nfa"]:
-        return "chance"
-    return None
-
-
-def screen_pairs(database: str | os.PathLike, image_set: ImageSet, rule: dict | None = None,
-                 quiet: bool = False) -> dict:
-    """Delete the two-view geometry of every verified pair that ``pair_verdict`` rejects (the pair keeps
-    its raw matches), logged unless ``quiet``. Returns {"same_view": [[name, name], ...], "chance":
-    [[name, name, matches, inliers], ...]} (the input files' names)."""
-    rule = {**SCREENING, **(rule or {})}
-    contents = read(database, image_set, putative=True)
-    out: dict[str, list] = {"same_view": [], "chance": []}
-    rejected = []
-    for pair_id, (inliers, config) in contents.verified.items():
-        a, b = pycolmap.pair_id_to_image_pair(pair_id)
-        if config in UNINFORMATIVE or len(inliers) == 0 or a not in contents.index or b not in contents.index:
-            continue
-        i, j = contents.index[a], contents.index[b]
-        pi, pj = contents.keypoints[a][inliers[:, 0]], contents.keypoints[b][inliers[:, 1]]
-        size_i, size_j = np.array(image_set[i].work_size, float), np.array(image_set[j].work_size, float)
-        still = float(np.median(np.linalg.norm(pi / size_i - pj / size_j, axis=1)))
-        n = len(contents.putative.get(pair_id, inliers))
-        why = pair_verdict(rule, n, len(inliers), config, size_i, size_j, np.ptp(pi, 0), np.ptp(pj, 0), still)
-        if why == "same view":
-            out["same_view"].append([image_set[i].name, image_set[j].name])
-        elif why == "chance":
-            out["chance"].append([image_set[i].name, image_set[j].name, n, len(inliers)])
-        if why is not None:
-            rejected.append((a, b))
-    if rejected:
-        db = pycolmap.Database.open(str(database))
-        try:
-            for a, b in rejected:
-                db.delete_two_view_geometry(a, b)
-        finally:
-            db.close()
-    if not quiet:
-        for line in screening_warnings(out):
-            log.warning("%s", line)
-        if out["chance"]:
-            log.info("[features] %d pair(s) verified no better than chance would, not used as support: %s",
-                     len(out["chance"]), ", ".join(f"{a} / {b} ({k} of {n} matches)"
-                                                   for a, b, n, k in out["chance"]))
-    return out
-
-
-def screening_warnings(screened: dict) -> list[str]:
-    """The warning lines of a ``screen_pairs`` record (report.json's "warnings"): the pairs that show the
-    same view (a pair at chance is expected, e.g. two sides of an object: logged, not warned)."""
-    same = screened.get("same_view", [])
-    if not same:
-        return []
-    return [f"{len(same)} pair(s) of images show the same view (their matches do not move: copies or "
-            f"re-encodings of one photo?), no baseline, not used as support: "
-            + ", ".join(f"{a} / {b}" for a, b in same)]
+    """The screening rule of the features conf ``name``: ``verification.SCREENING`` with the conf's own
+    "screening" values (a learned matcher returns few matches between images that share nothing, and most
+    of them fit some geometry, so it needs a lower ``max_log10_nfa`` than the uniform model gives: tuned
+    per conf, BENCHMARKS.md section 11)."""
+    return {**verification.SCREENING, **spec(name).get("screening", {})}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -450,32 +251,15 @@ def stronger_pass(name: str, conf: dict, image_set: ImageSet, database: str | os
                   chosen: list[tuple[int, int]]) -> dict[str, float]:
     """A cascade's later pass: the learned conf ``name`` on the pairs ``chosen`` (indices into
     ``image_set``) added to ``database``: its keypoints appended to each image's, its matches of a pair to
-    the pair's (their rows offset by the keypoints before), then every pair verified again (``verify``,
-    with the SfM conf ``conf``'s options). Returns seconds of its extraction, matching and verification."""
+    the pair's (their rows offset by the keypoints before: ``rayinit.database.append_features``), then
+    every pair verified again (``verification.verify``, with the SfM conf ``conf``'s options). Returns
+    seconds of its extraction, matching and verification."""
     used = sorted({i for pair in chosen for i in pair})
     feats, found, seconds = _features_and_matches(name, conf, image_set, used, lambda _: chosen)
     del seconds["pair_selection"]  # the pairs were given
-    db = pycolmap.Database.open(str(database))
-    try:
-        ids = {im.name: im.image_id for im in db.read_all_images()}
-        iid = {i: ids[image_set[i].work_name] for i in used}
-        offset = {}
-        for i in used:
-            old = db.read_keypoints(iid[i])[:, :2] if db.exists_keypoints(iid[i]) else np.zeros((0, 2))
-            offset[i] = len(old)
-            db.update_keypoints(iid[i], np.ascontiguousarray(np.concatenate(
-                [old, feats[i]["colmap_keypoints"]]), dtype=np.float32))
-        for (i, j), m in found.items():
-            old = np.zeros((0, 2), np.uint32)
-            if db.exists_matches(iid[i], iid[j]):
-                old = np.asarray(db.read_matches(iid[i], iid[j])).reshape(-1, 2)
-                db.delete_matches(iid[i], iid[j])
-            m = np.asarray(m, np.int64).reshape(-1, 2) + [offset[i], offset[j]]
-            db.write_matches(iid[i], iid[j], np.ascontiguousarray(np.concatenate([old, m]), dtype=np.uint32))
-    finally:
-        db.close()
+    append_features(database, image_set, {i: feats[i]["colmap_keypoints"] for i in used}, found)
     t0 = time.perf_counter()
-    verify(conf, database)
+    verification.verify(conf, database)
     return seconds | {"verification": time.perf_counter() - t0}
 
 
