@@ -122,6 +122,28 @@ def read(database: str | os.PathLike, image_set: ImageSet, putative: bool = Fals
     return Contents(index, keypoints, verified, matches)
 
 
+def image_cameras(database: str | os.PathLike, image_set: ImageSet) -> dict[int, tuple[int, pycolmap.Camera]]:
+    """Image id -> (its index in ``image_set``, its camera) for the database's images of ``image_set``, in
+    image id order."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        return {im.image_id: (image_set.index(im.name), db.read_camera(im.camera_id))
+                for im in sorted(db.read_all_images(), key=lambda im: im.image_id)
+                if im.name in image_set.work_names}
+    finally:
+        db.close()
+
+
+def two_view_geometries(database: str | os.PathLike) -> list[tuple[int, int, pycolmap.TwoViewGeometry]]:
+    """(image id, image id, their two-view geometry) of every verified pair of ``database``, in its order."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        ids, geometries = db.read_two_view_geometries()
+    finally:
+        db.close()
+    return [(*pycolmap.pair_id_to_image_pair(pair_id), g) for pair_id, g in zip(ids, geometries, strict=True)]
+
+
 def strong_inliers(database: str | os.PathLike) -> dict[int, int]:
     """Image id -> the verified inliers of all its pairs in ``database`` (pose-bearing or not)."""
     db = pycolmap.Database.open(str(database))
@@ -225,6 +247,16 @@ def append_features(database: str | os.PathLike, image_set: ImageSet, keypoints:
                 db.delete_matches(iid[i], iid[j])
             m = np.asarray(m, np.int64).reshape(-1, 2) + [offset[i], offset[j]]
             db.write_matches(iid[i], iid[j], np.ascontiguousarray(np.concatenate([old, m]), dtype=np.uint32))
+    finally:
+        db.close()
+
+
+def update_cameras(database: str | os.PathLike, cameras: list[pycolmap.Camera]) -> None:
+    """Each camera of ``database`` with the id of one of ``cameras`` replaced by it."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        for camera in cameras:
+            db.update_camera(camera)
     finally:
         db.close()
 

@@ -48,7 +48,14 @@ import numpy as np
 import pycolmap
 
 from rayinit import verification
-from rayinit.database import strong_inliers
+from rayinit.database import (
+    delete_two_view_geometries,
+    image_cameras,
+    read,
+    strong_inliers,
+    two_view_geometries,
+    update_cameras,
+)
 from rayinit.image_set import ImageSet
 from rayinit.io.colmap import colmap_camera
 from rayinit.metrics import rotation_angle_deg
@@ -92,43 +99,35 @@ def prepare_database(conf: dict, source: str | os.PathLike, database: str | os.P
     database = Path(database)
     database.unlink(missing_ok=True)
     shutil.copyfile(source, database)
-    db = pycolmap.Database.open(str(database))
-    try:
-        images = [im for im in db.read_all_images() if im.name in image_set.work_names]
-        first: dict[int, int] = {}
-        for im in sorted(images, key=lambda im: (solution.sources[image_set.index(im.name)] != "sfm",
-                                                 im.name)):
-            first.setdefault(im.camera_id, image_set.index(im.name))
-        for camera_id, i in first.items():
-            camera = colmap_camera(solution.K[i], solution.dist[i], image_set[i].work_size, camera_id)
-            camera.has_prior_focal_length = True
-            db.update_camera(camera)
-    finally:
-        db.close()
+    images = image_cameras(database, image_set)
+    first: dict[int, int] = {}
+    for i, camera in sorted(images.values(), key=lambda v: (solution.sources[v[0]] != "sfm",
+                                                            image_set[v[0]].work_name)):
+        first.setdefault(camera.camera_id, i)
+    cameras = []
+    for camera_id, i in first.items():
+        camera = colmap_camera(solution.K[i], solution.dist[i], image_set[i].work_size, camera_id)
+        camera.has_prior_focal_length = True
+        cameras.append(camera)
+    update_cameras(database, cameras)
     # pycolmap's default two-view options, with each pair's relative pose (``_disagreement``)
     verification.verify({"num_threads": conf["num_threads"], "seed": conf.get("seed", 0),
                          "two_view": {"compute_relative_pose": True}}, database)
     verification.screen_pairs(database, image_set, screening, quiet=True)  # chance, the same view: no support
-    db = pycolmap.Database.open(str(database))
-    kept, dropped, contradicting = 0, 0, 0
-    try:
-        index = {im.image_id: image_set.index(im.name) for im in db.read_all_images()
-                 if im.name in image_set.work_names}
-        ids, geometries = db.read_two_view_geometries()
-        for pair_id, geometry in zip(ids, geometries, strict=True):
-            a, b = pycolmap.pair_id_to_image_pair(pair_id)
-            weak = len(geometry.inlier_matches) < conf["min_inliers"]
-            if weak or _config_name(geometry) in conf["drop_configs"]:
-                db.delete_two_view_geometry(a, b)
-                dropped += 1
-            elif (_disagreement(geometry, solution, index.get(a), index.get(b))
-                  > conf["max_pair_disagreement_deg"]):
-                db.delete_two_view_geometry(a, b)
-                contradicting += 1
-            else:
-                kept += 1
-    finally:
-        db.close()
+    index = {iid: i for iid, (i, _) in images.items()}
+    kept, dropped, contradicting, deleted = 0, 0, 0, []
+    for a, b, geometry in two_view_geometries(database):
+        weak = len(geometry.inlier_matches) < conf["min_inliers"]
+        if weak or _config_name(geometry) in conf["drop_configs"]:
+            deleted.append((a, b))
+            dropped += 1
+        elif (_disagreement(geometry, solution, index.get(a), index.get(b))
+              > conf["max_pair_disagreement_deg"]):
+            deleted.append((a, b))
+            contradicting += 1
+        else:
+            kept += 1
+    delete_two_view_geometries(database, deleted)
     return {"strong_pairs": kept, "dropped_pairs": dropped, "contradicting_pairs": contradicting}
 
 
@@ -165,24 +164,17 @@ def build_reconstruction(database: str | os.PathLike, solution: Solution, image_
     database. Returns it and {image_id: index into image_set}."""
     rec = pycolmap.Reconstruction()
     ids: dict[int, int] = {}
-    db = pycolmap.Database.open(str(database))
-    try:
-        for im in sorted(db.read_all_images(), key=lambda im: im.image_id):
-            if im.name not in image_set.work_names:
-                continue
-            i = image_set.index(im.name)
-            if not solution.posed[i]:
-                continue
-            if not rec.exists_camera(im.camera_id):
-                rec.add_camera_with_trivial_rig(db.read_camera(im.camera_id))
-            keypoints = db.read_keypoints(im.image_id)[:, :2].astype(np.float64)
-            image = pycolmap.Image(name=im.name, keypoints=keypoints, camera_id=im.camera_id,
-                                   image_id=im.image_id)
-            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(solution.R[i]),
-                                                                     solution.t[i]))
-            ids[im.image_id] = i
-    finally:
-        db.close()
+    keypoints = read(database, image_set).keypoints
+    for iid, (i, camera) in image_cameras(database, image_set).items():
+        if not solution.posed[i]:
+            continue
+        if not rec.exists_camera(camera.camera_id):
+            rec.add_camera_with_trivial_rig(camera)
+        image = pycolmap.Image(name=image_set[i].work_name, keypoints=keypoints[iid],
+                               camera_id=camera.camera_id, image_id=iid)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(solution.R[i]),
+                                                                 solution.t[i]))
+        ids[iid] = i
     return rec, ids
 
 
