@@ -1,4 +1,4 @@
-"""The matching database the features stage (``rayinit.stages.sfm.features``) writes and every later
+"""The matching database stage 2's features (``rayinit.stages.sfm.features``) write and every later
 stage reads: the one module that opens it. Written: ``create_database`` (cameras with rayinit's priors,
 ``set_priors``), ``write_features`` / ``append_features`` (keypoints and raw matches),
 ``clear_two_view_geometries`` / ``delete_two_view_geometries`` (``rayinit.verification`` writes the

@@ -252,7 +252,7 @@ def place_and_refine(conf: dict, image_set: ImageSet, result: sfm.SfMResult | No
 
 
 def _matches_only(conf: dict, image_set: ImageSet, work: Path, timings: dict) -> sfm.SfMResult | None:
-    """``--mode rays``: the features stage's matching database (``sfm.main`` without mapping, conf
+    """``--mode rays``: stage 2's matching database (``sfm.main`` without mapping, conf
     ``conf["matches"]``) where the fallback needs matches (``fallback.needs_matches``), else None."""
     if not fallback.needs_matches(conf["fallback"]):
         return None

@@ -1,5 +1,5 @@
 """Two-view verification of the matching database, and the screening of its verified pairs: written
-once for the stages that verify (the features stage, ``rayinit.stages.sfm.features``, under the SfM
+once for the stages that verify (stage 2's features, ``rayinit.stages.sfm.features``, under the SfM
 conf's options; the refinement, ``rayinit.stages.refine``, under each start's intrinsics) and for the
 match support that applies the same rule (``rayinit.support``).
 

@@ -3,20 +3,23 @@
     .venv/bin/python scripts/code_layout.py [--png docs/images/code_layout.png]
 
 Every module of ``rayinit/`` is one of: the recipe (``rayinit.run``: the command line and the stages in
-order), a stage (``rayinit/stages/``, numbered in the first line of its docstring: "Stage 2b: ..."), a
-tool (commands and programs beside the pipeline: benchmark, train, demo, ...) or infrastructure
-(everything else: the data every stage passes, geometry, conventions, file formats, models). An arrow
-A -> B means A imports B (anywhere in A, also inside a function). The rules:
+order), a module of a stage (a stage is a module or a subpackage directly under ``rayinit/stages/``,
+numbered in the first line of its own docstring, the module's or the subpackage's ``__init__.py``:
+"Stage 2: ..."; a subpackage's other modules are that stage's own helpers), a tool (commands and
+programs beside the pipeline: benchmark, train, demo, ...) or infrastructure (everything else: the data
+the stages pass and share, the database, geometry, conventions, file formats, models). A imports B where
+A imports B anywhere (also inside a function). The rules:
 
 - no import cycles between modules;
-- a stage imports only stages of the same or an earlier number, and infrastructure;
+- a module of one stage imports no module of another stage (the stages are peers: what two of them
+  share is infrastructure, and the recipe hands each stage's output to the next);
 - infrastructure imports no stage, no tool and not the recipe;
 - the recipe imports no tool; no stage and no infrastructure imports the recipe (``pipelines/*.py`` run
   it: a script names its own inputs and options, not the stages, where the recipe takes its input).
 
-The picture draws the recipe on top, the stages below it in their order, infrastructure at the bottom and
-the tools beside; each stage's box says what it reads and writes, and an arrow A -> B that stage B
-builds on stage A (imports it; only the links no longer chain of imports already makes).
+The picture draws the recipe on top, the stages below it in their order (each box: what the stage reads
+and writes, its own helper modules, the infrastructure it uses), an arrow from each stage to the next
+(the recipe hands it on), infrastructure at the bottom and the tools beside.
 """
 
 from __future__ import annotations
@@ -34,16 +37,10 @@ TOOLS = {"rayinit.benchmark", "rayinit.benchmark_report", "rayinit.cli", "rayini
 # what each stage reads and writes, for the picture
 ROLES = {
     "images": "photo folder -> ImageSet (processing copies)",
-    "features": "ImageSet -> features + verified matches (database)",
-    "matches": "database -> matches per pair (the one reader)",
-    "sfm": "database -> SfMResult (mapping strategies)",
-    "sfm_checks": "models -> the checked images",
-    "two_view": "verified pairs -> relative poses, chained",
-    "fallback": "ImageSet, SfMResult -> Starts (learned, guided)",
-    "align": "prediction -> the SfM world, intrinsics",
-    "refine": "Starts -> Solution (BA, choice of start)",
-    "confidence": "Solution -> levels, which images to write",
-    "export": "Solution -> transforms.json, sparse/0, ...",
+    "sfm": "ImageSet -> database (features, verified matches) -> SfMResult (checked mapping)",
+    "fallback": "ImageSet, SfM solution, database -> Starts (learned, guided, two-view)",
+    "refine": "Starts, database -> Solution (BA, choice of start)",
+    "export": "Solution -> confidence levels; transforms.json, sparse/0, ...",
 }
 
 
@@ -80,11 +77,11 @@ def graph(root: Path = ROOT) -> dict[str, set[str]]:
     return out
 
 
-def stage_number(source: str) -> float | None:
-    """2.2 for a docstring that starts "Stage 2b:" (a -> .1, b -> .2), None without one."""
+def stage_number(source: str) -> int | None:
+    """2 for a docstring that starts "Stage 2:", None without one."""
     doc = ast.get_docstring(ast.parse(source)) or ""
-    m = re.match(r"Stage (\d)([ab]?):", doc)
-    return None if m is None else int(m.group(1)) + {"": 0.0, "a": 0.1, "b": 0.2}[m.group(2)]
+    m = re.match(r"Stage (\d+):", doc)
+    return None if m is None else int(m.group(1))
 
 
 def kind(name: str) -> str:
@@ -93,6 +90,13 @@ def kind(name: str) -> str:
     if name.startswith("rayinit.stages."):
         return "stage"
     return "tool" if name in TOOLS else "infrastructure"
+
+
+def stage_of(name: str) -> str | None:
+    """The stage a module belongs to: ``rayinit.stages.X`` for ``rayinit.stages.X`` and its submodules
+    (None for a module outside the stages)."""
+    parts = name.split(".")
+    return ".".join(parts[:3]) if kind(name) == "stage" else None
 
 
 def cycles(deps: dict[str, set[str]]) -> list[list[str]]:
@@ -122,16 +126,14 @@ def violations(root: Path = ROOT) -> list[str]:
     """Every break of the module docstring's rules, one line each (empty: the layout holds)."""
     deps = graph(root)
     files = {module_name(p, root): p for p in (root / "rayinit").rglob("*.py")}
-    numbers = {m: stage_number(files[m].read_text()) for m in deps if kind(m) == "stage"}
     out = [f"import cycle: {' -> '.join(c + c[:1])}" for c in cycles(deps)]
-    out += [f"{m}: a stage without 'Stage N:' at the start of its docstring" for m, n in numbers.items()
-            if n is None and m != "rayinit.stages"]
+    out += [f"{m}: a stage without 'Stage N:' at the start of its docstring" for m in stages(deps)
+            if stage_number(files[m].read_text()) is None]
     for m, ds in sorted(deps.items()):
         for d in sorted(ds):
             km, kd = kind(m), kind(d)
-            if km == "stage" and kd == "stage" and None not in (numbers[m], numbers[d]) and \
-                    numbers[d] > numbers[m]:
-                out.append(f"{m} (stage {numbers[m]:g}) imports the later stage {d} ({numbers[d]:g})")
+            if km == "stage" and kd == "stage" and stage_of(m) != stage_of(d):
+                out.append(f"{m} imports {d} of another stage, {stage_of(d)}")
             elif km in ("stage", "infrastructure") and kd in ("tool", "recipe"):
                 out.append(f"{m} ({km}) imports the {kd} {d}")
             elif km == "infrastructure" and kd == "stage" and m != "rayinit":
@@ -139,6 +141,11 @@ def violations(root: Path = ROOT) -> list[str]:
             elif km == "recipe" and kd == "tool" and d != "rayinit.cli":
                 out.append(f"{m} (the recipe) imports the tool {d}")
     return out
+
+
+def stages(deps: dict[str, set[str]]) -> list[str]:
+    """The stages (a module or subpackage directly under ``rayinit.stages``), by name."""
+    return sorted({stage_of(m) for m in deps if kind(m) == "stage" and m != "rayinit.stages"})
 
 
 def draw(png: Path, root: Path = ROOT) -> None:
@@ -149,42 +156,45 @@ def draw(png: Path, root: Path = ROOT) -> None:
 
     deps = graph(root)
     files = {module_name(p, root): p for p in (root / "rayinit").rglob("*.py")}
-    stages = sorted((m for m in deps if kind(m) == "stage" and m != "rayinit.stages"),
-                    key=lambda m: (stage_number(files[m].read_text()), m))
-    rows: dict[float, list[str]] = {}
-    for m in stages:
-        rows.setdefault(stage_number(files[m].read_text()), []).append(m)
-    W, box_w, box_h, gap = 1500, 300, 58, 36
-    H = 150 + len(rows) * (box_h + gap) + 110
-    img = Image.new("RGB", (W, H), "white")
-    d = ImageDraw.Draw(img)
-    title = ("rayinit: the pipeline as a package of stages. Arrow A -> B: B builds on A (imports it); every "
-             "arrow runs down the recipe")
-    d.text((20, 14), title, fill="black", font=font(20))
-    where: dict[str, tuple[int, int, int, int]] = {}
-
-    def box(name: str, label: str, role: str, x: int, y: int, fill: str) -> None:
-        d.rectangle((x, y, x + box_w, y + box_h), fill=fill, outline="#333333", width=2)
-        d.text((x + 8, y + 6), label, fill="black", font=font(15))
-        d.text((x + 8, y + 30), role, fill="#333333", font=font(12))
-        where[name] = (x, y, x + box_w, y + box_h)
-
-    box(RECIPE, "rayinit.run (rayinit run) / pipelines/", "the command line; calls stages 1 .. 5b in order",
-        40 + (W - 380 - box_w) // 2, 56, "#fde9c9")
-    y = 56 + box_h + gap + 10
-    for number, members in sorted(rows.items()):
-        label = f"{int(number)}{'' if number == int(number) else 'ab'[round((number % 1) * 10) - 1]}"
-        d.text((12, y + 18), label, fill="#555555", font=font(18))
-        x0 = 50 + (W - 380 - len(members) * (box_w + 20)) // 2
-        for k, m in enumerate(members):
-            short = m.rpartition(".")[2]
-            box(m, f"stages.{short}", ROLES.get(short, ""), x0 + k * (box_w + 20), y, "#dbe9f7")
-        y += box_h + gap
     infra = sorted(m for m in deps if kind(m) == "infrastructure" and m.count(".") == 1
                    and m not in ("rayinit.stages", "rayinit.io", "rayinit.models", "rayinit.data"))
+    order = sorted(stages(deps), key=lambda m: (stage_number(files[m].read_text()) or 0, m))
+    W, box_w, box_h, gap = 1500, 760, 78, 34
+    H = 150 + len(order) * (box_h + gap) + 110
+    img = Image.new("RGB", (W, H), "white")
+    d = ImageDraw.Draw(img)
+    title = ("rayinit: the pipeline as peer stages over shared infrastructure. The recipe calls them in "
+             "order and hands each one's output to the next; no stage imports another")
+    _wrap(d, title, 20, 8, W - 40, font(18), "black")
+    x0 = 60 + (W - 380 - box_w) // 2
+    where: list[tuple[int, int, int, int]] = []
+
+    def box(label: str, lines: list[str], y: int, fill: str) -> None:
+        d.rectangle((x0, y, x0 + box_w, y + box_h), fill=fill, outline="#333333", width=2)
+        d.text((x0 + 8, y + 6), label, fill="black", font=font(15))
+        for k, line in enumerate(lines):
+            d.text((x0 + 8, y + 30 + 20 * k), line, fill="#333333", font=font(12))
+        where.append((x0, y, x0 + box_w, y + box_h))
+
+    box("rayinit.run (rayinit run) / pipelines/",
+        [f"the command line; calls stages 1 .. {len(order)} in order, hands each one's output to the next"],
+        56, "#fde9c9")
+    y = 56 + box_h + gap
+    for m in order:
+        short = m.rpartition(".")[2]
+        number = stage_number(files[m].read_text())
+        d.text((20, y + 26), str(number), fill="#555555", font=font(18))
+        own = sorted(h.rpartition(".")[2] for h in deps if stage_of(h) == m and h != m)
+        used = sorted({_top(i, files) for h in deps if stage_of(h) == m for i in deps[h]
+                       if kind(i) == "infrastructure" and i != "rayinit"})
+        label = f"stages.{short}" + (f"/  (own helpers: {', '.join(own)})" if own else "")
+        box(label, [ROLES.get(short, ""), "uses: " + ", ".join(used)], y, "#dbe9f7")
+        y += box_h + gap
+    for a, b in zip(where, where[1:], strict=False):
+        _arrow(d, [((a[0] + a[2]) // 2, a[3]), ((b[0] + b[2]) // 2, b[1])])
     d.rectangle((40, y, W - 360, y + 80), outline="#888888", width=2, fill="#f2f2f2")
-    d.text((52, y + 8), "infrastructure (imported by every layer above; imports none of them)", fill="black",
-           font=font(15))
+    d.text((52, y + 8), "infrastructure (what the stages share; imports no stage, no tool, not the recipe)",
+           fill="black", font=font(15))
     _wrap(d, ", ".join(m.removeprefix("rayinit.") for m in infra) + "; io/, models/, data/", 52, y + 34,
           W - 420, font(13))
     tools = sorted(m for m in deps if kind(m) == "tool" and m.count(".") == 1)
@@ -192,55 +202,25 @@ def draw(png: Path, root: Path = ROOT) -> None:
     d.text((W - 318, 64), "tools (beside the pipeline)", fill="black", font=font(15))
     for k, m in enumerate(tools):
         d.text((W - 318, 92 + 22 * k), m.removeprefix("rayinit."), fill="#333333", font=font(13))
-    left = min(x for x, _, _, _ in where.values()) - 24
-    for earlier, later in builds_on(deps, stages):
-        a, b = where[earlier], where[later]
-        if b[1] - a[3] > gap + 5:  # past a row: round the boxes on the left
-            path = [(a[0], (a[1] + a[3]) // 2), (left, (a[1] + a[3]) // 2), (left, (b[1] + b[3]) // 2),
-                    (b[0], (b[1] + b[3]) // 2)]
-            left -= 10
-            _arrow(d, path)
-        else:
-            _arrow(d, _ends(a, b))
-    _arrow(d, _ends(where[RECIPE], where[stages[0]]))
     png.parent.mkdir(parents=True, exist_ok=True)
     img.save(png)
 
 
-def builds_on(deps: dict[str, set[str]], stages: list[str]) -> list[tuple[str, str]]:
-    """(earlier, later) for each stage a later stage imports, without the pairs a longer chain of such
-    imports already links (the transitive reduction: the picture's arrows)."""
-    edges = {(d, m) for m in stages for d in deps[m] if d in stages}
-    reach = {m: {d for d in deps[m] if d in stages} for m in stages}
-    changed = True
-    while changed:  # reach[m]: every stage m builds on, directly or not
-        changed = False
-        for m in stages:
-            more = set().union(*(reach[d] for d in reach[m])) - reach[m]
-            if more:
-                reach[m] |= more
-                changed = True
-    return sorted((a, b) for a, b in edges
-                  if not any(a in reach[c] for c in reach[b] if c != a))
+def _top(name: str, files: dict[str, Path]) -> str:
+    """An infrastructure module as the picture names it: ``geometry``; ``io/`` for ``rayinit.io.colmap``."""
+    top = ".".join(name.split(".")[:2])
+    return top.removeprefix("rayinit.") + ("/" if files[top].name == "__init__.py" else "")
 
 
-def _wrap(d, text: str, x: int, y: int, width: int, f) -> None:
+def _wrap(d, text: str, x: int, y: int, width: int, f, fill: str = "#333333") -> None:
     line = ""
     for word in text.split(" "):
         if d.textlength(line + " " + word, font=f) > width:
-            d.text((x, y), line, fill="#333333", font=f)
-            y, line = y + 20, word
+            d.text((x, y), line, fill=fill, font=f)
+            y, line = y + 22, word
         else:
             line = f"{line} {word}".strip()
-    d.text((x, y), line, fill="#333333", font=f)
-
-
-def _ends(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> list[tuple[int, int]]:
-    """From box a to box b: bottom centre to top centre (side to side within a row)."""
-    if a[1] == b[1]:
-        ya, yb = (a[1] + a[3]) // 2, (b[1] + b[3]) // 2
-        return [(a[0], ya), (b[2], yb)] if a[0] > b[0] else [(a[2], ya), (b[0], yb)]
-    return [((a[0] + a[2]) // 2, a[3]), ((b[0] + b[2]) // 2, b[1])]
+    d.text((x, y), line, fill=fill, font=f)
 
 
 def _arrow(d, path: list[tuple[int, int]]) -> None:
@@ -261,6 +241,6 @@ if __name__ == "__main__":
     parser.add_argument("--png", type=Path, default=ROOT / "docs" / "images" / "code_layout.png")
     args = parser.parse_args()
     broken = violations()
-    print("\n".join(broken) if broken else "the layout holds: no cycles, no import runs back up")
+    print("\n".join(broken) if broken else "the layout holds: no cycles, no stage imports another")
     draw(args.png)
     print(f"wrote {args.png}")

@@ -62,9 +62,10 @@ def _layout():
     return module
 
 
-def test_no_import_cycle_and_no_import_runs_back_up():
-    """scripts/code_layout.py's rules on the real tree: no cycles, a stage imports only earlier stages
-    and infrastructure, infrastructure no stage, no stage or infrastructure the recipe."""
+def test_no_import_cycle_and_no_stage_imports_another():
+    """scripts/code_layout.py's rules on the real tree: no cycles, no module of one stage imports a module of
+    another stage (they share infrastructure only), infrastructure no stage, no stage or infrastructure the
+    recipe."""
     assert _layout().violations() == []
 
 
@@ -74,11 +75,16 @@ def test_layout_rules_catch_each_break(tmp_path):
         "rayinit/run.py": "from rayinit.stages import images\nfrom rayinit import benchmark\n",
         "rayinit/benchmark.py": "from rayinit import run\n",
         "rayinit/geometry.py": "from rayinit.stages import export\n",
+        "rayinit/two_view.py": "",
         "rayinit/stages/__init__.py": '"""The stages."""\n',
         "rayinit/stages/images.py": '"""Stage 1: images."""\nfrom rayinit.stages import export\n',
-        "rayinit/stages/export.py": '"""Stage 5b: outputs."""\nfrom rayinit.stages.images import ImageSet\n',
+        "rayinit/stages/sfm/__init__.py": '"""Stage 2: SfM."""\nfrom rayinit.stages.sfm import checks\n',
+        "rayinit/stages/sfm/checks.py": '"""A helper: no number."""\nfrom rayinit import two_view\n',
+        "rayinit/stages/export/__init__.py": '"""Stage 5: outputs."""\nfrom rayinit.stages.images import x\n',
+        "rayinit/stages/export/confidence.py": '"""Levels."""\n\ndef f():\n    from rayinit import run\n',
+        "rayinit/stages/export/table.py": ('"""A helper."""\nfrom rayinit.stages.export import confidence\n'
+                                          "from rayinit.stages.sfm.checks import agreement\n"),
         "rayinit/stages/nameless.py": '"""No number."""\n',
-        "rayinit/stages/confidence.py": '"""Stage 5a: levels."""\n\ndef f():\n    from rayinit import run\n',
     }
     for name, text in files.items():
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
@@ -86,11 +92,18 @@ def test_layout_rules_catch_each_break(tmp_path):
     found = _layout().violations(tmp_path)
     assert any(v.startswith("import cycle: rayinit.stages.export -> rayinit.stages.images") or
                v.startswith("import cycle: rayinit.stages.images -> rayinit.stages.export") for v in found)
-    assert "rayinit.stages.images (stage 1) imports the later stage rayinit.stages.export (5.2)" in found
+    # a stage imports another stage, and a stage's helper another stage's helper (its own helper: allowed)
+    other = "of another stage, rayinit.stages"
+    assert f"rayinit.stages.images imports rayinit.stages.export {other}.export" in found
+    assert f"rayinit.stages.export.table imports rayinit.stages.sfm.checks {other}.sfm" in found
+    assert not [v for v in found if "confidence of another stage" in v or v.startswith("rayinit.stages.sfm ")]
     assert "rayinit.geometry (infrastructure) imports the stage rayinit.stages.export" in found
     assert "rayinit.run (the recipe) imports the tool rayinit.benchmark" in found
-    assert "rayinit.stages.confidence (stage) imports the recipe rayinit.run" in found
-    assert "rayinit.stages.nameless: a stage without 'Stage N:' at the start of its docstring" in found
+    assert "rayinit.stages.export.confidence (stage) imports the recipe rayinit.run" in found
+    # only a stage's own module needs its number, not its helpers
+    assert [v for v in found if "without 'Stage N:'" in v] == [
+        "rayinit.stages.nameless: a stage without 'Stage N:' at the start of its docstring"]
+    assert len(found) == 9, found  # the two cycles, export -> images too; nothing else
 
 
 RECIPE = ("fallback.main", "refine.main", "confidence.main", "export.main")

@@ -1,21 +1,26 @@
-"""The pipeline of ``rayinit run``, one module per stage, in the order the recipe (``rayinit.run``) calls
-them; each is numbered in the first line of its docstring and has a ``main(conf, ...)`` and a dict
-``confs`` of named confs. A stage imports only stages of the same or an earlier number and the
-infrastructure (``rayinit.solution``, ``geometry``, ``conventions``, ``epipolar``, ``guidance``, ``io``,
-``models``, ...), never a later stage or the recipe (``scripts/code_layout.py`` checks it).
+"""The pipeline of ``rayinit run``: five stages, peers over shared infrastructure, in the order the recipe
+(``rayinit.run``) calls them. A stage is a module or a subpackage of this package, numbered in the first
+line of its (``__init__.py``'s) docstring, with a ``main(conf, ...)`` and a dict ``confs`` of named confs;
+a subpackage's other modules are that stage's own helpers. No module of one stage imports a module of
+another: what two stages share lives in one infrastructure module each outside this package (the image
+set, ``rayinit.image_set``; the database, ``rayinit.database``; verification and pair screening,
+``rayinit.verification``; match support and ``Starts``, ``rayinit.support``; two-view geometry,
+``rayinit.two_view``; the similarity fit, ``rayinit.similarity``; ``rayinit.solution``, ``geometry``,
+...), and the recipe hands each stage's output to the next (``scripts/code_layout.py`` checks it).
 
 1. ``images``: the photos -> an ``ImageSet`` (upright processing copies, focal priors, object boxes).
-2a. ``features``: local features and matches of every pair, verified -> the pycolmap database;
-    ``matches``: the one reader of that database (verified and putative matches per pair).
-2b. ``sfm``: the mapping strategies on the database -> ``SfMResult``; ``sfm_checks``: which registered
-    images to trust; ``two_view``: the verified pairs' own relative poses (the checks' evidence, and
-    the fallback's two-view start).
+2. ``sfm``: features and SfM, one stage because a cascade's later feature passes run between its
+   mappings: ``sfm.features`` writes local features and verified matches of the pairs into the pycolmap
+   database, then the mapping strategies on it -> ``SfMResult``; ``sfm.checks``: which registered images
+   to trust. In ``--mode rays`` the recipe runs this stage without mapping (``sfm.main(mapping=False)``)
+   where the fallback needs matches (``fallback.needs_matches``).
 3. ``fallback``: the learned prediction for the images SfM did not pose, guided by the matches and
-   placed into the SfM world (``align``) -> ``Starts``: the candidate solutions and their support.
+   placed into the SfM world (``fallback.align``) -> ``Starts``: the candidate solutions and their support.
 4. ``refine``: each start's predicted poses bundle-adjusted on the verified matches, and the one the
    matches favour kept -> one ``Solution``.
-5a. ``confidence``: each pose's evidence as a level, and which images ``--unsupported`` writes.
-5b. ``export``: transforms.json, sparse/0, images/, the PLY, cameras.png / .html, report.json.
+5. ``export``: each pose's confidence level and which images ``--unsupported`` writes
+   (``export.confidence``, run first by the recipe), then transforms.json, sparse/0, images/, the PLY,
+   cameras.png / .html, report.json.
 """
 
 import signal

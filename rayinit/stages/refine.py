@@ -5,7 +5,7 @@ The recipe, in order:
 
 1. ``prepare_database``: a copy of the matching database whose cameras hold the current intrinsics
    (PINHOLE for predicted ones, the SfM camera for registered ones, focal marked as a prior), matches
-   re-verified under them and screened as the features stage screens them (``verification.screen_pairs``:
+   re-verified under them and screened as stage 2 screens them (``verification.screen_pairs``:
    a pair no better than chance, or showing the same view, is not support), then weak two-view
    geometries deleted (< ``min_inliers`` inliers, or a
    configuration in ``drop_configs``, e.g. UNCALIBRATED: the intrinsics do not explain the matches),

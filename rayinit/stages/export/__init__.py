@@ -1,4 +1,5 @@
-"""Stage 5b: write the outputs, atomically: a temporary folder beside OUT_DIR, moved into place at the end.
+"""Stage 5: each pose's confidence level (``confidence``, this stage's helper, which the recipe runs first)
+and the outputs, written atomically: a temporary folder beside OUT_DIR, moved into place at the end.
 
 OUT_DIR holds
 

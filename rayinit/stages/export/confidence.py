@@ -1,5 +1,6 @@
-"""Stage 5a: confidence per image, the evidence that placed its pose as one of five levels (strongest
-first), and which images ``--unsupported`` writes (``main``).
+"""The confidence levels of stage 5 (``rayinit.stages.export``; the recipe grades the poses with ``main``
+before ``export.main`` writes them): confidence per image, the evidence that placed its pose as one of
+five levels (strongest first), and which images ``--unsupported`` writes (``main``).
 
 - ``sfm``: registered by SfM and passed the checks of ``rayinit.stages.sfm.checks``; the record names the
   ``strategy`` that posed it and the ``checks`` it passed (None where SfM ran without checks).

@@ -1,4 +1,5 @@
-"""Stage 3: similarity alignment of predicted cameras to the SfM model, and their intrinsics.
+"""The alignment of stage 3 (``rayinit.stages.fallback``): predicted cameras placed into the SfM model's
+world by a similarity, and their intrinsics.
 
 Aligning a prediction to a partial SfM model (``merge``): the prediction lives in its own normalised
 world, so a similarity X_sfm = s Q X_pred + T is fitted (``rayinit.similarity``) on the images both have:

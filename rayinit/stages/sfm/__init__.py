@@ -1,5 +1,6 @@
-"""Stage 2b: structure from motion with pycolmap on the database of the features stage
-(``rayinit.stages.sfm.features``).
+"""Stage 2: features and SfM: the local features and matches of the image pairs into the matching database
+(``features``, this stage's helper: ``main`` runs it first, and a cascade's later passes between mappings),
+then structure from motion with pycolmap on that database, every registered image checked (``checks``).
 
 CPU only, ``num_threads`` threads (2 on the target machine), pycolmap logging quiet (errors only).
 ``features`` names the features conf (``rayinit.stages.sfm.features.confs``; default ``sift``). One camera per
@@ -222,7 +223,7 @@ def cascade_disagreement(before: SfMResult, after: SfMResult) -> str | None:
 def map_and_cascade(conf: dict, image_set: ImageSet, database: Path, work_dir: Path,
                     timings: dict | None = None, screened: dict | None = None,
                     held_focal: HeldFocal | None = None, cascade: bool = True) -> SfMResult:
-    """``map_database`` with the features stage's screening record, then (with ``cascade``)
+    """``map_database`` with the features' screening record, then (with ``cascade``)
     ``later_passes``."""
     result = dataclasses.replace(map_database(conf, image_set, database, work_dir, timings),
                                  screened=screened or {}, screening=features.screening_rule(conf["features"]))

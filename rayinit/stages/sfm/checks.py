@@ -1,4 +1,5 @@
-"""Stage 2b: checks of SfM models and the checked choice of ``--sfm auto`` (``choose``).
+"""The checks of stage 2 (``rayinit.stages.sfm``): checks of SfM models and the checked choice of
+``--sfm auto`` (``choose``).
 
 A candidate is the model one mapping strategy built on the shared database. Every registered image of
 a candidate is checked on its own evidence (``image_stats``, ``decide``):

@@ -1,5 +1,6 @@
-"""Stage 2a: local features and matches of the image pairs into the pycolmap database the later
-stages read (SfM mapping and its checks, the two-view start, guidance, refinement, confidence).
+"""The features of stage 2 (``rayinit.stages.sfm``): local features and matches of the image pairs into the
+pycolmap database the later stages read (SfM mapping and its checks, the two-view start, guidance,
+refinement, confidence).
 
 Named confs (``confs``), chosen with ``rayinit run --features NAME``; a learned conf names an extractor
 (``rayinit.extractors``, one module each) and a matcher (``rayinit.matchers``), so they combine:
