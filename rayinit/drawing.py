@@ -1,5 +1,5 @@
-"""cameras.png drawn with Pillow: a 3-D view of camera frustums and points (left), the input thumbnails
-with their captions (right), a title and a legend.
+"""cameras.png drawn with Pillow (what it shows: ``rayinit.plots``): a 3-D view of camera frustums and
+points (left), the input thumbnails with their captions (right), a title and a legend.
 
 Pillow is already loaded for the images, and drawing with it costs a few tenths of a second, where
 matplotlib's import alone took about a second of every run. The 3-D view is an orthographic projection

@@ -13,7 +13,7 @@ import pytest
 from PIL import Image, ImageOps
 from scipy.spatial.transform import Rotation
 
-from rayinit import cli, drawing, run
+from rayinit import cli, drawing, plots, run
 from rayinit.conventions import apply_similarity, camera_centers, world_to_camera_from_centers
 from rayinit.data.synthetic import synthesize
 from rayinit.io import read_ply, read_scene, read_transforms
@@ -201,7 +201,7 @@ def test_a_failure_leaves_nothing_half_written(tmp_path, tiny_model, monkeypatch
     def boom(*args, **kwargs):
         raise RuntimeError("disk on fire")
 
-    monkeypatch.setattr(export, "plot_html", boom)
+    monkeypatch.setattr(plots, "cameras_html", boom)
     argv = ["run", str(d), "-o", str(out), "--mode", "rays", "--no-refine", "--model", str(tiny_model),
             "--overwrite"]
     assert cli.main(argv) == 1
@@ -563,7 +563,7 @@ def test_camera_captions_do_not_overlap(tmp_path, n):
     its level's words, in type of at least 8 px."""
     sol, image_set, write = fake_solution(n, tmp_path)
     conf_all = confidence.assess(sol, image_set.names)
-    cells = drawing.layout(export.captions(sol, image_set, write, conf_all))
+    cells = drawing.layout(plots.captions(sol, image_set, write, export.marks(conf_all)))
     boxes = [(k, b) for k, cell in enumerate(cells) for b in cell.caption_boxes()]
     for a, (k, box) in enumerate(boxes):
         cell = cells[k].box
@@ -576,8 +576,10 @@ def test_camera_captions_do_not_overlap(tmp_path, n):
         assert ("left out" in text) == (not write[i])
     if n > 2:
         assert "BA group, not anchored" in " ".join(cells[2].lines)
-    export.plot_png(tmp_path / "cameras.png", sol, image_set, export.confs["default"], write,
-                    confidence.assess(sol, image_set.names))
+    cams = export.original_cameras(sol, image_set, np.flatnonzero(sol.posed))
+    conf = export.confs["default"]
+    plots.cameras_png(tmp_path / "cameras.png", sol, image_set, cams, write, export.marks(conf_all),
+                      conf["png_points"], conf["thumbnail"])
     with Image.open(tmp_path / "cameras.png") as png:
         assert png.size == (1700, 900)
 
