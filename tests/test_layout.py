@@ -131,3 +131,32 @@ def test_the_stage_sequence_is_written_once():
         if calls:
             found[str(path.relative_to(ROOT))] = calls
     assert found == {"rayinit/run.py": set(RECIPE)}
+
+
+def repeated_blocks(sources: dict[str, str], size: int = 6) -> list[tuple[str, int, str, int]]:
+    """(file, line, file, line) of each block of ``size`` code lines (stripped; blank and comment lines
+    skipped) that appears a second time, in another file or further on in the same one."""
+    first: dict[tuple, tuple[str, int]] = {}
+    found = []
+    for name, source in sources.items():
+        lines = [(n, text.strip()) for n, text in enumerate(source.splitlines(), 1)]
+        lines = [(n, text) for n, text in lines if text and not text.startswith("#")]
+        for k in range(len(lines) - size + 1):
+            block = tuple(text for _, text in lines[k:k + size])
+            where = (name, lines[k][0])
+            seen = first.setdefault(block, where)
+            if seen != where and (seen[0] != name or where[1] - seen[1] >= size):
+                found.append((*seen, *where))
+    return found
+
+
+def test_no_block_of_six_lines_is_repeated_between_the_recipe_pipelines_and_stages():
+    body = "\n".join(f"x{i} = f({i})" for i in range(6))
+    assert repeated_blocks({"a.py": body, "b.py": "# a copy\n" + body.replace("\n", "\n\n")}) == [
+        ("a.py", 1, "b.py", 2)]
+    assert repeated_blocks({"a.py": body + "\n" + body}) == [("a.py", 1, "a.py", 7)]
+    assert repeated_blocks({"a.py": body, "b.py": body.replace("f(5)", "g(5)")}) == []
+    paths = [PACKAGE / "run.py", *sorted((ROOT / "pipelines").glob("*.py")),
+             *sorted((PACKAGE / "stages").rglob("*.py"))]
+    sources = {path.relative_to(ROOT).as_posix(): path.read_text() for path in paths}
+    assert repeated_blocks(sources) == []
