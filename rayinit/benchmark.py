@@ -12,9 +12,11 @@ f the mean of fx and fy: ``focal_errors``; ``focal@5``, ``focal@10`` the shares 
 
 Methods (``[LABEL=]KIND[+GUIDANCE][:FEATURES][@MODEL]``; MODEL is anything ``rayinit.load_model``
 takes; FEATURES a ``rayinit.stages.sfm.features`` conf for the kinds that match images: colmap, sfm, auto,
-  rays): diffusion   the ray diffusion model (deterministic DDPM to the model's stop step); default model
-  "default" regression  ray regression (default model "default_regression")
-  rt          the R+T regression baseline (default model "default_rt")
+rays):
+  NAME        a learned camera predictor of ``rayinit.predictors`` (listed at the end) with its default
+              settings (ray diffusion: the deterministic DDPM to the model's stop step); default model
+              the shipped one trained for it
+  rt          the R+T regression baseline: the regression predictor on the model "default_rt"
   colmap      COLMAP alone: pycolmap SIFT, exhaustive matching, incremental mapping with COLMAP's
               default thresholds (two-view verification included), largest model, no checks; images
               it does not register are failures. It runs on rayinit's database, so images share
@@ -69,11 +71,14 @@ from pathlib import Path
 
 import numpy as np
 
+from rayinit import predictors
+
 REPO = Path(__file__).resolve().parents[1]
-KINDS = ("diffusion", "regression", "rt", "colmap", "sfm", "auto", "rays", "exact", "constant")
-DEFAULT_MODELS = {"diffusion": "default", "regression": "default_regression", "rt": "default_rt",
-                  "auto": "default", "rays": "default", "exact": "default", "sfm": "auto"}
-LABELS = {"diffusion": "ray diffusion", "regression": "ray regression", "rt": "R+T regression",
+RT = "regression"  # the predictor of the R+T baseline (kind "rt"; its model predicts cameras directly)
+KINDS = (*predictors.NAMES, "rt", "colmap", "sfm", "auto", "rays", "exact", "constant")
+DEFAULT_MODELS = {**{name: predictors.module(name).confs["default"]["model"] for name in predictors.NAMES},
+                  "rt": "default_rt", "auto": "default", "rays": "default", "exact": "default", "sfm": "auto"}
+LABELS = {**{name: predictors.module(name).LABEL for name in predictors.NAMES}, "rt": "R+T regression",
           "colmap": "COLMAP (SIFT)", "sfm": "SfM", "auto": "rayinit run (auto)", "rays": "rayinit run (rays)",
           "exact": "ray diffusion, exact matches",
           "constant": "no-information baseline"}
@@ -89,7 +94,7 @@ MATCHING_KINDS = ("colmap", "sfm", *PIPELINE_KINDS)  # methods that take :FEATUR
 # learned features against SIFT, for COLMAP alone, the checked SfM stage and the whole pipeline
 FEATURE_METHODS = ["colmap", "colmap:xfeat-mnn", "colmap:xfeat-lighterglue", "auto:sift", "auto:xfeat-mnn",
                    "auto:xfeat-lighterglue", "constant"]
-ALL_METHODS = ("diffusion", "regression", "rt", "colmap", "auto", "constant")
+ALL_METHODS = (*predictors.NAMES, "rt", "colmap", "auto", "constant")
 confs = {
     # the paper's protocol on the held-out synthetic split and the two real scenes of shared/data
     "full": {"synthetic": {"scenes": 10, "seed": 0, "views": 8, "size": 224},
@@ -304,10 +309,10 @@ def _model(name: str):
 
 
 def _learned(method: Method, image_set, work: Path, run_conf: dict, seed: int) -> tuple:
-    from rayinit.stages import fallback
-
-    kind = "regression" if method.kind in ("regression", "rt") else "diffusion"
-    pred = fallback.predict(image_set, model=_model(method.model), method=kind, seed=seed)[0]
+    """The predictor of a learned kind with its default settings on the method's model, unguided."""
+    name = RT if method.kind == "rt" else method.kind
+    pred = predictors.predict(name, image_set.rgb_arrays(), image_set.boxes,
+                              {"model": _model(method.model), "seed": seed})[0]
     return pred["R"], pred["t"], np.ones(len(image_set), bool), {"K": original_K(image_set, pred["K"])}
 
 
@@ -333,9 +338,9 @@ def _exact(method: Method, bench: BenchScene, ids: list[int], image_set, run_con
         _VIEWS.clear()  # one scene at a time: the draws of a scene follow each other
         _VIEWS[key] = synthesize(scene_seed, len(bench.scene), size)
     matches = exact_matches(_VIEWS[key], seed, ids=ids)
-    pred = fallback.predict(image_set, model=_model(method.model), seed=seed,
-                            steps=run_conf["fallback"]["predict"]["steps"], matches=matches,
-                            guidance=method.guidance or "final")[0]
+    conf = {**run_conf["fallback"], "method": "diffusion", "model": _model(method.model), "seed": seed,
+            "guidance": method.guidance or "final"}
+    pred = fallback.predict(image_set, conf, matches)[0]
     return pred["R"], pred["t"], np.ones(len(image_set), bool), {
         "pairs": len(matches), "matches": int(sum(len(p) for p, _ in matches.values())),
         "energy": pred.get("energy")}
@@ -724,11 +729,18 @@ def main(conf: str | dict, output: str | os.PathLike, cache: str | os.PathLike |
     return report.write(output, records, meta, labels, conf["n_views"], baseline)
 
 
+def predictor_help() -> str:
+    """The learned predictors of the registry as the module docstring's last paragraph (--help)."""
+    lines = [f"  {name:<11} {LABELS[name]} (default model {DEFAULT_MODELS[name]!r})"
+             for name in predictors.NAMES]
+    return "\nLearned predictors (``rayinit.predictors``), each a KIND:\n" + "\n".join(lines) + "\n"
+
+
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``benchmark`` sub-command."""
     parser = subparsers.add_parser(
         "benchmark", help="the paper's protocol for every method on synthetic and real scenes",
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+        description=__doc__ + predictor_help(), formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("-o", "--output", default=None, metavar="DIR",
                         help="results folder (default runs/benchmark_<conf>)")
     parser.add_argument("--conf", choices=sorted(confs), default="full",

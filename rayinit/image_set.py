@@ -109,6 +109,14 @@ class ImageSet:
         boxes = [im.box for im in self.images]
         return boxes if any(b is not None for b in boxes) else None
 
+    def rgb_arrays(self) -> list[np.ndarray]:
+        """The processing copies as (H, W, 3) uint8 RGB arrays, in order (what a learned predictor reads)."""
+        arrays = []
+        for image in self.images:
+            with Image.open(image.work) as img:
+                arrays.append(np.asarray(img.convert("RGB")))
+        return arrays
+
 
 
 def to_rgb(img: Image.Image) -> Image.Image:

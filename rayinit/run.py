@@ -118,7 +118,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rayinit import __version__, verification, workspace
+from rayinit import __version__, predictors, verification, workspace
 from rayinit.cli import setup_logging
 from rayinit.image_set import ImageSet
 from rayinit.io import check_writable, video
@@ -131,7 +131,7 @@ from rayinit.stages.sfm import features as features_stage
 log = logging.getLogger("rayinit")
 
 MODES = ("auto", "rays", "sfm")
-METHODS = fallback.METHODS
+METHODS = predictors.NAMES
 GUIDANCE_NAMES = fallback.GUIDANCE_NAMES
 
 confs = {
@@ -463,7 +463,10 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--model", default="default", metavar="NAME_OR_PATH",
                         help="learned model: a name under rayinit/weights, a .safetensors file or a "
                         "reference checkpoint folder (default: default)")
-    parser.add_argument("--method", choices=METHODS, default="diffusion", help="sampling (default diffusion)")
+    parser.add_argument("--method", choices=METHODS, default="diffusion",
+                        help="learned camera predictor (rayinit.predictors): " + ", ".join(
+                            f"{name} ({predictors.module(name).LABEL})" for name in METHODS)
+                        + " (default diffusion)")
     parser.add_argument("--samples", type=int, default=1, metavar="K",
                         help="diffusion samples (batched): with guidance the one of lowest energy is used, "
                         "without the one most consistent with the verified matches (default 1)")

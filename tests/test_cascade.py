@@ -151,7 +151,7 @@ def test_held_focals_are_those_the_fallback_places_with(tmp_path, fox_subset):
 
     image_set = images.main(images.confs["fast"], fox_subset(FOX4[:3]), tmp_path / "work")
     focals, source = fallback.learned_focals({"predict": {"steps": 2}}, image_set)
-    prediction = fallback.predict(image_set, steps=2)[0]
+    prediction = fallback.predict(image_set, {"predict": {"steps": 2}})[0]
     K, _, how = align.choose_intrinsics(align.confs["default"], prediction, image_set, None,
                                         np.ones(3, dtype=bool))
     np.testing.assert_allclose(focals, (K[:, 0, 0] + K[:, 1, 1]) / 2)

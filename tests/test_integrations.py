@@ -371,3 +371,12 @@ def test_plugin_features_choices_are_the_features_confs():
     literal = next(n for n in ast.walk(node.annotation) if isinstance(n, ast.Subscript)
                    and ast.unparse(n.value) == "Literal")
     assert tuple(ast.literal_eval(literal.slice)) == features.NAMES
+
+
+def test_plugin_method_choices_are_the_predictors():
+    from rayinit import predictors
+
+    tree = ast.parse(PLUGIN.read_text())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "RayinitDataParserConfig")
+    node = next(n for n in cls.body if isinstance(n, ast.AnnAssign) and n.target.id == "method")
+    assert tuple(ast.literal_eval(node.annotation.slice)) == predictors.NAMES

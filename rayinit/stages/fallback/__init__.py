@@ -5,11 +5,11 @@ Reads the image set (stage 1), the matching database and the SfM solution (stage
 Writes ``Starts`` (``rayinit.support``): the candidate solutions stage 4 refines and chooses from, each
 with the matches' support of its predicted images. In order:
 
-1. ``predict``: the ray model's cameras for every image (world-to-camera OpenCV in the model's
-   normalised world, K in processing pixels), steered by the guidance matches (``rayinit.guidance``:
-   an epipolar energy on the rays of every match, lowered by Adam steps of the cameras, as
-   ``GUIDANCE[name]`` says); with several samples the one of lowest energy (guided) or the one most
-   consistent with the verified matches (``select_sample``).
+1. ``predict``: the cameras of the learned predictor ``method`` (``rayinit.predictors``) for every image
+   (world-to-camera OpenCV in the model's normalised world, K in processing pixels), steered by the
+   guidance matches (``rayinit.guidance``: an epipolar energy on the rays of every match, lowered by Adam
+   steps of the cameras, as ``GUIDANCE[name]`` says); with several samples the one of lowest energy
+   (guided) or the one most consistent with the verified matches (``select_sample``).
 2. ``align.merge``: the prediction placed into the SfM model's world by a similarity fitted on the
    images both pose (no SfM: the prediction's own world).
 3. The starts: "start", the chosen sample's cameras before the final guidance pass (where the matches
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rayinit import two_view, verification
+from rayinit import predictors, two_view, verification
 from rayinit.database import PairMatches, by_pair, guidance_matches, verified_matches
 from rayinit.image_set import ImageSet
 from rayinit.solution import Solution
@@ -42,15 +42,15 @@ from rayinit.support import GUIDE, Starts, match_consistency, pair_inlier_masks
 
 log = logging.getLogger("rayinit")
 
-METHODS = ("diffusion", "regression")
 # --guidance NAME: the ``rayinit.guidance`` conf of the steps inside the sampler (after every x0
-# prediction) and of the final pass on each sample; None: not done
+# prediction) and of the final pass on each sample, the predictor's settings of those names; None: not done
 GUIDANCE = {"final": {"sampler": None, "final": "default"},
             "sampler": {"sampler": "sampler", "final": "default"},
             "off": {"sampler": None, "final": None}}
 GUIDANCE_NAMES = tuple(GUIDANCE)
 
 confs = {
+    # predict: the predictor's own settings over its module's (``rayinit.predictors``; steps: DDIM steps)
     "default": {"predict": {"steps": 10}, "guide": GUIDE, "align": align.confs["default"],
                 "model": "default", "method": "diffusion",
                 "samples": 1, "device": "cpu", "seed": 0, "guidance": "final",
@@ -65,27 +65,18 @@ class PredictionFailed(ValueError):
     """The learned prediction raised (e.g. degenerate rays): the run stops with this one line."""
 
 
-def predict(image_set: ImageSet, model: str = "default", method: str = "diffusion", samples: int = 1,
-            device: str = "cpu", seed: int = 0, steps: int | None = None, matches: dict | None = None,
-            guidance: str = "off") -> list[dict]:
+def predict(image_set: ImageSet, conf: dict, matches: dict | None = None) -> list[dict]:
     """Learned predictions (best first: model score, or energy when guided) for the processing copies:
     dicts with R, t world-to-camera OpenCV in the model's normalised world, K in processing pixels, rays,
-    crop boxes. ``steps``: DDIM steps (None: DDPM to the model's stop step); ``matches`` {(i, j): (p, q)}
-    in processing pixels guide it as ``GUIDANCE[guidance]`` says."""
-    from PIL import Image
-
-    from rayinit import models
-
-    arrays = []
-    for image in image_set:
-        with Image.open(image.work) as img:
-            arrays.append(np.asarray(img.convert("RGB")))
-    mode = GUIDANCE[guidance]
-    if mode["final"] is None and mode["sampler"] is None:
-        matches = None
-    return models.predict_cameras(arrays, boxes=image_set.boxes, model=model, method=method, samples=samples,
-                                  device=device, seed=seed, steps=steps, matches=matches or None,
-                                  guidance=mode["final"], sampler_guidance=mode["sampler"])
+    crop boxes. ``conf`` the stage's: the predictor ``method`` with its ``model``, ``samples``,
+    ``device``, ``seed`` and ``predict`` settings; ``matches`` {(i, j): (p, q)} in processing pixels guide
+    it as ``GUIDANCE[conf["guidance"]]`` says."""
+    conf = {**confs["default"], **conf}
+    mode = GUIDANCE[conf["guidance"]]
+    guided = mode["final"] is not None or mode["sampler"] is not None
+    settings = {key: conf[key] for key in ("model", "samples", "device", "seed")} | conf["predict"] | mode
+    return predictors.predict(conf["method"], image_set.rgb_arrays(), image_set.boxes, settings,
+                              (matches or None) if guided else None)
 
 
 def learned_focals(conf: dict, image_set: ImageSet) -> tuple[np.ndarray | None, str]:
@@ -95,8 +86,7 @@ def learned_focals(conf: dict, image_set: ImageSet) -> tuple[np.ndarray | None, 
     "exif", "prior", joined by "+"); (None, "prior") where the model is missing or its prediction fails."""
     conf = {**confs["default"], **conf}
     try:
-        prediction = predict(image_set, conf["model"], conf["method"], 1, conf["device"], conf["seed"],
-                             conf["predict"]["steps"])[0]
+        prediction = predict(image_set, {**conf, "samples": 1})[0]
     except (FileNotFoundError, RuntimeError) as err:
         log.info("[rays] no learned focal (%s): the priors' focal is held", err)
         return None, "prior"
@@ -175,8 +165,7 @@ def _predict(conf: dict, image_set: ImageSet, pairs: list[PairMatches], register
              f", guided by {sum(map(len, pairs))} matches of {len(pairs)} pairs" if pairs else "")
     t0 = time.perf_counter()
     try:
-        predictions = predict(image_set, conf["model"], method, samples, conf["device"], conf["seed"], steps,
-                              by_pair(pairs), conf["guidance"])
+        predictions = predict(image_set, conf, by_pair(pairs))
     except FileNotFoundError as err:
         if registered:
             raise FileNotFoundError(f"SfM registered {registered} of {n} images; placing the others needs "
