@@ -3,6 +3,7 @@ the fallback stage, ``rayinit run --method``, the benchmark and the README's tab
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -49,6 +50,12 @@ def test_the_commands_list_what_the_registry_holds():
     method = next(a for a in sub["run"]._actions if a.dest == "method")
     assert tuple(method.choices) == predictors.NAMES
     assert all(f"  {name} " in sub["benchmark"].description for name in predictors.NAMES)
+
+
+def test_the_readme_table_lists_the_predictors():
+    readme = (ROOT / "README.md").read_text()
+    rows = re.findall(r"^\| `--method (\w+)` \| `rayinit/predictors/(\w+)\.py` \|", readme, re.M)
+    assert rows == [(name, name) for name in predictors.NAMES]
 
 
 def test_the_registry_and_the_commands_import_no_torch():
