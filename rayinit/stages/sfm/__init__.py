@@ -342,11 +342,11 @@ def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path, held_foca
         seconds = round(time.perf_counter() - t0, 3)
         attempt = {"features": first, "posed": tried.n_registered, "kept": tried.complete, "seconds": seconds}
         if tried.complete:
-            log.info("[sfm] %s posed every image and passed the checks: %s not needed", first,
-                     conf["features"])
+            log.info("[sfm] %s posed every image and passed the checks: kept, no learned matcher needed",
+                     first)
             return tried_set, dataclasses.replace(tried, first=attempt), record
-        log.info("[sfm] %s posed %d of %d image(s) that pass the checks: %s on every pair ...", first,
-                 tried.n_registered, len(image_set), conf["features"])
+        log.info("[sfm] %s posed %d of %d image(s) that pass the checks: not kept; %s's learned matchers "
+                 "from a new database ...", first, tried.n_registered, len(image_set), conf["features"])
         return _after_first(conf, image_set, work, held_focal, attempt)
     return _after_first(conf, image_set, work, held_focal)
 
