@@ -294,7 +294,8 @@ def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path
     timings = dict(timings or {})
     names = AUTO_ORDER if conf["strategy"] == "auto" else (conf["strategy"],)
     candidates: list[sfm_checks.Candidate] = []
-    checks = conf["checks"] or sfm_checks.for_features(features.spec(conf["features"]).get("checks", ""))
+    named = features.spec(conf["features"]).get("checks", "default")
+    checks = conf["checks"] or sfm_checks.for_features(named)
     t0 = time.perf_counter()
     pairs = None
     if conf["verify"]:  # the verified pairs, for the checks' two-view evidence
@@ -347,18 +348,10 @@ def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path, held_foca
             return tried_set, dataclasses.replace(tried, first=attempt), record
         log.info("[sfm] %s posed %d of %d image(s) that pass the checks: not kept; %s's learned matchers "
                  "from a new database ...", first, tried.n_registered, len(image_set), conf["features"])
-        return _after_first(conf, image_set, work, held_focal, attempt)
-    return _after_first(conf, image_set, work, held_focal)
-
-
-def _after_first(conf: dict, image_set: ImageSet, work: Path, held_focal: HeldFocal | None = None,
-                 attempt: dict | None = None) -> tuple[ImageSet, SfMResult, dict]:
-    """``main_with_focal_retry`` of ``conf``'s own features (after its ``first`` conf's ``attempt``)."""
-    chosen_set, chosen, record = _focal_retry(conf, image_set, work, held_focal)
-    if attempt is not None:
-        timings = {**chosen.timings, f"first_{attempt['features']}": attempt["seconds"]}
-        chosen = dataclasses.replace(chosen, first=attempt, timings=timings)
-    return chosen_set, chosen, record
+        chosen_set, chosen, record = _focal_retry(conf, image_set, work, held_focal)
+        timings = {**chosen.timings, f"first_{first}": seconds}
+        return chosen_set, dataclasses.replace(chosen, first=attempt, timings=timings), record
+    return _focal_retry(conf, image_set, work, held_focal)
 
 
 def _focal_retry(conf: dict, image_set: ImageSet, work: Path, held_focal: HeldFocal | None = None

@@ -398,7 +398,7 @@ def _check_weights(package: str, pip: str, relative: str) -> None:
                              f"{repair}")
     try:
         why = _archive_damage(path) if zipfile.is_zipfile(path) else _legacy_damage(path)
-    except Exception as err:  # noqa: BLE001 - zipfile and zlib raise many kinds for damaged archives
+    except Exception as err:  # noqa: BLE001 - zipfile, zlib and torch raise many kinds for damaged files
         why = f"cannot be read ({str(err).splitlines()[0] if str(err) else type(err).__name__})"
     if why:
         raise DamagedInstall(f"the installed package {pip} is damaged: {path} {why}; {repair}")
@@ -418,14 +418,11 @@ def _archive_damage(path: Path) -> str | None:
 
 
 def _legacy_damage(path: Path) -> str | None:
-    """What is wrong with the legacy-format torch file ``path`` (None: nothing): it does not load, or holds
-    no tensors."""
+    """What is wrong with the legacy-format torch file ``path`` (None: nothing): it holds no tensors (a file
+    that does not load raises, as ``_check_weights`` reports)."""
     import torch
 
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - torch raises many kinds for damaged files
-        return f"cannot be read ({str(err).splitlines()[0] if str(err) else type(err).__name__})"
+    state = torch.load(path, map_location="cpu", weights_only=True)
     ok = isinstance(state, dict) and bool(state) and all(
         isinstance(v, torch.Tensor) or (isinstance(v, dict) and v) for v in state.values())
     return None if ok else "holds no weights"
