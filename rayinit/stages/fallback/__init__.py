@@ -72,11 +72,10 @@ def predict(image_set: ImageSet, conf: dict, matches: dict | None = None) -> lis
     ``device``, ``seed`` and ``predict`` settings; ``matches`` {(i, j): (p, q)} in processing pixels guide
     it as ``GUIDANCE[conf["guidance"]]`` says."""
     conf = {**confs["default"], **conf}
-    mode = GUIDANCE[conf["guidance"]]
-    guided = mode["final"] is not None or mode["sampler"] is not None
-    settings = {key: conf[key] for key in ("model", "samples", "device", "seed")} | conf["predict"] | mode
+    settings = ({key: conf[key] for key in ("model", "samples", "device", "seed")} | conf["predict"]
+                | GUIDANCE[conf["guidance"]])
     return predictors.predict(conf["method"], image_set.rgb_arrays(), image_set.boxes, settings,
-                              (matches or None) if guided else None)
+                              (matches or None) if is_guided(conf["guidance"]) else None)
 
 
 def learned_focals(conf: dict, image_set: ImageSet) -> tuple[np.ndarray | None, str]:
