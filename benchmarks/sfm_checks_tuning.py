@@ -79,7 +79,7 @@ def collect(out: Path, n_views: list[int], draws: int, seed: int, features_name:
                         gt = scene.cameras.subset(ids)
                         gt_R, gt_f = gt.R[order], ((gt.K[:, 0, 0] + gt.K[:, 1, 1]) / 2)[order]
                         conf = {**sfm.confs["default"], "num_threads": 1, "features": features_name}
-                        result = sfm.main(conf, image_set, work / "sfm", mapping=False)
+                        result = sfm.main({**conf, "mapping": False}, image_set, work / "sfm")
                         pairs = [p for p in guidance_matches(result.database, image_set) if p.verified]
                         rows = []
                         for name in sfm.strategies:

@@ -17,27 +17,14 @@ option. Exit codes and clean-up as ``rayinit run`` (``rayinit.cli.guarded``, ``r
 from __future__ import annotations
 
 import argparse
-import shutil
 import time
 from pathlib import Path
 
-import pycolmap
-
-from rayinit import cli, run, verification
-from rayinit.solution import Solution, solution_from_reconstruction
+from rayinit import cli, run
+from rayinit.record import Record
 from rayinit.stages import images, sfm
 from rayinit.stages.export import confidence
 from rayinit.workspace import session, tidy
-
-
-def largest_model(workspace: Path) -> pycolmap.Reconstruction | None:
-    """The model with the most registered images under WORKSPACE/sparse (sparse/N or sparse itself)."""
-    folders = [p for p in sorted((workspace / "sparse").glob("*")) if (p / "images.bin").is_file()
-               or (p / "images.txt").is_file()]
-    if (workspace / "sparse" / "images.bin").is_file():
-        folders.append(workspace / "sparse")
-    models = [pycolmap.Reconstruction(str(p)) for p in folders]
-    return max(models, key=lambda r: r.num_reg_images(), default=None)
 
 
 def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = False,
@@ -49,31 +36,18 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
     tidy(out)
     conf = run.configure("default", mode="auto", sfm_strategy=None, refine_poses=True, model=model,
                          method="diffusion", samples=1, device="cpu", seed=seed, guidance="final", steps=None,
-                         features=None, unsupported=unsupported, threads=threads)
+                         features=None, unsupported=unsupported, threads=threads, overwrite=overwrite)
     t_start = time.perf_counter()
     with session() as work:
-        database = work / "database.db"
-        shutil.copyfile(workspace / "database.db", database)  # never touch the user's database
         image_set = images.main(images.confs["colmap"], workspace / "images", work / "images")  # 1
-        # 2: the workspace's features, matches (screened as rayinit screens its own: SIFT's rule, whatever
-        # made them) and model
-        screened = verification.screen_pairs(database, image_set)
-        rec = largest_model(workspace)
-        if rec is None:
-            rec, _ = sfm.reconstruct(conf["sfm"], image_set, database, work / "sfm")
-        n = len(image_set)
-        posed = Solution.empty(n) if rec is None else solution_from_reconstruction(rec, image_set)
-        result = sfm.SfMResult(database, rec, posed, screened=screened)
-        solution = posed
-        report = {"options": {"unsupported": unsupported},
-                  "warnings": verification.screening_warnings(screened),
-                  "sfm": {"pairs_not_support": screened}}  # where rayinit run's report has it
+        result = sfm.from_workspace(conf["sfm"], image_set, workspace, work / "sfm")  # 2: the workspace's
+        record = Record({"options": {"unsupported": unsupported}}).merged(result.record)
+        solution = result.solution
         if not result.complete:  # 3: the learned fallback for the rest, 4: refined, the start chosen
-            solution = run.place_and_refine(conf, image_set, result, work, report, {}, threads=threads)
-        report["timings"] = {"total": time.perf_counter() - t_start}
-        run.write_outputs(conf, solution, image_set, out, report, unsupported=unsupported,  # 5
-                          overwrite=overwrite)
-    return report
+            solution, placed = run.place_and_refine(conf, image_set, result, work, threads=threads)
+            record = record.merged(Record(placed.report))  # this recipe's timings: its total only
+        record = Record(record.report, {"total": time.perf_counter() - t_start})
+        return run.write_outputs(conf, solution, image_set, record, out)  # 5
 
 
 if __name__ == "__main__":

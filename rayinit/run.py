@@ -118,11 +118,12 @@ from pathlib import Path
 
 import numpy as np
 
-from rayinit import __version__, predictors, verification, workspace
+from rayinit import __version__, predictors, workspace
 from rayinit.cli import setup_logging
 from rayinit.image_set import ImageSet
 from rayinit.io import check_writable, video
 from rayinit.io.colmap import check_text_names
+from rayinit.record import Record
 from rayinit.solution import Solution
 from rayinit.stages import export, fallback, images, refine, sfm
 from rayinit.stages.export import confidence
@@ -182,97 +183,87 @@ def main(images_dir: str | Path, out_dir: str | Path, mode: str = "auto", sfm_st
     report.json). Raises ValueError / FileNotFoundError / FileExistsError with a one-line message."""
     conf = configure(conf, mode=mode, sfm_strategy=sfm_strategy, refine_poses=refine_poses, model=model,
                      method=method, samples=samples, device=device, seed=seed, guidance=guidance,
-                     steps=steps, features=features, unsupported=unsupported, camera=camera, threads=threads)
+                     steps=steps, features=features, unsupported=unsupported, camera=camera, threads=threads,
+                     overwrite=overwrite, text=text)
     check_inputs(images_dir, out_dir, overwrite, text, mode, model, device,
                  features or conf["features"]["name"], frames)
-    timings: dict[str, float] = {}
     t_run = time.perf_counter()
-    report: dict = {"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),
-                    "options": {"sfm": conf["sfm"]["strategy"], "refine": refine_poses,
-                                "bboxes": str(bboxes) if bboxes else None,
-                                "masks": str(masks) if masks else None, "model": str(model),
-                                "method": method, "samples": samples, "device": device, "seed": seed,
-                                "unsupported": unsupported, "guidance": guidance,
-                                "steps": conf["fallback"]["predict"]["steps"], "features": features,
-                                "camera": conf["images"]["camera"], "threads": threads}}
+    record = Record({"versions": versions(), "mode": mode, "input": str(Path(images_dir).absolute()),
+                     "options": {"sfm": conf["sfm"]["strategy"], "refine": refine_poses,
+                                 "bboxes": str(bboxes) if bboxes else None,
+                                 "masks": str(masks) if masks else None, "model": str(model),
+                                 "method": method, "samples": samples, "device": device, "seed": seed,
+                                 "unsupported": unsupported, "guidance": guidance,
+                                 "steps": conf["fallback"]["predict"]["steps"], "features": features,
+                                 "camera": conf["images"]["camera"], "threads": threads}})
     with workspace.session() as work:
         t0 = time.perf_counter()  # 1. images (of a video: its frames, chosen sharp and spread)
         photos = images_dir
         if video.is_video(images_dir):
             log.info("[video] choosing %d sharp frames spread over %s ...", frames, images_dir)
-            report["video"] = {"frames": video.extract_frames(images_dir, frames, work / "frames")}
+            record.report["video"] = {"frames": video.extract_frames(images_dir, frames, work / "frames")}
             photos = work / "frames"
         image_set = images.main(conf["images"], photos, work / "images", bboxes=bboxes, masks=masks)
-        timings["images"] = time.perf_counter() - t0
+        record.timings["images"] = time.perf_counter() - t0
         # pycolmap aborts on a full disk: check the room first
         workspace.check(work, len(image_set), conf["sfm"]["max_num_features"])
         chosen = features or conf["features"]["name"] or features_stage.default_for(len(image_set))
         conf["sfm"]["features"] = conf["matches"]["features"] = chosen
-        report["options"]["features"] = chosen
+        record.report["options"]["features"] = chosen
         result = None
         if mode in ("auto", "sfm"):  # 2. features and SfM
-            t0 = time.perf_counter()
             held = functools.partial(_learned_focals, conf["fallback"], threads) if mode == "auto" else None
-            image_set, result, prior = sfm.main_with_focal_retry(conf["sfm"], image_set, work, held)
-            timings["sfm"] = time.perf_counter() - t0
-            report["sfm"] = sfm.report_record(result, prior, timings["sfm"], len(image_set))
-            report["warnings"] = verification.screening_warnings(result.screened)
+            result = sfm.main(conf["sfm"], image_set, work / "sfm", held_focal=held)
+            image_set, record = result.image_set, record.merged(result.record)
         if mode == "sfm":
             solution = _sfm_only(result, image_set, images_dir)
         elif mode == "auto" and result.complete:
             solution = result.solution
         else:  # 3. the learned fallback, 4. refinement and the choice of start
-            solution = place_and_refine(conf, image_set, result, work, report, timings,
-                                        refine_poses=refine_poses, threads=threads)
+            solution, placed = place_and_refine(conf, image_set, result, work, threads=threads)
+            record = record.merged(placed)
         if result is not None and "images" in result.report:
             solution.info["sfm_checks"] = dict(zip(image_set.names, result.report["images"], strict=True))
-        timings["total_before_export"] = time.perf_counter() - t_run
-        report["timings"] = timings
-        write_outputs(conf, solution, image_set, out_dir, report, unsupported=unsupported,  # 5.
-                      overwrite=overwrite, text=text)
-    timings["total"] = time.perf_counter() - t_run
+        record.timings["total_before_export"] = time.perf_counter() - t_run
+        report = write_outputs(conf, solution, image_set, record, out_dir)  # 5.
+    report["timings"]["total"] = time.perf_counter() - t_run
     return report
 
 
 def place_and_refine(conf: dict, image_set: ImageSet, result: sfm.SfMResult | None, work: Path,
-                     report: dict, timings: dict, refine_poses: bool = True, threads: int | None = None
-                     ) -> Solution:
+                     threads: int | None = None) -> tuple[Solution, Record]:
     """Stages 3 and 4 of the recipe, written once (``rayinit run`` and pipelines/ call it): the learned
     fallback for the images ``result`` (the SfM stage's; None in ``--mode rays``: then the features
-    stage alone, ``_matches_only``, where the fallback needs matches) left out, then refinement and the
-    choice of start, torch on ``threads`` where given. ``conf``: the run's (``configure``);
-    world-to-camera OpenCV poses in the SfM model's world (the prediction's own without one)."""
+    stage alone, ``_matches_only``, where the fallback or the refinement needs matches) left out, then
+    refinement and the choice of start, torch on ``threads`` where given. ``conf``: the run's
+    (``configure``); world-to-camera OpenCV poses in the SfM model's world (the prediction's own without
+    one). Returns the solution and the stages' records, merged."""
     with features_stage.torch_threads(threads):
-        matched = result if result is not None else _matches_only(conf, image_set, work, timings)
+        matched = result if result is not None else _matches_only(conf, image_set, work)
         starts = fallback.main(conf["fallback"], image_set, result.solution if result is not None else None,
                                matched.database if matched is not None else None,
-                               matched.screening if matched is not None else None, report, timings)
-        return refine.main(conf["refine"], starts, image_set, work, report, timings, enabled=refine_poses,
-                           guide=conf["fallback"]["guide"])
+                               matched.screening if matched is not None else None)
+        refined = refine.main(conf["refine"], starts, image_set, work)
+    features = matched.record if matched is not None and matched is not result else Record()
+    return refined.solution, features.merged(starts.record).merged(refined.record)
 
 
-def _matches_only(conf: dict, image_set: ImageSet, work: Path, timings: dict) -> sfm.SfMResult | None:
-    """``--mode rays``: stage 2's matching database (``sfm.main`` without mapping, conf
-    ``conf["matches"]``) where the fallback needs matches (``fallback.needs_matches``), else None."""
-    if not fallback.needs_matches(conf["fallback"]):
+def _matches_only(conf: dict, image_set: ImageSet, work: Path) -> sfm.SfMResult | None:
+    """``--mode rays``: stage 2 without mapping (conf ``conf["matches"]``) where the fallback
+    (``fallback.needs_matches``) or the refinement needs matches, else None."""
+    if not (conf["refine"]["enabled"] or fallback.needs_matches(conf["fallback"])):
         return None
     log.info("[features] %s features, matching every pair (for guidance / refinement) ...",
              conf["matches"]["features"])
-    t0 = time.perf_counter()
-    matched = sfm.main(conf["matches"], image_set, work / "sfm", mapping=False)
-    timings["features"] = time.perf_counter() - t0
-    return matched
+    return sfm.main(conf["matches"], image_set, work / "sfm")
 
 
-def write_outputs(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | Path,
-                  report: dict, unsupported: str = "drop", overwrite: bool = False, text: bool = False
-                  ) -> None:
-    """Stage 5 of the recipe, written once: each pose's confidence level, then the outputs of the poses
-    ``unsupported`` lets through (``export.main``: atomically into OUT_DIR, report.json last)."""
-    levels, write = confidence.main(unsupported, solution, image_set.names)
-    log.info("[export] writing %s ...", out_dir)
-    export.main(conf["export"], solution, image_set, out_dir, report=report, overwrite=overwrite, text=text,
-                write=write, levels=levels)
+def write_outputs(conf: dict, solution: Solution, image_set: ImageSet, record: Record, out_dir: str | Path
+                  ) -> dict:
+    """Stage 5 of the recipe, written once: ``export.main`` (each pose's confidence level, then the
+    outputs of the poses ``--unsupported`` lets through, atomically into OUT_DIR, report.json last, from
+    the run's ``record``). Returns the report as written."""
+    return export.main(conf["export"], solution, image_set, record, out_dir)
 
 
 def _learned_focals(conf: dict, threads: int | None, image_set: ImageSet) -> tuple:
@@ -285,7 +276,7 @@ def _learned_focals(conf: dict, threads: int | None, image_set: ImageSet) -> tup
 def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_poses: bool, model: str,
               method: str, samples: int, device: str, seed: int, guidance: str, steps: int | None,
               features: str | None, unsupported: str, camera: str | None = None,
-              threads: int | None = None) -> dict:
+              threads: int | None = None, overwrite: bool = False, text: bool = False) -> dict:
     """The run's conf per stage: ``conf`` (a name of ``confs`` or overrides) with the command line's
     options; ValueError naming a bad option. ``threads``: the threads of pycolmap (features, matching,
     mapping), Ceres (refinement) and torch (learned features, the prediction, guidance); None: the
@@ -323,8 +314,9 @@ def configure(conf: str | dict, *, mode: str, sfm_strategy: str | None, refine_p
     if steps is not None:
         conf["fallback"]["predict"]["steps"] = steps or None
     conf["fallback"] |= {"model": model, "method": method, "samples": samples, "device": device, "seed": seed,
-                         "guidance": guidance, "refine": refine_poses,
-                         "sample_min_inliers": conf["refine"]["min_inliers"]}
+                         "guidance": guidance}
+    conf["refine"]["enabled"] = refine_poses
+    conf["export"] |= {"unsupported": unsupported, "overwrite": overwrite, "text": text}
     return conf
 
 

@@ -1,7 +1,8 @@
 """Match support: how far the matches of image pairs lie from the epipolar lines of given cameras, the one
 loop (``sampson_per_pair``) behind the fallback's choice of sample (``match_consistency``), its guided
 support and the refinement's choice of start (``pair_inliers``); ``GUIDE``, the conf both stages read;
-``Starts``, the candidate solutions the fallback (stage 3) hands the refinement (stage 4).
+``Starts``, the candidate solutions the fallback (stage 3) hands the refinement (stage 4);
+``STRONG_INLIERS``, the verified inliers of a strong pair for both.
 
 Cameras: world-to-camera OpenCV (``X_cam = R X + t``), K in pixels of the processing copies; matches in
 those pixels (top-left pixel centre at (0.5, 0.5), as ``rayinit.database``).
@@ -17,6 +18,7 @@ import numpy as np
 
 from rayinit.database import PairMatches
 from rayinit.epipolar import fundamental_matrix, sampson_distances
+from rayinit.record import Record
 from rayinit.solution import Solution
 from rayinit.verification import SCREENING
 
@@ -27,13 +29,17 @@ from rayinit.verification import SCREENING
 # refined cameras put at least min_gain more matches within inlier_px and support one of its images
 GUIDE = {"min_verified": 15, "min_putative": 8, "max_per_pair": 400, "min_inliers": 30, "min_share": 0.5,
          "inlier_px": 2.0, "min_gain": 30}
+# a strong verified pair: the fallback's choice among unguided samples reads the pairs with this many
+# inliers, stage 4 keeps only such pairs for bundle adjustment
+STRONG_INLIERS = 30
 
 
 @dataclass
 class Starts:
     """Stage 3's output: the candidate solutions in order (the first stays unless stage 4 finds another
     clearly better), per candidate the support of its predicted images (``fallback.guided_support``), the
-    guidance matches and the matching database (None: no matches)."""
+    guidance matches, the matching database (None: no matches), the ``GUIDE`` conf the supports were
+    measured by (stage 4 chooses by it) and stage 3's record."""
 
     candidates: dict[str, Solution]
     supports: dict[str, dict[int, dict]]
@@ -41,6 +47,8 @@ class Starts:
     database: Path | None
     verified_pairs: int
     screening: dict = field(default_factory=lambda: dict(SCREENING))  # the database's pair rule
+    guide: dict = field(default_factory=lambda: dict(GUIDE))
+    record: Record = field(default_factory=Record)
 
 
 def sampson_per_pair(R: np.ndarray, t: np.ndarray, K: np.ndarray,

@@ -46,7 +46,7 @@ def test_a_stronger_pass_poses_what_a_weak_first_pass_left(tmp_path, monkeypatch
     (record,) = result.cascade
     left = [image_set[i].name for i in np.flatnonzero(~alone.solution.posed)]
     assert record["features"] == "xfeat-lighterglue" and record["images"] == left and record["posed"] == 4
-    assert sfm.report_record(result, {"used": "default"}, 1.0, 4)["cascade"] == result.cascade
+    assert result.record.report["sfm"]["cascade"] == result.cascade
     assert {"extraction_xfeat-lighterglue", "matching_xfeat-lighterglue"} <= set(result.timings)
 
     keypoints, matches = _database_contents(result.database)
@@ -168,11 +168,11 @@ def test_rayinit_run_gives_the_sfm_stage_the_fallbacks_focal_in_auto_mode_only(t
     folder = fox_subset(FOX4[:2])
     given = {}
 
-    def stop(conf, image_set, work, held_focal=None):
+    def stop(conf, image_set, work_dir, held_focal=None):
         given["held"] = held_focal
         raise RuntimeError("stopped after the SfM stage's arguments")
 
-    monkeypatch.setattr(sfm, "main_with_focal_retry", stop)
+    monkeypatch.setattr(sfm, "main", stop)
     monkeypatch.setattr(fallback, "learned_focals", lambda conf, image_set: (conf["model"], len(image_set)))
     for mode, expected in (("auto", ("default", 2)), ("sfm", None)):
         with pytest.raises(RuntimeError, match="stopped after"):
@@ -196,17 +196,15 @@ def test_a_first_conf_is_kept_only_where_it_poses_every_image(tmp_path, monkeypa
 
     with monkeypatch.context() as m:
         m.setattr(features, "learned_matches", never)
-        kept_set, kept, prior = sfm.main_with_focal_retry({**conf, "features": "sift, then lighterglue"},
-                                                          image_set, tmp_path / "a")
+        kept = sfm.main({**conf, "features": "sift, then lighterglue"}, image_set, tmp_path / "a")
     assert kept.complete and kept.first["features"] == "sift" and kept.first["kept"]
-    assert kept.first["posed"] == 4 and kept.database == tmp_path / "a" / "first" / "sfm" / "database.db"
-    assert kept_set is image_set and prior == {"used": "default"}
-    assert sfm.report_record(kept, prior, 1.0, 4)["first"] == kept.first
+    assert kept.first["posed"] == 4 and kept.database == tmp_path / "a" / "first" / "database.db"
+    assert kept.image_set is image_set and kept.record.report["sfm"]["focal_prior"] == {"used": "default"}
+    assert kept.record.report["sfm"]["first"] == kept.first
 
-    _, after, _ = sfm.main_with_focal_retry({**conf, "features": "weak, then lighterglue"}, image_set,
-                                            tmp_path / "b")
+    after = sfm.main({**conf, "features": "weak, then lighterglue"}, image_set, tmp_path / "b")
     alone = sfm.main({**conf, "features": "weak"}, image_set, tmp_path / "weak")
     assert after.first == {"features": "weak", "posed": alone.n_registered, "kept": False,
                            "seconds": after.first["seconds"]} and alone.n_registered < 4
-    assert after.complete and after.database == tmp_path / "b" / "sfm" / "database.db"
+    assert after.complete and after.database == tmp_path / "b" / "database.db"
     assert after.timings["first_weak"] == after.first["seconds"]

@@ -106,7 +106,7 @@ def test_layout_rules_catch_each_break(tmp_path):
     assert len(found) == 9, found  # the two cycles, export -> images too; nothing else
 
 
-RECIPE = ("fallback.main", "refine.main", "confidence.main", "export.main")
+RECIPE = ("fallback.main", "refine.main", "export.main")
 
 
 def stage_calls(source: str) -> set[str]:
@@ -120,8 +120,9 @@ def stage_calls(source: str) -> set[str]:
 
 
 def test_the_stage_sequence_is_written_once():
-    """Stages 3-5 are called from rayinit/run.py's recipe only; pipelines/, the benchmark and the plugin
-    call the recipe (``run.main``, ``run.place_and_refine``, ``run.write_outputs``)."""
+    """Stages 3-5 are called from rayinit/run.py's recipe only (stage 5's ``export.main`` runs its own
+    ``confidence.main``); pipelines/, the benchmark and the plugin call the recipe (``run.main``,
+    ``run.place_and_refine``, ``run.write_outputs``)."""
     assert stage_calls("from x import fallback\ns = fallback.main(c)\nexport.main(c, s)\n") == {
         "fallback.main", "export.main"}
     found = {}

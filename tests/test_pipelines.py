@@ -133,7 +133,8 @@ def test_pipelines_give_the_cameras_of_rayinit_run(tmp_path, tiny_model, monkeyp
     work = tmp_path / "stages"
     image_set = images.main(images.confs["default"], photos, work / "images")
     sfm_conf = {**sfm.confs["default"], "features": "sift", "seed": 1}
-    image_set, result, _ = sfm.main_with_focal_retry(sfm_conf, image_set, work)
+    result = sfm.main(sfm_conf, image_set, work / "sfm")
+    image_set = result.image_set
     assert result.n_registered == 3
     ws = tmp_path / "ws"
     (ws / "images").mkdir(parents=True)

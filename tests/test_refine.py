@@ -168,7 +168,7 @@ def fox(tmp_path_factory):
     noise = np.random.default_rng(0).integers(0, 255, (960, 540, 3), dtype=np.uint8)
     Image.fromarray(noise).save(tmp / "in" / "zz_noise.png")
     image_set = images.main(images.confs["fast"], tmp / "in", tmp / "work")
-    result = sfm.main(sfm.confs["fast"], image_set, tmp / "sfm", mapping=False)
+    result = sfm.main({**sfm.confs["fast"], "mapping": False}, image_set, tmp / "sfm")
     gt = read_scene(SHARED / "fox" / "transforms.json")
     gt = gt.subset([gt.names.index(n) for n in FOX8])
     return {"tmp": tmp, "images": image_set, "database": result.database, "gt": gt}
@@ -251,7 +251,7 @@ def test_refinement_on_train_real(tmp_path, scene):
     for p in gt.images:
         (tmp_path / "in" / p.name).symlink_to(p)
     image_set = images.main(images.confs["default"], tmp_path / "in", tmp_path / "work")
-    database = sfm.main(sfm.confs["default"], image_set, tmp_path / "sfm", mapping=False).database
+    database = sfm.main({**sfm.confs["default"], "mapping": False}, image_set, tmp_path / "sfm").database
     cams = gt.cameras
     scale = np.max(np.linalg.norm(cams.centers - cams.centers.mean(0), axis=1))
     R, t = perturb(cams.R, cams.t, 10.0, seed=0, center_noise=0.1 * scale)

@@ -55,7 +55,7 @@ def fox_db(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fox")
     d = subset(tmp, "fox", FOX8)
     image_set = images.main(images.confs["fast"], d, tmp / "work")
-    result = sfm.main(sfm.confs["fast"], image_set, tmp / "sfm", mapping=False)
+    result = sfm.main({**sfm.confs["fast"], "mapping": False}, image_set, tmp / "sfm")
     return {"images": image_set, "db": result.database, "tmp": tmp}
 
 
@@ -81,7 +81,7 @@ def test_auto_stops_at_incremental_when_it_poses_everything(fox_db):
 def test_auto_poses_a_forward_facing_triple_that_the_defaults_cannot(tmp_path):
     d = subset(tmp_path, "train_real/llff_flower", FLOWER3)
     image_set = images.main(images.confs["default"], d, tmp_path / "work")
-    result = sfm.main(sfm.confs["default"], image_set, tmp_path / "sfm", mapping=False)
+    result = sfm.main({**sfm.confs["default"], "mapping": False}, image_set, tmp_path / "sfm")
     plain = {**sfm.confs["default"], "strategy": "incremental", "verify": False}
     assert sfm.map_database(plain, image_set, result.database, tmp_path / "inc").reconstruction is None
     auto = sfm.map_database(sfm.confs["default"], image_set, result.database, tmp_path / "auto")

@@ -42,6 +42,7 @@ import logging
 import os
 import shutil
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -59,15 +60,18 @@ from rayinit.database import (
 from rayinit.image_set import ImageSet
 from rayinit.io.colmap import colmap_camera
 from rayinit.metrics import rotation_angle_deg
+from rayinit.record import Record
 from rayinit.similarity import fit_similarity
 from rayinit.solution import Solution, linked_components, set_points, shared_points
-from rayinit.support import GUIDE, Starts, pair_inliers
+from rayinit.support import STRONG_INLIERS, Starts, pair_inliers
 
 log = logging.getLogger("rayinit")
 
 confs = {
     "default": {
-        "min_inliers": 30,
+        # False: the starts as stage 3 placed them (``--no-refine``); the start is still chosen
+        "enabled": True,
+        "min_inliers": STRONG_INLIERS,
         "drop_configs": ("UNCALIBRATED", "DEGENERATE", "UNDEFINED", "WATERMARK"),
         # (max angle error deg, max reprojection error px, Cauchy loss scale px) per round
         "rounds": ((10.0, 100.0, 10.0), (4.0, 16.0, 2.0), (2.0, 4.0, 1.0)),
@@ -341,17 +345,25 @@ def refine_poses(conf: dict, solution: Solution, image_set: ImageSet, database: 
     return sol
 
 
-def main(conf: dict, starts: Starts, image_set: ImageSet, work: Path, report: dict, timings: dict,
-         enabled: bool = True, guide: dict | None = None) -> Solution:
+@dataclass
+class Refined:
+    """Stage 4's output: the solution kept, and the stage's record (report.json's "refinement" and the
+    guidance record's "refined_from"; the seconds of "refine")."""
+
+    solution: Solution
+    record: Record = field(default_factory=Record)
+
+
+def main(conf: dict, starts: Starts, image_set: ImageSet, work_dir: str | os.PathLike) -> Refined:
     """The stage on stage 3's ``starts``: each candidate refined (``prepare_database`` + ``refine_poses``,
-    each in its own database: preparing it drops pairs that contradict its poses; not where ``enabled``
-    is False or there are no matches), then the one kept (``choose_start`` on the guidance matches
-    within ``guide["inlier_px"]`` of each one's epipolar lines). ``report`` and ``timings`` get this
-    stage's records."""
-    g = {**GUIDE, **(guide or {})}
+    each in its own database in ``work_dir``: preparing it drops pairs that contradict its poses; not
+    where ``conf["enabled"]`` is False or there are no matches), then the one kept (``choose_start`` on
+    the guidance matches within ``starts.guide["inlier_px"]`` of each one's epipolar lines)."""
+    conf = {**confs["default"], **conf}
+    work = Path(work_dir)
     candidates = dict(starts.candidates)
-    refining = enabled and starts.database is not None
-    all_stats = {}
+    refining = conf["enabled"] and starts.database is not None
+    all_stats, record = {}, Record()
     if refining:
         log.info("[refine] bundle adjustment of the predicted poses on the verified matches ...")
         t0 = time.perf_counter()
@@ -361,41 +373,42 @@ def main(conf: dict, starts: Starts, image_set: ImageSet, work: Path, report: di
                                                image_set, starts.screening)
             candidates[name] = refine_poses(conf, candidate, image_set, work / f"refine{suffix}.db",
                                             work / f"refine{suffix}")
-        timings["refine"] = time.perf_counter() - t0
+        record.timings["refine"] = time.perf_counter() - t0
     kept = next(iter(candidates))
     support = starts.supports[kept]
     if len(candidates) > 1:
-        kept = _choose(candidates, starts, g, report, refining)
+        kept, chosen = _choose(candidates, starts, refining)
+        record.report["prediction"] = {"guidance": {"refined_from": chosen}}
         support = starts.supports[kept]
     solution = candidates[kept]
     if refining:
         summary = {k: v for k, v in solution.info["refine"].items() if k != "images"}
-        report["refinement"] = {**all_stats[kept], **summary}
+        record.report["refinement"] = {**all_stats[kept], **summary}
         predicted = solution.sources.count("rays") + solution.sources.count("rays+ba")
         log.info("[refine] %d strong pairs; %d of %d predicted images refined in %.1f s",
                  all_stats[kept]["strong_pairs"], solution.sources.count("rays+ba"), predicted,
-                 timings["refine"])
+                 record.timings["refine"])
     elif not starts.verified_pairs and not starts.pairs:
         log.info("[rays] no matches between the images: the prediction is the answer")
     solution.info["guided"] = {image_set[i].name: {"energy": s["energy"], "matches": s["inliers"]}
                                for i, s in support.items() if s["supported"]}
-    return solution
+    return Refined(solution, record)
 
 
-def _choose(candidates: dict[str, Solution], starts: Starts, g: dict, report: dict, refined: bool) -> str:
-    """The start kept (``choose_start``), recorded in the report's guidance record."""
+def _choose(candidates: dict[str, Solution], starts: Starts, refined: bool) -> tuple[str, dict]:
+    """The start kept (``choose_start``) and the report's record of the choice."""
+    g = starts.guide
     fits = {name: sum(pair_inliers(sol.R, sol.t, sol.K, starts.pairs, g["inlier_px"]))
             for name, sol in candidates.items()}
     backed = {name: sol.sources.count("rays+ba") + sum(
                   s["supported"] for i, s in starts.supports[name].items() if sol.sources[i] == "rays")
               for name, sol in candidates.items()}
     kept = choose_start(fits, backed, g["min_gain"])
-    report["prediction"]["guidance"]["refined_from"] = {"kept": kept, "matches_within_px": fits,
-                                                        "supported_images": backed, "min_gain": g["min_gain"]}
+    chosen = {"kept": kept, "matches_within_px": fits, "supported_images": backed, "min_gain": g["min_gain"]}
     counts = ", ".join(f"{name} {v}" for name, v in fits.items())
     log.info("[%s] matches on the epipolar lines%s: %s; the %s kept", "refine" if refined else "rays",
              " after refinement" if refined else "", counts, kept)
-    return kept
+    return kept, chosen
 
 
 def choose_start(fits: dict[str, int], backed: dict[str, int], min_gain: int) -> str:

@@ -1,5 +1,7 @@
-"""Stage 5: each pose's confidence level (``confidence``, this stage's helper, which the recipe runs first)
-and the outputs, written atomically: a temporary folder beside OUT_DIR, moved into place at the end.
+"""Stage 5: each pose's confidence level and which poses ``--unsupported`` writes (``confidence``, this
+stage's helper, run first), then the outputs, written atomically: a temporary folder beside OUT_DIR,
+moved into place at the end; report.json is the records of the recipe and the stages before with this
+stage's own.
 
 OUT_DIR holds
 
@@ -55,16 +57,19 @@ from rayinit.image_set import ImageSet, plain_8bit, to_rgb
 from rayinit.io import atomic_output, check_writable, write_transforms
 from rayinit.io.colmap import cameras_to_reconstruction, colmap_camera, write_checked
 from rayinit.io.nerfstudio import json_default
+from rayinit.record import Record
 from rayinit.scene import Cameras, Scene
 from rayinit.solution import Solution
 from rayinit.stages.export import confidence
 
 log = logging.getLogger("rayinit")
 
+# unsupported: the ``--unsupported`` policy (``confidence.POLICIES``); overwrite: replace an existing
+# OUT_DIR; text: also the COLMAP model as text
+_BASE = {"unsupported": "drop", "overwrite": False, "text": False, "jpeg_quality": 95}
 confs = {
-    "default": {"pictures": True, "png_points": 6000, "html_points": 30000, "thumbnail": 256,
-                "jpeg_quality": 95},
-    "minimal": {"pictures": False, "png_points": 0, "html_points": 0, "thumbnail": 0, "jpeg_quality": 95},
+    "default": {**_BASE, "pictures": True, "png_points": 6000, "html_points": 30000, "thumbnail": 256},
+    "minimal": {**_BASE, "pictures": False, "png_points": 0, "html_points": 0, "thumbnail": 0},
 }
 
 
@@ -250,24 +255,23 @@ def marks(levels: list[confidence.Confidence | None]) -> plots.Marks:
 # the stage
 
 
-def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.PathLike,
-         report: dict | None = None, overwrite: bool = False, text: bool = False,
-         write: np.ndarray | None = None, levels: list[confidence.Confidence | None] | None = None) -> Path:
-    """Write every output of the module docstring into ``out_dir`` (atomically; never over an existing
-    folder without ``overwrite``). ``write`` (bool per image; default every posed one): the images that go
-    into images/, transforms.json and sparse/0; ``levels`` each image's ``confidence.assess`` (None:
-    assessed here). ``report`` (run-level facts: mode, timings, the stages' ``warnings``, ...) goes into
-    report.json, and gets its per-image records, outcome and point count added, as written."""
+def main(conf: dict, solution: Solution, image_set: ImageSet, records: Record, out_dir: str | os.PathLike
+         ) -> dict:
+    """Every output of the module docstring into ``out_dir`` (atomically; never over an existing folder
+    without ``conf["overwrite"]``): the poses ``confidence.main`` lets through under
+    ``conf["unsupported"]`` go into images/, transforms.json and sparse/0. ``records``: the run's so far
+    (mode, options, the stages' entries and timings, ...; not changed); report.json is them, "timings"
+    with this stage's, then its per-image records, outcome and point count. Returns report.json's dict."""
     conf = {**confs["default"], **conf}
     t_start = time.perf_counter()
-    out_dir = check_writable(out_dir, overwrite)
-    write = solution.posed if write is None else np.asarray(write, dtype=bool) & solution.posed
+    levels, write = confidence.main(conf["unsupported"], solution, image_set.names)
+    log.info("[export] writing %s ...", out_dir)
+    out_dir = check_writable(out_dir, conf["overwrite"])
+    write = np.asarray(write, dtype=bool) & solution.posed
     index = np.flatnonzero(write)
     if len(index) == 0:
         raise ValueError("no image has a pose: nothing to write")
-    report = {} if report is None else report
-    levels = confidence.assess(solution, image_set.names) if levels is None else levels
-    with atomic_output(out_dir, overwrite=overwrite) as tmp:
+    with atomic_output(out_dir, overwrite=conf["overwrite"]) as tmp:
         tmp.mkdir()
         paths = copy_images(image_set, index, tmp / "images", conf["jpeg_quality"])
         cams = original_cameras(solution, image_set, index)
@@ -282,7 +286,7 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
         model_dir = tmp / "sparse" / "0"
         model_dir.mkdir(parents=True)
         write_checked(rec, model_dir)  # read back: pycolmap does not check its writes (a full disk)
-        if text:
+        if conf["text"]:
             write_checked(rec, model_dir, text=True)
         if conf["pictures"]:
             shown = marks(levels)
@@ -293,15 +297,15 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, out_dir: str | os.
                                conf["html_points"])
         result = confidence.outcome(levels, write)
         notes = [confidence.NO_SUPPORT_WARNING] if result["no_pose_supported"] else []
-        report.update({"images": image_records(solution, image_set, write, levels),
-                       "cameras": camera_groups(image_set, write),
-                       "outcome": result, "skipped": image_set.skipped,
-                       "warnings": [*image_set.warnings, *report.get("warnings", []), *notes],
-                       "points": len(ids),
-                       "convention": "R, t world-to-camera (x_cam = R x_world + t), OpenCV camera axes (x "
-                                     "right, y down, z forward); K in pixels of the upright original image, "
-                                     "top-left pixel centre (0.5, 0.5); reprojection errors in original "
-                                     "pixels"})
-        report.setdefault("timings", {})["export"] = time.perf_counter() - t_start
+        seconds = time.perf_counter() - t_start
+        report = {**records.report, "timings": {**records.timings, "export": seconds},
+                  "images": image_records(solution, image_set, write, levels),
+                  "cameras": camera_groups(image_set, write),
+                  "outcome": result, "skipped": image_set.skipped,
+                  "warnings": [*image_set.warnings, *records.report.get("warnings", []), *notes],
+                  "points": len(ids),
+                  "convention": "R, t world-to-camera (x_cam = R x_world + t), OpenCV camera axes (x right, "
+                                "y down, z forward); K in pixels of the upright original image, top-left "
+                                "pixel centre (0.5, 0.5); reprojection errors in original pixels"}
         (tmp / "report.json").write_text(json.dumps(report, indent=1, default=json_default) + "\n")
-    return out_dir
+    return report

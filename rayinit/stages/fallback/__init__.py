@@ -3,7 +3,8 @@
 Reads the image set (stage 1), the matching database and the SfM solution (stage 2, or None; in
 ``--mode rays`` the recipe runs the features alone where the matches are needed: ``needs_matches``).
 Writes ``Starts`` (``rayinit.support``): the candidate solutions stage 4 refines and chooses from, each
-with the matches' support of its predicted images. In order:
+with the matches' support of its predicted images, and the stage's record (report.json's "prediction"
+and "alignment"; the seconds of "predict" and "two_view"). In order:
 
 1. ``predict``: the cameras of the learned predictor ``method`` (``rayinit.predictors``) for every image
    (world-to-camera OpenCV in the model's normalised world, K in processing pixels), steered by the
@@ -36,9 +37,10 @@ import numpy as np
 from rayinit import predictors, two_view, verification
 from rayinit.database import PairMatches, by_pair, guidance_matches, verified_matches
 from rayinit.image_set import ImageSet
+from rayinit.record import Record
 from rayinit.solution import Solution
 from rayinit.stages.fallback import align
-from rayinit.support import GUIDE, Starts, match_consistency, pair_inlier_masks
+from rayinit.support import GUIDE, STRONG_INLIERS, Starts, match_consistency, pair_inlier_masks
 
 log = logging.getLogger("rayinit")
 
@@ -54,10 +56,8 @@ confs = {
     "default": {"predict": {"steps": 10}, "guide": GUIDE, "align": align.confs["default"],
                 "model": "default", "method": "diffusion",
                 "samples": 1, "device": "cpu", "seed": 0, "guidance": "final",
-                # whether stage 4 refines: then the matches are needed even without guidance
-                "refine": True,
                 # the verified matches that choose among several unguided samples: pairs with this many
-                "sample_min_inliers": 30},
+                "sample_min_inliers": STRONG_INLIERS},
 }
 
 
@@ -101,10 +101,10 @@ def is_guided(name: str) -> bool:
 
 
 def main(conf: dict, image_set: ImageSet, sfm: Solution | None, database: Path | None,
-         screening: dict | None, report: dict, timings: dict) -> Starts:
+         screening: dict | None) -> Starts:
     """The stage (module docstring): ``sfm`` the SfM stage's solution (None in ``--mode rays``),
     ``database`` the matching database (None: no matches), ``screening`` the rule its pairs were screened
-    by (None: ``verification.SCREENING``); ``report`` and ``timings`` get this stage's records."""
+    by (None: ``verification.SCREENING``)."""
     conf = {**confs["default"], **conf}
     screening = dict(verification.SCREENING) if screening is None else screening
     conf = {**conf, "guide": {**conf["guide"], "screening": screening}}  # guided support: the pairs' rule
@@ -113,15 +113,17 @@ def main(conf: dict, image_set: ImageSet, sfm: Solution | None, database: Path |
     pairs = guidance_matches(database, image_set, g["min_verified"], g["min_putative"], g["max_per_pair"],
                              conf["seed"]) if database is not None and guided else []
     registered = int(sfm.posed.sum()) if sfm is not None else 0
-    predictions = _predict(conf, image_set, pairs, registered, timings)
+    t0 = time.perf_counter()
+    predictions = _predict(conf, image_set, pairs, registered)
+    timings = {"predict": time.perf_counter() - t0}
     matches = verified_matches(database, image_set, conf["sample_min_inliers"]) if database else []
     chosen, consistency = select_sample(predictions, matches)
     if pairs:  # guided: sorted by energy, the lowest first
         chosen = 0
-    report["prediction"] = {"samples": len(predictions), "chosen": chosen, "steps": conf["predict"]["steps"],
+    report = {"prediction": {"samples": len(predictions), "chosen": chosen, "steps": conf["predict"]["steps"],
                             "match_consistency_px": consistency,
                             "model_scores": [float(p["score"]) for p in predictions],
-                            "verified_pairs": len(matches)}
+                            "verified_pairs": len(matches)}}
     support = guided_support(predictions[chosen], pairs, image_set, g) if pairs else {}
     if pairs:
         report["prediction"]["guidance"] = {
@@ -140,21 +142,25 @@ def main(conf: dict, image_set: ImageSet, sfm: Solution | None, database: Path |
         log.info("[rays] SfM registered no model: the learned prediction alone")
     solution = align.merge(conf["align"], predictions[chosen], image_set, sfm_solution)
     report["alignment"] = solution.info["merge"]["alignment"]
-    starts = _starts(conf, predictions[chosen], solution, support, pairs, image_set, sfm_solution, report,
-                     timings)
-    return dataclasses.replace(starts, database=database, verified_pairs=len(matches), screening=screening)
+    starts, guidance, two_view_seconds = _starts(conf, predictions[chosen], solution, support, pairs,
+                                                 image_set, sfm_solution)
+    if guidance:
+        report["prediction"]["guidance"] |= guidance
+    if two_view_seconds is not None:
+        timings["two_view"] = two_view_seconds
+    return dataclasses.replace(starts, database=database, verified_pairs=len(matches), screening=screening,
+                               guide=g, record=Record(report, timings))
 
 
 def needs_matches(conf: dict) -> bool:
     """Whether the stage with ``conf`` reads matches where SfM gave none (``--mode rays``): for the
-    guidance, several samples or the refinement."""
+    guidance or several samples."""
     conf = {**confs["default"], **conf}
-    return bool(conf["refine"] or conf["samples"] > 1 or is_guided(conf["guidance"]))
+    return bool(conf["samples"] > 1 or is_guided(conf["guidance"]))
 
 
-def _predict(conf: dict, image_set: ImageSet, pairs: list[PairMatches], registered: int, timings: dict
-             ) -> list[dict]:
-    """``predict`` with the run's conf, logged and timed; a missing model or a failed prediction as one
+def _predict(conf: dict, image_set: ImageSet, pairs: list[PairMatches], registered: int) -> list[dict]:
+    """``predict`` with the run's conf, logged; a missing model or a failed prediction as one
     line (``FileNotFoundError`` / ``PredictionFailed``)."""
     n, steps = len(image_set), conf["predict"]["steps"]
     samples, method = conf["samples"], conf["method"]
@@ -162,9 +168,8 @@ def _predict(conf: dict, image_set: ImageSet, pairs: list[PairMatches], register
              conf["model"], method, f", DDIM {steps} steps" if steps and method == "diffusion" else "",
              samples, "s" if samples > 1 else "",
              f", guided by {sum(map(len, pairs))} matches of {len(pairs)} pairs" if pairs else "")
-    t0 = time.perf_counter()
     try:
-        predictions = predict(image_set, conf, by_pair(pairs))
+        return predict(image_set, conf, by_pair(pairs))
     except FileNotFoundError as err:
         if registered:
             raise FileNotFoundError(f"SfM registered {registered} of {n} images; placing the others needs "
@@ -173,33 +178,33 @@ def _predict(conf: dict, image_set: ImageSet, pairs: list[PairMatches], register
         raise
     except RuntimeError as err:
         raise PredictionFailed(f"the learned prediction failed: {err}") from None
-    timings["predict"] = time.perf_counter() - t0
-    return predictions
 
 
 def _starts(conf: dict, prediction: dict, solution: Solution, support: dict, pairs: list[PairMatches],
-            image_set: ImageSet, sfm_solution: Solution | None, report: dict, timings: dict) -> Starts:
-    """The candidates of the module docstring (3.), in order, each with its support."""
+            image_set: ImageSet, sfm_solution: Solution | None) -> tuple[Starts, dict, float | None]:
+    """The candidates of the module docstring (3.), in order, each with its support; the entries they add
+    to the report's guidance record, and the seconds of the two-view start (None: not tried)."""
     g, final = conf["guide"], GUIDANCE[conf["guidance"]]["final"]
     first = "guided" if pairs else "prediction"
-    candidates, supports = {}, {}
+    candidates, supports, guidance, seconds = {}, {}, {}, None
     if "start" in prediction:
         before = {**prediction, **prediction["start"]}
         candidates["start"] = align.merge(conf["align"], before, image_set, sfm_solution)
         supports["start"] = {}
     candidates[first], supports[first] = solution, support
     if pairs and sfm_solution is not None and final is not None:
-        supports[first] = anchored_guidance(solution, pairs, final, conf["seed"], report, image_set, g)
-        report["prediction"]["guidance"] |= support_record(supports[first], image_set)
+        supports[first], guidance["anchored"] = anchored_guidance(solution, pairs, final, conf["seed"],
+                                                                  image_set, g)
+        guidance |= support_record(supports[first], image_set)
     if pairs and final is not None:
         t0 = time.perf_counter()
-        chained = two_view_start(solution, pairs, final, conf["seed"], report)
-        timings["two_view"] = time.perf_counter() - t0
+        chained, guidance["two_view"] = two_view_start(solution, pairs, final, conf["seed"])
+        seconds = time.perf_counter() - t0
         if chained is not None:
             candidates["two-view"] = chained
             supports["two-view"] = guided_support({"R": chained.R, "t": chained.t, "K": chained.K}, pairs,
                                                   image_set, g)
-    return Starts(candidates, supports, pairs, None, 0)
+    return Starts(candidates, supports, pairs, None, 0), guidance, seconds
 
 
 def select_sample(predictions: list[dict], matches: list) -> tuple[int, list[float]]:
@@ -212,12 +217,12 @@ def select_sample(predictions: list[dict], matches: list) -> tuple[int, list[flo
     return int(np.argmin(scores)), scores
 
 
-def two_view_start(solution: Solution, pairs: list[PairMatches], conf: str, seed: int, report: dict
-                   ) -> Solution | None:
+def two_view_start(solution: Solution, pairs: list[PairMatches], conf: str, seed: int
+                   ) -> tuple[Solution | None, dict]:
     """The cameras of ``solution`` (world-to-camera OpenCV, K in processing pixels) with the images of
     strong verified pairs re-posed by chaining the pairs' relative poses (``two_view``; the SfM-posed
     ones fixed), then the final guidance pass (``rayinit.guidance`` conf ``conf``); None where no pair is
-    strong enough."""
+    strong enough. With the report's record of it (pairs used, images placed)."""
     import torch
 
     from rayinit.guidance import refine_cameras
@@ -225,22 +230,23 @@ def two_view_start(solution: Solution, pairs: list[PairMatches], conf: str, seed
     rel = two_view.relative_poses(pairs, solution.K)
     fixed = np.array([s == "sfm" for s in solution.sources])
     R, t, placed = two_view.chain(rel, solution.R, solution.t, fixed)
-    report["prediction"]["guidance"]["two_view"] = {"pairs": len(rel), "placed": int(placed.sum())}
+    record = {"pairs": len(rel), "placed": int(placed.sum())}
     if not placed.any():
-        return None
+        return None, record
     out = refine_cameras(*(torch.as_tensor(x) for x in (R, t, solution.K)), by_pair(pairs), conf,
                          torch.Generator().manual_seed(int(seed)), fixed=fixed)
     log.info("[rays] %d images re-posed from the relative poses of %d strong pairs, guided: energy %.3g",
              int(placed.sum()), len(rel), float(out.energy))
-    return dataclasses.replace(solution, R=out.R.numpy(), t=out.t.numpy(), info=dict(solution.info))
+    return dataclasses.replace(solution, R=out.R.numpy(), t=out.t.numpy(), info=dict(solution.info)), record
 
 
-def anchored_guidance(solution: Solution, pairs: list[PairMatches], conf: str, seed: int, report: dict,
-                      image_set: ImageSet, g: dict) -> dict[int, dict]:
+def anchored_guidance(solution: Solution, pairs: list[PairMatches], conf: str, seed: int,
+                      image_set: ImageSet, g: dict) -> tuple[dict[int, dict], dict]:
     """The final guidance pass again in the SfM model's world (world-to-camera OpenCV, K in processing
     pixels), the SfM-posed cameras held fixed. A predicted camera takes the guided pose only where the
     matches then support it (``guided_support``): one whose matches are junk keeps the prediction.
-    Changes ``solution`` in place; returns the support of the poses it keeps."""
+    Changes ``solution`` in place; returns the support of the poses it keeps and the report's record of
+    the pass."""
     import torch
 
     from rayinit.guidance import refine_cameras
@@ -255,13 +261,12 @@ def anchored_guidance(solution: Solution, pairs: list[PairMatches], conf: str, s
     support = guided_support({"R": R, "t": t, "K": solution.K}, pairs, image_set, g)
     take = [i for i in np.flatnonzero(free) if support.get(i, {}).get("supported")]
     solution.R[take], solution.t[take] = R[take], t[take]
-    report["prediction"]["guidance"]["anchored"] = {
-        "fixed": int(fixed.sum()), "energy": float(out.energy), "initial_energy": float(out.initial),
-        "moved": [image_set[i].name for i in take]}
+    record = {"fixed": int(fixed.sum()), "energy": float(out.energy), "initial_energy": float(out.initial),
+              "moved": [image_set[i].name for i in take]}
     log.info("[rays] guidance with the %d SfM-posed cameras fixed: energy %.3g -> %.3g; %d of %d predicted "
              "images take the guided pose (supported by the matches)", int(fixed.sum()), float(out.initial),
              float(out.energy), len(take), int(free.sum()))
-    return guided_support({"R": solution.R, "t": solution.t, "K": solution.K}, pairs, image_set, g)
+    return guided_support({"R": solution.R, "t": solution.t, "K": solution.K}, pairs, image_set, g), record
 
 
 def support_record(support: dict[int, dict], image_set: ImageSet) -> dict:

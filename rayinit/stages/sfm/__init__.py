@@ -34,7 +34,8 @@ import pycolmap
 from rayinit import pairs, verification
 from rayinit.database import guidance_matches, set_priors
 from rayinit.image_set import ImageSet
-from rayinit.solution import Solution
+from rayinit.record import Record
+from rayinit.solution import Solution, solution_from_reconstruction
 from rayinit.stages.sfm import checks as sfm_checks
 from rayinit.stages.sfm import features
 from rayinit.verification import set_option
@@ -71,6 +72,8 @@ _BASE = {"camera_model": "SIMPLE_RADIAL", "num_threads": 2, "seed": 0,
          # checks: the rayinit.stages.sfm.checks conf (None: the one of the features conf,
          # sfm_checks.for_features)
          "strategy": "auto", "verify": True, "checks": None,
+         # False: features and matches only (the database a learned prediction reads in --mode rays)
+         "mapping": True,
          "max_image_size": 3200, "first_octave": -1, "features": "sift",
          # which pairs a learned matcher runs on (rayinit.pairs; SIFT matches every pair)
          "pairs": pairs.confs["default"]}
@@ -81,7 +84,7 @@ confs = {
     # resolution (first octave 0: COLMAP's -1 first doubles the image). On 8 fox views (960 px): 26
     # verified pairs, 2383 inliers in 1.2 s (extraction + matching), against 26 pairs, 4549 inliers in
     # 5.0 s with the default
-    "matches_only": {**_BASE, "max_num_features": 4096, "first_octave": 0},
+    "matches_only": {**_BASE, "max_num_features": 4096, "first_octave": 0, "mapping": False},
 }
 
 
@@ -94,7 +97,9 @@ def colmap_alone(conf: dict) -> dict:
 @dataclass
 class SfMResult:
     """The database (features + verified matches), the largest model (None if SfM failed), and its
-    solution (poses of the registered images, source "sfm")."""
+    solution (poses of the registered images, source "sfm"); from ``main``: the image set it posed (the
+    input's, or that without its EXIF focal where the focal retry kept that run) and the stage's
+    record."""
 
     database: Path
     reconstruction: pycolmap.Reconstruction | None
@@ -107,6 +112,8 @@ class SfMResult:
     screening: dict = field(default_factory=lambda: dict(verification.SCREENING))  # the rule they met
     cascade: list = field(default_factory=list)  # a cascade's later passes: features, images, pairs, posed
     first: dict | None = None  # a features conf's ``first`` try: its features, images posed, kept, seconds
+    image_set: ImageSet | None = None
+    record: Record = field(default_factory=Record)
 
     @property
     def n_registered(self) -> int:
@@ -171,13 +178,30 @@ def reconstruct(conf: dict, image_set: ImageSet, database: str | os.PathLike, ou
     return (best if best.num_reg_images() >= 2 else None), len(models)
 
 
-def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: bool = True,
-         held_focal: HeldFocal | None = None, cascade: bool = True) -> SfMResult:
-    """Features, matches and (with ``mapping``) SfM of ``image_set`` in ``work_dir`` with
-    ``conf["strategy"]`` (a name in ``strategies``, or "auto": the checked choice of ``sfm_checks``), then
-    (with ``cascade``) a cascade conf's later passes (``later_passes``, ``held_focal`` as there)."""
+def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, held_focal: HeldFocal | None = None
+         ) -> SfMResult:
+    """The stage: features and matches of ``image_set`` in ``work_dir`` (``match``), then, with
+    ``conf["mapping"]``, SfM with ``conf["strategy"]`` (a name in ``strategies``, or "auto": the checked
+    choice of ``sfm_checks``), the focal retry and a cascade conf's later passes (``focal_retry``;
+    ``held_focal`` as ``later_passes`` says). Its record: report.json's "sfm" and "warnings" and the
+    stage's seconds, "sfm" (without mapping: the seconds, "features", only)."""
     conf = {**confs["default"], **conf}
     check_strategy(conf["strategy"])
+    t0 = time.perf_counter()
+    if not conf["mapping"]:
+        result = match(conf, image_set, work_dir)
+        return dataclasses.replace(result, record=Record(timings={"features": time.perf_counter() - t0}))
+    chosen_set, result, prior = focal_retry(conf, image_set, Path(work_dir), held_focal)
+    seconds = time.perf_counter() - t0
+    report = {"sfm": report_record(result, prior, seconds, len(chosen_set)),
+              "warnings": verification.screening_warnings(result.screened)}
+    return dataclasses.replace(result, image_set=chosen_set, record=Record(report, {"sfm": seconds}))
+
+
+def match(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike) -> SfMResult:
+    """Features and matches of ``image_set`` into ``work_dir / "database.db"`` (``features.main``), its
+    pairs screened: the result without a model."""
+    conf = {**confs["default"], **conf}
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     database = work_dir / "database.db"
@@ -188,10 +212,39 @@ def main(conf: dict, image_set: ImageSet, work_dir: str | os.PathLike, mapping: 
     screened = verification.screen_pairs(database, image_set, rule)
     # "features" extraction, "matching" (SIFT: with verification), "verification" (learned features)
     timings = {"features": steps.pop("extraction"), **steps, "screening": time.perf_counter() - t0}
-    if not mapping:
-        return SfMResult(database, None, Solution.empty(len(image_set)), 0, timings, screened=screened,
-                         screening=rule)
-    return map_and_cascade(conf, image_set, database, work_dir, timings, screened, held_focal, cascade)
+    return SfMResult(database, None, Solution.empty(len(image_set)), 0, timings, screened=screened,
+                     screening=rule, image_set=image_set)
+
+
+def from_workspace(conf: dict, image_set: ImageSet, workspace: str | os.PathLike, work_dir: str | os.PathLike
+                   ) -> SfMResult:
+    """The stage's result from a COLMAP workspace's own features, matches and model (WORKSPACE/database.db,
+    images/, sparse/N or sparse): the database copied into ``work_dir`` (the workspace is only read), its
+    pairs screened as this stage screens its own (SIFT's rule, whatever made them), the model with the
+    most registered images, or incremental mapping of the database where there is none (``reconstruct``).
+    No checks: COLMAP's registered images are kept as they are. Its record: "warnings" and the "sfm"
+    record's "pairs_not_support"."""
+    workspace, work_dir = Path(workspace), Path(work_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    database = work_dir / "database.db"
+    shutil.copyfile(workspace / "database.db", database)
+    screened = verification.screen_pairs(database, image_set)
+    rec = largest_model(workspace)
+    if rec is None:
+        rec, _ = reconstruct(conf, image_set, database, work_dir / "mapping")
+    posed = Solution.empty(len(image_set)) if rec is None else solution_from_reconstruction(rec, image_set)
+    report = {"warnings": verification.screening_warnings(screened), "sfm": {"pairs_not_support": screened}}
+    return SfMResult(database, rec, posed, screened=screened, image_set=image_set, record=Record(report))
+
+
+def largest_model(workspace: Path) -> pycolmap.Reconstruction | None:
+    """The model with the most registered images under WORKSPACE/sparse (sparse/N or sparse itself)."""
+    folders = [p for p in sorted((workspace / "sparse").glob("*")) if (p / "images.bin").is_file()
+               or (p / "images.txt").is_file()]
+    if (workspace / "sparse" / "images.bin").is_file():
+        folders.append(workspace / "sparse")
+    models = [pycolmap.Reconstruction(str(p)) for p in folders]
+    return max(models, key=lambda r: r.num_reg_images(), default=None)
 
 
 CASCADE_AGREEMENT = {"rotation_deg": 10.0, "focal_ratio": 0.10}
@@ -221,11 +274,11 @@ def cascade_disagreement(before: SfMResult, after: SfMResult) -> str | None:
 
 
 def map_and_cascade(conf: dict, image_set: ImageSet, database: Path, work_dir: Path,
-                    timings: dict | None = None, screened: dict | None = None,
+                    steps: dict | None = None, screened: dict | None = None,
                     held_focal: HeldFocal | None = None, cascade: bool = True) -> SfMResult:
     """``map_database`` with the features' screening record, then (with ``cascade``)
     ``later_passes``."""
-    result = dataclasses.replace(map_database(conf, image_set, database, work_dir, timings),
+    result = dataclasses.replace(map_database(conf, image_set, database, work_dir, steps),
                                  screened=screened or {}, screening=features.screening_rule(conf["features"]))
     return later_passes(conf, image_set, result, work_dir, held_focal) if cascade else result
 
@@ -288,10 +341,11 @@ def _hold_focal(database: Path, image_set: ImageSet, held_focal: HeldFocal | Non
 
 
 def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path,
-                 timings: dict | None = None) -> SfMResult:
-    """The mapping half of ``main`` on an existing database (features and matches done)."""
+                 steps: dict | None = None) -> SfMResult:
+    """The mapping half of ``main`` on an existing database (features and matches done; ``steps``: the
+    seconds of those steps, the result's timings before mapping's)."""
     conf = {**confs["default"], **conf}
-    timings = dict(timings or {})
+    timings = dict(steps or {})
     names = AUTO_ORDER if conf["strategy"] == "auto" else (conf["strategy"],)
     candidates: list[sfm_checks.Candidate] = []
     named = features.spec(conf["features"]).get("checks", "default")
@@ -323,23 +377,22 @@ def map_database(conf: dict, image_set: ImageSet, database: Path, work_dir: Path
     return result
 
 
-def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path, held_focal: HeldFocal | None = None
-                          ) -> tuple[ImageSet, SfMResult, dict]:
-    """``main`` in ``work / "sfm"``, logged. Where images carry an EXIF focal and SfM with that prior leaves
-    any image out (no model, images unregistered or failing the checks, a focal far from its prior among
-    them), SfM once more without it (COLMAP's 1.2 x the longer side) on the same features and matches,
-    verified again under the new priors: a wrong EXIF focal (a 77 mm "35 mm equivalent" of a 26 mm lens)
-    otherwise poses few images, and wrongly. The run with more images passing the checks is kept (ties:
-    the EXIF one), and with it its image set (the later stages use the same prior). Returns the image
-    set, the result and the report's ``focal_prior`` record: the prior "used", and each try's count.
-    A cascade's later passes (``later_passes``, ``held_focal`` as there) run once, on the kept run. A
-    features conf with a ``first`` conf (``features.confs``) runs that first (in ``work / "first"``, with
-    its own retry) and keeps it where it poses every image and passes the checks."""
+def focal_retry(conf: dict, image_set: ImageSet, work_dir: Path, held_focal: HeldFocal | None = None
+                ) -> tuple[ImageSet, SfMResult, dict]:
+    """Features, matches and SfM in ``work_dir``, logged. Where images carry an EXIF focal and SfM with that
+    prior leaves any image out (no model, images unregistered or failing the checks, a focal far from its
+    prior among them), SfM once more without it (COLMAP's 1.2 x the longer side) on the same features and
+    matches, verified again under the new priors: a wrong EXIF focal (a 77 mm "35 mm equivalent" of a 26 mm
+    lens) otherwise poses few images, and wrongly. The run with more images passing the checks is kept (ties:
+    the EXIF one), and with it its image set (the later stages use the same prior). Returns the image set, the
+    result and the report's ``focal_prior`` record: the prior "used", and each try's count. A cascade's later
+    passes (``later_passes``, ``held_focal`` as there) run once, on the kept run. A features conf with a
+    ``first`` conf (``features.confs``) runs that first (in ``work_dir / "first"``, with its own retry) and
+    keeps it where it poses every image and passes the checks."""
     first = features.spec(conf["features"]).get("first")
     if first is not None:
         t0 = time.perf_counter()
-        tried_set, tried, record = main_with_focal_retry({**conf, "features": first}, image_set,
-                                                         work / "first")
+        tried_set, tried, record = focal_retry({**conf, "features": first}, image_set, work_dir / "first")
         seconds = round(time.perf_counter() - t0, 3)
         attempt = {"features": first, "posed": tried.n_registered, "kept": tried.complete, "seconds": seconds}
         if tried.complete:
@@ -348,27 +401,29 @@ def main_with_focal_retry(conf: dict, image_set: ImageSet, work: Path, held_foca
             return tried_set, dataclasses.replace(tried, first=attempt), record
         log.info("[sfm] %s posed %d of %d image(s) that pass the checks: not kept; %s's learned matchers "
                  "from a new database ...", first, tried.n_registered, len(image_set), conf["features"])
-        chosen_set, chosen, record = _focal_retry(conf, image_set, work, held_focal)
+        chosen_set, chosen, record = _focal_retry(conf, image_set, work_dir, held_focal)
         timings = {**chosen.timings, f"first_{first}": seconds}
         return chosen_set, dataclasses.replace(chosen, first=attempt, timings=timings), record
-    return _focal_retry(conf, image_set, work, held_focal)
+    return _focal_retry(conf, image_set, work_dir, held_focal)
 
 
-def _focal_retry(conf: dict, image_set: ImageSet, work: Path, held_focal: HeldFocal | None = None
+def _focal_retry(conf: dict, image_set: ImageSet, work_dir: Path, held_focal: HeldFocal | None = None
                  ) -> tuple[ImageSet, SfMResult, dict]:
-    """``main_with_focal_retry`` for one features conf (its ``first`` not tried)."""
+    """``focal_retry`` for one features conf (its ``first`` not tried)."""
     log.info("[sfm] %s features, matching every pair, mapping (strategy %s) ...", conf["features"],
              conf["strategy"])
-    result = main(conf, image_set, work / "sfm", cascade=False)
+    matched = match(conf, image_set, work_dir)
+    result = map_and_cascade(conf, image_set, matched.database, work_dir, matched.timings, matched.screened,
+                             cascade=False)
     if not any(im.focal_35mm for im in image_set):
-        return image_set, later_passes(conf, image_set, result, work / "sfm", held_focal), {"used": "default"}
+        return image_set, later_passes(conf, image_set, result, work_dir, held_focal), {"used": "default"}
     if result.complete:
         return image_set, result, {"used": "exif"}
     plain = dataclasses.replace(image_set, images=[dataclasses.replace(im, focal_35mm=None)
                                                    for im in image_set])
     log.info("[sfm] with the EXIF focal prior %d of %d image(s) posed: once more without it (1.2 x the "
              "longer side) ...", result.n_registered, len(image_set))
-    folder = work / "sfm_no_exif"
+    folder = work_dir / "no_exif"
     folder.mkdir(parents=True, exist_ok=True)
     database = folder / "database.db"
     shutil.copyfile(result.database, database)
@@ -386,7 +441,7 @@ def _focal_retry(conf: dict, image_set: ImageSet, work: Path, held_focal: HeldFo
              "COLMAP's default, 1.2 x the longer side (the EXIF focal is ignored)" if better else "EXIF",
              result.n_registered, len(image_set), retry.n_registered)
     # a cascade's later passes after the prior is settled: on the first pass's matches of the kept run
-    chosen_set, chosen, folder = (plain, retry, folder) if better else (image_set, result, work / "sfm")
+    chosen_set, chosen, folder = (plain, retry, folder) if better else (image_set, result, work_dir)
     return chosen_set, later_passes(conf, chosen_set, chosen, folder, held_focal), record
 
 

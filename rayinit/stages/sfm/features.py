@@ -19,7 +19,7 @@ Named confs (``confs``), chosen with ``rayinit run --features NAME``; a learned 
   later passes.
 - ``cascade-sift`` (the default up to 12 images): SIFT first, kept where SfM poses every image and the
   checks pass; else the cascade from a new database (a conf's ``first``:
-  ``rayinit.stages.sfm.main_with_focal_retry``).
+  ``rayinit.stages.sfm.focal_retry``).
 
 A learned matcher runs on the pairs ``rayinit.pairs`` chooses: every pair up to 12 images; above, the
 sequential neighbours of numbered frames and each image's most similar images (mutual nearest
@@ -87,7 +87,7 @@ confs: dict[str, dict] = {
 # ``map_and_cascade``; the later pass chosen on the training split: BENCHMARKS.md section 13)
 confs["cascade"] = {**confs["xfeat-lighterglue"], "then": ["aliked-lightglue-640"]}
 # the same after SIFT, kept where it poses every image and passes the checks (a conf's "first":
-# ``rayinit.stages.sfm.main_with_focal_retry``)
+# ``rayinit.stages.sfm.focal_retry``)
 confs["cascade-sift"] = {**confs["cascade"], "first": "sift"}
 NAMES = tuple(confs)
 # what ``rayinit run`` uses without --features: SIFT, then the cascade, up to LEARNED_UP_TO images (on the
