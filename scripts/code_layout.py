@@ -15,7 +15,9 @@ A imports B anywhere (also inside a function). The rules:
   share is infrastructure, and the recipe hands each stage's output to the next);
 - infrastructure imports no stage, no tool and not the recipe;
 - the recipe imports no tool; no stage and no infrastructure imports the recipe (``pipelines/*.py`` run
-  it: a script names its own inputs and options, not the stages, where the recipe takes its input).
+  it: a script names its own inputs and options, not the stages, where the recipe takes its input);
+- no function of a stage changes a parameter named ``report`` or ``timings`` (an item or attribute set,
+  ``|=``, ``del``, ``update`` ...): a stage returns its ``rayinit.record.Record``, the recipe merges them.
 
 The picture draws the recipe on top, the stages below it in their order (each box: what the stage reads
 and writes, its own helper modules, the infrastructure it uses), an arrow from each stage to the next
@@ -39,8 +41,8 @@ ROLES = {
     "images": "photo folder -> ImageSet (processing copies)",
     "sfm": "ImageSet -> database (features, verified matches) -> SfMResult (checked mapping)",
     "fallback": "ImageSet, SfM solution, database -> Starts (learned, guided, two-view)",
-    "refine": "Starts, database -> Solution (BA, choice of start)",
-    "export": "Solution -> confidence levels; transforms.json, sparse/0, ...",
+    "refine": "Starts, database -> Refined: one Solution (BA, choice of start)",
+    "export": "Solution, the run's Record -> confidence levels; transforms.json, sparse/0, report.json, ...",
 }
 
 
@@ -122,6 +124,39 @@ def cycles(deps: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
+RUN_DICTS = ("report", "timings")
+_CHANGES = {"update", "setdefault", "pop", "popitem", "clear", "append", "extend", "insert", "remove"}
+
+
+def changed_parameters(source: str) -> list[tuple[int, str, str]]:
+    """(line, function, parameter) where a function of ``source`` changes a parameter named in
+    ``RUN_DICTS``: sets an item or attribute of it (at any depth), ``|=`` / ``+=`` it, ``del`` from it or
+    calls a changing method (``update``, ``setdefault``, ...) on it or on an item of it."""
+    found = []
+
+    def root(node: ast.AST) -> str | None:
+        while isinstance(node, ast.Subscript | ast.Attribute):
+            node = node.value
+        return node.id if isinstance(node, ast.Name) else None
+
+    for func in ast.walk(ast.parse(source)):
+        if not isinstance(func, ast.FunctionDef | ast.AsyncFunctionDef):
+            continue
+        args = func.args
+        names = {a.arg for a in [*args.posonlyargs, *args.args, *args.kwonlyargs]} & set(RUN_DICTS)
+        for node in ast.walk(func):
+            targets = []
+            if isinstance(node, ast.Assign | ast.Delete):
+                targets = [t for t in node.targets if isinstance(t, ast.Subscript | ast.Attribute)]
+            elif isinstance(node, ast.AugAssign):
+                targets = [node.target]
+            elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+                  and node.func.attr in _CHANGES):
+                targets = [node.func.value]
+            found += [(node.lineno, func.name, root(t)) for t in targets if root(t) in names]
+    return sorted(set(found))
+
+
 def violations(root: Path = ROOT) -> list[str]:
     """Every break of the module docstring's rules, one line each (empty: the layout holds)."""
     deps = graph(root)
@@ -129,6 +164,8 @@ def violations(root: Path = ROOT) -> list[str]:
     out = [f"import cycle: {' -> '.join(c + c[:1])}" for c in cycles(deps)]
     out += [f"{m}: a stage without 'Stage N:' at the start of its docstring" for m in stages(deps)
             if stage_number(files[m].read_text()) is None]
+    out += [f"{m}:{line} {func} changes its parameter {name}: a stage returns a Record" for m in sorted(files)
+            if kind(m) == "stage" for line, func, name in changed_parameters(files[m].read_text())]
     for m, ds in sorted(deps.items()):
         for d in sorted(ds):
             km, kd = kind(m), kind(d)

@@ -106,6 +106,47 @@ def test_layout_rules_catch_each_break(tmp_path):
     assert len(found) == 9, found  # the two cycles, export -> images too; nothing else
 
 
+def test_the_rule_finds_a_stage_that_changes_the_runs_dicts(tmp_path):
+    layout = _layout()
+    source = ("def main(conf, starts, report, timings):\n    report['a']['b'] = 1\n    timings |= {'x': 1}\n"
+              "    report.setdefault('t', {})['e'] = 2\n    kept = report['a']\n    starts.x = 3\n"
+              "def local(conf):\n    report = {}\n    report['a'] = 1\n")
+    assert layout.changed_parameters(source) == [(2, "main", "report"), (3, "main", "timings"),
+                                                 (4, "main", "report")]
+    (tmp_path / "rayinit" / "stages").mkdir(parents=True)
+    (tmp_path / "rayinit" / "__init__.py").write_text("")
+    (tmp_path / "rayinit" / "stages" / "__init__.py").write_text("")
+    (tmp_path / "rayinit" / "stages" / "refine.py").write_text('"""Stage 4: refine."""\n' + source)
+    assert layout.violations(tmp_path) == [
+        f"rayinit.stages.refine:{line} main changes its parameter {name}: a stage returns a Record"
+        for line, name in ((3, "report"), (4, "timings"), (5, "report"))]
+
+
+def test_every_stage_main_has_the_one_shape():
+    """``main(conf, <inputs>, <paths>) -> <output>`` (rayinit/stages/__init__.py): conf first, no
+    parameter for the run's report or timings, a return annotation; the output of a stage that adds to
+    report.json or the timings carries its ``Record`` (export returns report.json as written)."""
+    import dataclasses
+    import inspect
+    import typing
+
+    from rayinit.record import Record
+    from rayinit.stages import export, fallback, images, refine, sfm
+
+    stages = {"images": images, "sfm": sfm, "fallback": fallback, "refine": refine, "export": export}
+    layout = _layout()
+    assert sorted(stages) == sorted(m.rpartition(".")[2] for m in layout.stages(layout.graph()))
+    for name, module in stages.items():
+        params = list(inspect.signature(module.main).parameters.values())
+        hints = typing.get_type_hints(module.main)
+        assert params[0].name == "conf" and hints["conf"] is dict and "default" in module.confs, name
+        assert not {p.name for p in params} & {"report", "timings"}, name
+        assert "return" in hints, name
+        if name in ("sfm", "fallback", "refine"):
+            fields = {f.name: f.type for f in dataclasses.fields(hints["return"])}
+            assert fields.get("record") in (Record, "Record"), name
+
+
 RECIPE = ("fallback.main", "refine.main", "export.main")
 
 
