@@ -1,5 +1,5 @@
-"""The confidence levels of stage 5 (``rayinit.stages.export``; the recipe grades the poses with ``main``
-before ``export.main`` writes them): confidence per image, the evidence that placed its pose as one of
+"""The confidence levels of stage 5 (``rayinit.stages.export``: its ``main`` grades the poses with this
+module's ``main`` before it writes them): confidence per image, the evidence that placed its pose as one of
 five levels (strongest first), and which images ``--unsupported`` writes (``main``).
 
 - ``sfm``: registered by SfM and passed the checks of ``rayinit.stages.sfm.checks``; the record names the
