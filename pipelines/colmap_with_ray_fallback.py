@@ -45,8 +45,8 @@ def main(workspace: Path, out: Path, model: str = "default", overwrite: bool = F
         solution = result.solution
         if not result.complete:  # 3: the learned fallback for the rest, 4: refined, the start chosen
             solution, placed = run.place_and_refine(conf, image_set, result, work, threads=threads)
-            record = record.merged(Record(placed.report))  # this recipe's timings: its total only
-        record = Record(record.report, {"total": time.perf_counter() - t_start})
+            record = record.merged(placed)
+        record = record.merged(Record(timings={"total": time.perf_counter() - t_start}))
         return run.write_outputs(conf, solution, image_set, record, out)  # 5
 
 

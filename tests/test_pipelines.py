@@ -89,6 +89,8 @@ def test_colmap_workspace_completed_with_ray_fallback(tmp_path, tiny_model):
     assert [r["written"] for r in report["images"]] == [True] * 5 + [False]
     assert report["outcome"] == {"posed": 6, "supported": 5, "written": 5, "no_pose_supported": False,
                                  "exit_code": 0}
+    # the stages that ran report their seconds, as in rayinit run's report
+    assert {"predict", "refine", "total", "export"} <= set(report["timings"])
 
 
 def test_nerfstudio_from_photos(tmp_path, tiny_model):
