@@ -267,8 +267,7 @@ def main(conf: dict, solution: Solution, image_set: ImageSet, records: Record, o
     levels, write = confidence.main(conf["unsupported"], solution, image_set.names)
     log.info("[export] writing %s ...", out_dir)
     out_dir = check_writable(out_dir, conf["overwrite"])
-    write = np.asarray(write, dtype=bool) & solution.posed
-    index = np.flatnonzero(write)
+    index = np.flatnonzero(write)  # posed images only: an unposed one has no confidence level
     if len(index) == 0:
         raise ValueError("no image has a pose: nothing to write")
     with atomic_output(out_dir, overwrite=conf["overwrite"]) as tmp:
